@@ -1,0 +1,38 @@
+"""Shared plumbing of the thin entry points: quiet TensorFlow, one-line errors."""
+
+from __future__ import annotations
+
+import os
+import sys
+from typing import Callable
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+
+def log(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def run_main(main: Callable) -> None:
+    """absl.app.run(main), turning UserError into `error: <message>` and exit code 2."""
+    from absl import app
+
+    from cheaper_nerf_tf.errors import UserError
+
+    def wrapped(argv):
+        from absl import logging
+
+        logging.set_verbosity(logging.WARNING)  # TF's checkpoint INFO lines are noise here
+        if len(argv) > 1:
+            print(f"error: unexpected arguments {argv[1:]}: flags look like --name=value",
+                  file=sys.stderr)
+            sys.exit(2)
+        try:
+            main(argv)
+        except UserError as e:
+            print(f"error: {e}", file=sys.stderr)
+            sys.exit(2)
+        except KeyboardInterrupt:
+            sys.exit(130)
+
+    app.run(wrapped)

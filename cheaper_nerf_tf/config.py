@@ -1,0 +1,170 @@
+"""One typed configuration, built once from flags at the entry point.
+
+Library code takes these dataclasses (or plain arguments), never absl FLAGS.
+Defaults follow the NeRF TensorFlow reference implementation where it has one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any, Optional, Tuple
+
+from cheaper_nerf_tf.errors import ConfigError
+
+METHODS = ("vanilla", "cheaper")
+PRECISIONS = ("float32", "mixed_bfloat16", "mixed_float16")
+DENSITY_ACTIVATIONS = ("relu", "softplus")
+DATASET_TYPES = ("auto", "blender", "llff", "procedural")
+STRATEGIES = ("default", "mirrored", "multi_worker")
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    scene: str = "embedded"
+    data_dir: str = ""  # empty: data/<layout>/<scene>, see datasets.default_data_dir
+    dataset_type: str = "auto"
+    white_bkgd: bool = True  # Blender only; LLFF scenes have no alpha
+    downscale: int = 1  # Blender: area-average factor (2 = the original half_res)
+    testskip: int = 1  # Blender: keep every testskip-th val/test frame
+    llff_factor: int = 8  # LLFF: read images_<factor>/
+    llffhold: int = 8  # LLFF: every llffhold-th image is held out for test
+    spherify: bool = False  # LLFF: 360-degree captures
+    ndc: bool = True  # LLFF: NDC rays for forward-facing scenes
+    procedural_size: int = 64  # the embedded scene's image side in pixels
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    netdepth: int = 8
+    netwidth: int = 256
+    netdepth_fine: int = 8
+    netwidth_fine: int = 256
+    skips: Tuple[int, ...] = (4,)
+    multires: int = 10  # log2 of the max frequency for positions
+    multires_views: int = 4  # the same for view directions
+    use_viewdirs: bool = True
+    density_activation: str = "relu"
+    raw_noise_std: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderConfig:
+    method: str = "vanilla"
+    n_samples: int = 64
+    n_importance: int = 0
+    perturb: bool = True
+    lindisp: bool = False
+    chunk: int = 4096  # rays per forward pass when rendering whole images
+    pool_factor: int = 4  # Cheaper-NeRF: k consecutive samples are averaged into one
+    pool_coarse: bool = True
+    pool_fine: bool = True
+    mask_threshold: float = 0.0  # Cheaper-NeRF: keep samples with sigma > threshold
+
+    def stage_pool_factor(self, stage: str) -> int:
+        """The pool factor of one stage ('coarse' or 'fine'); 1 for vanilla."""
+        if self.method != "cheaper":
+            return 1
+        enabled = self.pool_coarse if stage == "coarse" else self.pool_fine
+        return self.pool_factor if enabled else 1
+
+    @property
+    def use_mask(self) -> bool:
+        return self.method == "cheaper"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    run_dir: str = ""  # empty: runs/<scene>-<method>
+    seed: int = 0
+    batch_size: int = 1024  # rays per step (N_rand)
+    max_steps: int = 1000
+    lrate: float = 5e-4
+    lrate_decay_steps: int = 250_000  # lr = lrate * 0.1 ** (step / lrate_decay_steps)
+    precrop_iters: int = 0
+    precrop_frac: float = 0.5
+    log_every: int = 50
+    image_every: int = 250
+    ckpt_every: int = 250
+    keep_checkpoints: int = 3
+    precision: str = "float32"
+    max_bad_steps: int = 20  # consecutive NaN/Inf steps before the run stops
+    strategy: str = "default"
+    eval_max_images: int = 0  # 0: the whole test split
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+
+    def validate(self) -> "Config":
+        """Raise ConfigError (one line, with the fix) on an invalid combination."""
+        r, m, t, d = self.render, self.model, self.train, self.data
+        _choice("method", r.method, METHODS)
+        _choice("precision", t.precision, PRECISIONS)
+        _choice("density_activation", m.density_activation, DENSITY_ACTIVATIONS)
+        _choice("dataset_type", d.dataset_type, DATASET_TYPES)
+        _choice("strategy", t.strategy, STRATEGIES)
+        for name, value in [("n_samples", r.n_samples), ("batch_size", t.batch_size),
+                            ("pool_factor", r.pool_factor), ("netdepth", m.netdepth),
+                            ("netwidth", m.netwidth), ("chunk", r.chunk),
+                            ("downscale", d.downscale), ("testskip", d.testskip)]:
+            if value < 1:
+                raise ConfigError(f"--{name}={value} must be at least 1")
+        if r.n_importance < 0:
+            raise ConfigError(f"--n_importance={r.n_importance} must be >= 0 (0: no fine network)")
+        if t.max_steps < 0:
+            raise ConfigError(f"--max_steps={t.max_steps} must be >= 0")
+        for stage, n in [("coarse", r.n_samples), ("fine", r.n_samples + r.n_importance)]:
+            k = r.stage_pool_factor(stage)
+            if stage == "fine" and r.n_importance == 0:
+                continue
+            if n % k:
+                flag = "n_samples" if stage == "coarse" else "n_samples + n_importance"
+                raise ConfigError(
+                    f"{flag}={n} is not divisible by --pool_factor={k} ({stage} stage): "
+                    f"choose sample counts that are multiples of {k}")
+        if r.mask_threshold < 0:
+            raise ConfigError(f"--mask_threshold={r.mask_threshold} must be >= 0")
+        if not 0 < t.precrop_frac <= 1:
+            raise ConfigError(f"--precrop_frac={t.precrop_frac} must be in (0, 1]")
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Config":
+        def build(sub_cls, values: Optional[dict]) -> Any:
+            values = dict(values or {})
+            names = {f.name: f for f in dataclasses.fields(sub_cls)}
+            unknown = set(values) - set(names)
+            if unknown:
+                raise ConfigError(f"unknown {sub_cls.__name__} keys: {sorted(unknown)}")
+            if "skips" in values:
+                values["skips"] = tuple(values["skips"])
+            return sub_cls(**values)
+
+        return cls(data=build(DataConfig, d.get("data")),
+                   model=build(ModelConfig, d.get("model")),
+                   render=build(RenderConfig, d.get("render")),
+                   train=build(TrainConfig, d.get("train")))
+
+    def replace(self, **sections: dict) -> "Config":
+        """A copy with fields of sections replaced: cfg.replace(train={"max_steps": 2})."""
+        out = {}
+        for name in ("data", "model", "render", "train"):
+            current = getattr(self, name)
+            out[name] = dataclasses.replace(current, **sections.get(name, {}))
+        return Config(**out)
+
+
+def _choice(name: str, value: str, allowed: Tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ConfigError(f"--{name}={value!r} is not one of {', '.join(allowed)}")

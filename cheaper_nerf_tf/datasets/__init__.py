@@ -1,0 +1,67 @@
+"""Scene loading: load_scene(DataConfig) -> Scene, whatever the layout."""
+
+from __future__ import annotations
+
+import os
+
+from cheaper_nerf_tf.config import DataConfig
+from cheaper_nerf_tf.datasets.base import Scene
+from cheaper_nerf_tf.datasets.blender import load_blender
+from cheaper_nerf_tf.datasets.llff import load_llff
+from cheaper_nerf_tf.errors import DataError
+
+BLENDER_SCENES = ("chair", "drums", "ficus", "hotdog", "lego", "materials", "mic", "ship")
+LLFF_SCENES = ("fern", "flower", "fortress", "horns", "leaves", "orchids", "room", "trex")
+EMBEDDED = "embedded"
+
+__all__ = ["Scene", "load_scene", "load_blender", "load_llff", "default_data_dir",
+           "resolve_dataset_type", "BLENDER_SCENES", "LLFF_SCENES", "EMBEDDED"]
+
+
+def resolve_dataset_type(cfg: DataConfig) -> str:
+    """'blender', 'llff' or 'procedural': from --dataset_type, else from the scene name,
+    else from the files in --data_dir."""
+    if cfg.dataset_type != "auto":
+        return cfg.dataset_type
+    if cfg.scene == EMBEDDED:
+        return "procedural"
+    if cfg.scene in BLENDER_SCENES:
+        return "blender"
+    if cfg.scene in LLFF_SCENES:
+        return "llff"
+    if cfg.data_dir:
+        if os.path.isfile(os.path.join(cfg.data_dir, "transforms_train.json")):
+            return "blender"
+        if os.path.isfile(os.path.join(cfg.data_dir, "poses_bounds.npy")):
+            return "llff"
+    known = ", ".join((EMBEDDED,) + BLENDER_SCENES + LLFF_SCENES)
+    raise DataError(f"unknown scene '{cfg.scene}': use one of {known}, or give --data_dir "
+                    "of a Blender or LLFF scene folder (and --dataset_type)")
+
+
+def default_data_dir(cfg: DataConfig) -> str:
+    """Where a scene lives when --data_dir is not given (relative to the working dir)."""
+    kind = resolve_dataset_type(cfg)
+    if kind == "procedural":
+        return os.path.join("data", f"{EMBEDDED}_{cfg.procedural_size}")
+    layout = "nerf_synthetic" if kind == "blender" else "nerf_llff_data"
+    return os.path.join("data", layout, cfg.scene)
+
+
+def load_scene(cfg: DataConfig) -> Scene:
+    """Load (or, for the embedded scene, generate and load) the configured scene."""
+    kind = resolve_dataset_type(cfg)
+    root = cfg.data_dir or default_data_dir(cfg)
+    if kind == "procedural":
+        from cheaper_nerf_tf.datasets import procedural
+
+        procedural.ensure_scene(root, size=cfg.procedural_size)
+        scene = load_blender(root, white_bkgd=cfg.white_bkgd, downscale=cfg.downscale,
+                             testskip=cfg.testskip, name=cfg.scene)
+        scene.near, scene.far, scene.aabb = procedural.NEAR, procedural.FAR, procedural.AABB
+        return scene
+    if kind == "blender":
+        return load_blender(root, white_bkgd=cfg.white_bkgd, downscale=cfg.downscale,
+                            testskip=cfg.testskip, name=cfg.scene)
+    return load_llff(root, factor=cfg.llff_factor, llffhold=cfg.llffhold,
+                     do_spherify=cfg.spherify, ndc=cfg.ndc, name=cfg.scene)

@@ -1,0 +1,109 @@
+"""NeRF synthetic (Blender) scenes: transforms_{train,val,test}.json and RGBA PNGs."""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import List, Tuple
+
+import numpy as np
+
+from cheaper_nerf_tf import rays
+from cheaper_nerf_tf.datasets.base import (
+    Scene,
+    area_downscale,
+    read_image,
+    require_dir,
+    require_file,
+)
+from cheaper_nerf_tf.errors import DataError
+
+SPLITS = ("train", "val", "test")
+# The synthetic scenes sit inside [-1.5, 1.5]^3; cameras are about 4 units away.
+BLENDER_NEAR, BLENDER_FAR = 2.0, 6.0
+BLENDER_AABB = np.array([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]], np.float32)
+
+
+def _read_split(root: str, split: str) -> Tuple[dict, List[dict]]:
+    path = os.path.join(root, f"transforms_{split}.json")
+    require_file(path, f"split file for '{split}'",
+                 "a NeRF synthetic scene has transforms_train.json, transforms_val.json "
+                 "and transforms_test.json; see data/README.md")
+    try:
+        with open(path) as f:
+            meta = json.load(f)
+    except json.JSONDecodeError as e:
+        raise DataError(f"{path} is not valid JSON ({e.msg} at line {e.lineno}): "
+                        "re-download the scene") from None
+    frames = meta.get("frames") if isinstance(meta, dict) else None
+    if not isinstance(frames, list) or not frames:
+        raise DataError(f"{path} has no 'frames' list: it must hold a list of "
+                        "{file_path, transform_matrix} entries")
+    if "camera_angle_x" not in meta:
+        raise DataError(f"{path} has no 'camera_angle_x': the horizontal field of view "
+                        "(radians) is needed for the focal length")
+    return meta, frames
+
+
+def load_blender(root: str, *, white_bkgd: bool = True, downscale: int = 1,
+                 testskip: int = 1, name: str = "") -> Scene:
+    """Load a Blender-layout scene.
+
+    Args:
+      root: folder with transforms_{train,val,test}.json and the image folders.
+      white_bkgd: composite RGBA over white (else black), as the NeRF reference does.
+      downscale: integer area-averaging factor (2 is the reference's half_res).
+      testskip: keep every testskip-th frame of val and test (train keeps all).
+
+    Returns:
+      A Scene with near=2, far=6 (the reference's bounds for these scenes).
+    """
+    require_dir(root, "scene folder",
+                "download it as data/README.md says, or point --data_dir / DATA_DIR at it")
+    images, poses, splits, sizes = [], [], {}, {}
+    camera_angle_x = None
+    count = 0
+    for split in SPLITS:
+        meta, frames = _read_split(root, split)
+        camera_angle_x = float(meta["camera_angle_x"])
+        skip = 1 if split == "train" else testskip
+        start = count
+        for frame in frames[::skip]:
+            if "file_path" not in frame or "transform_matrix" not in frame:
+                raise DataError(f"a frame in transforms_{split}.json lacks file_path or "
+                                "transform_matrix")
+            rel = frame["file_path"]
+            path = os.path.normpath(os.path.join(root, rel))
+            if not os.path.splitext(path)[1]:
+                path += ".png"
+            img = read_image(path)
+            sizes.setdefault(img.shape[:2], path)
+            if len(sizes) > 1:
+                (s0, p0), (s1, p1) = list(sizes.items())[:2]
+                raise DataError(f"{p1} is {s1[0]}x{s1[1]} but {p0} is {s0[0]}x{s0[1]}: all "
+                                "images of a scene must have one size")
+            images.append(_composite(area_downscale(img, downscale), white_bkgd, path))
+            poses.append(np.asarray(frame["transform_matrix"], np.float32).reshape(4, 4))
+            count += 1
+        splits[split] = np.arange(start, count)
+    images = np.stack(images).astype(np.float32)
+    h, w = images.shape[1:3]
+    focal = 0.5 * w / np.tan(0.5 * camera_angle_x)
+    background = np.ones(3, np.float32) if white_bkgd else np.zeros(3, np.float32)
+    render_poses = np.stack([rays.orbit_pose(theta, -30.0, 4.0)
+                             for theta in np.linspace(-180, 180, 40, endpoint=False)])
+    return Scene(images=images, poses=np.stack(poses), height=int(h), width=int(w),
+                 focal=float(focal), near=BLENDER_NEAR, far=BLENDER_FAR, splits=splits,
+                 background=background, name=name or os.path.basename(os.path.normpath(root)),
+                 render_poses=render_poses.astype(np.float32), aabb=BLENDER_AABB)
+
+
+def _composite(img: np.ndarray, white_bkgd: bool, path: str) -> np.ndarray:
+    """Straight (non-premultiplied) RGBA -> RGB over the background; RGB passes through."""
+    if img.shape[-1] == 3:
+        return img
+    if img.shape[-1] != 4:
+        raise DataError(f"{path} has {img.shape[-1]} channels; expected RGB or RGBA")
+    rgb, alpha = img[..., :3], img[..., 3:]
+    bg = 1.0 if white_bkgd else 0.0
+    return rgb * alpha + bg * (1.0 - alpha)

@@ -1,0 +1,161 @@
+"""LLFF forward-facing scenes: poses_bounds.npy and images_<factor>/."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from cheaper_nerf_tf.datasets.base import Scene, read_image, require_dir, require_file
+from cheaper_nerf_tf.errors import DataError
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+
+
+def _normalize(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def view_matrix(z: np.ndarray, up: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """[3, 4] camera-to-world whose back axis is z, roughly aligned to up, at pos."""
+    z = _normalize(z)
+    x = _normalize(np.cross(up, z))
+    y = _normalize(np.cross(z, x))
+    return np.stack([x, y, z, pos], axis=1)
+
+
+def average_pose(poses: np.ndarray) -> np.ndarray:
+    """[3, 4] mean camera of poses [N, 3, 4]: mean centre, summed back and up axes."""
+    return view_matrix(poses[:, :3, 2].sum(0), poses[:, :3, 1].sum(0), poses[:, :3, 3].mean(0))
+
+
+def _to_44(p34: np.ndarray) -> np.ndarray:
+    out = np.tile(np.eye(4), p34.shape[:-2] + (1, 1))
+    out[..., :3, :4] = p34
+    return out
+
+
+def recenter(poses: np.ndarray) -> np.ndarray:
+    """Express poses [N, 3, 4] relative to their average camera."""
+    return (np.linalg.inv(_to_44(average_pose(poses))) @ _to_44(poses))[:, :3, :4]
+
+
+def spherify(poses: np.ndarray, bounds: np.ndarray):
+    """Centre 360-degree captures on the point closest to all optical axes, radius 1.
+
+    Returns (poses [N, 3, 4], bounds [N, 2], render_poses [M, 4, 4]).
+    """
+    d, o = poses[:, :3, 2:3], poses[:, :3, 3:4]
+    a = np.eye(3) - d * np.transpose(d, [0, 2, 1])  # projectors orthogonal to each axis
+    b = -a @ o
+    center = np.squeeze(-np.linalg.inv((np.transpose(a, [0, 2, 1]) @ a).mean(0)) @ b.mean(0))
+    up = _normalize((poses[:, :3, 3] - center).mean(0))
+    x = _normalize(np.cross([0.1, 0.2, 0.3], up))
+    y = _normalize(np.cross(up, x))
+    c2w = np.stack([x, y, up, center], 1)
+    reset = (np.linalg.inv(_to_44(c2w)) @ _to_44(poses))[:, :3, :4]
+    radius = np.sqrt(np.mean(np.sum(reset[:, :3, 3] ** 2, -1)))
+    reset[:, :3, 3] /= radius
+    bounds = bounds / radius
+    height = np.mean(reset[:, 2, 3])
+    ring = np.sqrt(max(1.0 - height ** 2, 1e-6))
+    render = []
+    for th in np.linspace(0.0, 2.0 * np.pi, 120, endpoint=False):
+        cam = np.array([ring * np.cos(th), ring * np.sin(th), height])
+        render.append(_to_44(view_matrix(cam - np.array([0, 0, height]), [0, 0, -1.0], cam)))
+    return reset, bounds, np.stack(render)
+
+
+def spiral_path(poses: np.ndarray, bounds: np.ndarray, n_frames: int = 120, n_rots: int = 2,
+                z_rate: float = 0.5) -> np.ndarray:
+    """A spiral of [n_frames, 4, 4] cameras around the average pose, focused on the scene."""
+    c2w = average_pose(poses)
+    up = _normalize(poses[:, :3, 1].sum(0))
+    close, far = bounds.min() * 0.9, bounds.max() * 5.0
+    focus = 1.0 / ((1.0 - 0.75) / close + 0.75 / far)
+    radii = np.percentile(np.abs(poses[:, :3, 3]), 90, 0)
+    out = []
+    for th in np.linspace(0.0, 2.0 * np.pi * n_rots, n_frames, endpoint=False):
+        c = c2w @ (np.array([np.cos(th), -np.sin(th), -np.sin(th * z_rate), 1.0])
+                   * np.append(radii, 1.0))
+        z = _normalize(c - c2w @ np.array([0, 0, -focus, 1.0]))
+        out.append(_to_44(view_matrix(z, up, c)))
+    return np.stack(out)
+
+
+def load_llff(root: str, *, factor: int = 8, llffhold: int = 8, do_spherify: bool = False,
+              ndc: bool = True, bd_factor: float = 0.75, name: str = "") -> Scene:
+    """Load an LLFF scene.
+
+    Steps, as in the NeRF reference: LLFF's [down, right, back] rotation columns become
+    [right, up, back]; the scene is scaled so the nearest bound is 1 / bd_factor;
+    poses are recentred on their average (or spherified); every llffhold-th image is the
+    test (and val) split. The focal length in poses_bounds.npy is for the full-size
+    images; it is scaled by the width of the images actually read.
+
+    Returns:
+      A Scene; with ndc, near/far are 0/1 in NDC (rays are mapped by rays.ndc_rays with
+      near plane 1).
+    """
+    require_dir(root, "scene folder",
+                "download it as data/README.md says, or point --data_dir / DATA_DIR at it")
+    pb_path = os.path.join(root, "poses_bounds.npy")
+    require_file(pb_path, "poses_bounds.npy", "an LLFF scene folder holds poses_bounds.npy "
+                 "and images_<factor>/")
+    try:
+        arr = np.load(pb_path)
+    except Exception as e:
+        raise DataError(f"cannot read {pb_path}: {e}") from None
+    if arr.ndim != 2 or arr.shape[1] != 17 or arr.shape[0] < 1:
+        raise DataError(f"{pb_path} has shape {arr.shape}; expected [N, 17] (a 3x5 pose "
+                        "matrix and 2 depth bounds per image)")
+    img_dir = os.path.join(root, f"images_{factor}" if factor > 1 else "images")
+    require_dir(img_dir, "image folder", f"this scene needs {os.path.basename(img_dir)}/ "
+                "(set --llff_factor to a folder that exists)")
+    files = sorted(f for f in os.listdir(img_dir) if f.lower().endswith(IMAGE_EXTS))
+    if len(files) != arr.shape[0]:
+        raise DataError(f"{img_dir} has {len(files)} images but {pb_path} has {arr.shape[0]} "
+                        "poses: they must match one to one")
+    images, first = [], None
+    for f in files:
+        img = read_image(os.path.join(img_dir, f))[..., :3]
+        if first is None:
+            first = (img.shape, f)
+        elif img.shape != first[0]:
+            raise DataError(f"{os.path.join(img_dir, f)} is {img.shape[0]}x{img.shape[1]} but "
+                            f"{first[1]} is {first[0][0]}x{first[0][1]}: all images of a "
+                            "scene must have one size")
+        images.append(img)
+    images = np.stack(images).astype(np.float32)
+    h, w = images.shape[1:3]
+
+    poses = arr[:, :15].reshape(-1, 3, 5).astype(np.float64)
+    bounds = arr[:, 15:].astype(np.float64)
+    if not np.all(np.isfinite(bounds)) or bounds.min() <= 0:
+        raise DataError(f"{pb_path} has non-positive or non-finite depth bounds "
+                        f"(min {bounds.min():.3g}): bounds must be > 0")
+    full_w = poses[0, 1, 4]
+    focal = float(poses[0, 2, 4] * w / full_w)
+    rot = np.concatenate([poses[:, :, 1:2], -poses[:, :, 0:1], poses[:, :, 2:4]], axis=2)
+    scale = 1.0 / (bounds.min() * bd_factor)
+    rot[:, :, 3] *= scale
+    bounds = bounds * scale
+    if do_spherify:
+        poses34, bounds, render_poses = spherify(rot, bounds)
+    else:
+        poses34 = recenter(rot)
+        render_poses = spiral_path(poses34, bounds)
+    n = len(images)
+    if llffhold <= 0:
+        raise DataError(f"--llffhold={llffhold} must be >= 1 (every llffhold-th image is "
+                        "held out)")
+    test = np.arange(n)[::llffhold]
+    train = np.array([i for i in range(n) if i not in set(test)])
+    use_ndc = ndc and not do_spherify
+    near, far = (0.0, 1.0) if use_ndc else (float(bounds.min() * 0.9), float(bounds.max()))
+    return Scene(images=images, poses=_to_44(poses34).astype(np.float32), height=int(h),
+                 width=int(w), focal=focal, near=near, far=far,
+                 splits={"train": train, "val": test, "test": test},
+                 background=np.zeros(3, np.float32),
+                 name=name or os.path.basename(os.path.normpath(root)), ndc=use_ndc,
+                 render_poses=render_poses.astype(np.float32))

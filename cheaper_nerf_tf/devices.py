@@ -1,0 +1,79 @@
+"""Device placement and tf.distribute strategies.
+
+The same code runs on a GPU when TensorFlow sees one and on the CPU otherwise; nothing
+below picks a device by hand.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+
+import tensorflow as tf
+
+from cheaper_nerf_tf.errors import ConfigError
+
+_configured = False
+
+
+def configure_gpus() -> None:
+    """Let GPU memory grow on demand instead of TensorFlow taking it all at start."""
+    global _configured
+    if _configured:
+        return
+    for gpu in tf.config.list_physical_devices("GPU"):
+        try:
+            tf.config.experimental.set_memory_growth(gpu, True)
+        except RuntimeError:  # already initialized: the setting cannot change any more
+            pass
+    _configured = True
+
+
+def describe() -> str:
+    """A one-line description of the compute devices, for configs and benchmarks."""
+    gpus = tf.config.list_physical_devices("GPU")
+    if gpus:
+        names = []
+        for g in gpus:
+            details = tf.config.experimental.get_device_details(g)
+            names.append(details.get("device_name", g.name))
+        return f"{len(gpus)} GPU: {', '.join(names)}"
+    cpu = platform.processor() or platform.machine()
+    return f"CPU ({cpu}, {os.cpu_count()} cores)"
+
+
+def make_strategy(name: str) -> tf.distribute.Strategy:
+    """'default' (one device), 'mirrored' (all local GPUs, or the logical CPUs/GPUs set
+    up beforehand), or 'multi_worker' (machines listed in the TF_CONFIG variable)."""
+    configure_gpus()
+    if name == "default":
+        return tf.distribute.get_strategy()
+    if name == "mirrored":
+        gpus = tf.config.list_logical_devices("GPU")
+        if gpus:
+            return tf.distribute.MirroredStrategy()
+        cpus = tf.config.list_logical_devices("CPU")
+        return tf.distribute.MirroredStrategy([d.name for d in cpus])
+    if name == "multi_worker":
+        if "TF_CONFIG" not in os.environ:
+            raise ConfigError("--strategy=multi_worker needs the TF_CONFIG environment "
+                              "variable (cluster and task); see the README's Scaling out")
+        return tf.distribute.MultiWorkerMirroredStrategy()
+    raise ConfigError(f"--strategy={name!r} is not one of default, mirrored, multi_worker")
+
+
+def task_id() -> int:
+    try:
+        return int(json.loads(os.environ.get("TF_CONFIG", "{}")).get("task", {}).get("index", 0))
+    except (ValueError, AttributeError):
+        return 0
+
+
+def is_chief(strategy: tf.distribute.Strategy) -> bool:
+    """Only the chief writes checkpoints, summaries and evaluations."""
+    resolver = getattr(strategy, "cluster_resolver", None)
+    if resolver is None or not isinstance(strategy, tf.distribute.MultiWorkerMirroredStrategy):
+        return True
+    task_type, index = resolver.task_type, resolver.task_id
+    return task_type in (None, "chief") or (task_type == "worker" and index == 0)

@@ -1,0 +1,20 @@
+"""User-facing errors: one line that says what is wrong and how to fix it."""
+
+
+class UserError(Exception):
+    """A problem with the user's input (data, flags, paths), reported as one line.
+
+    Entry points catch it, print `error: <message>` and exit with status 2.
+    """
+
+
+class DataError(UserError):
+    """A scene on disk is missing, malformed or inconsistent."""
+
+
+class ConfigError(UserError):
+    """A flag or flag combination is invalid."""
+
+
+class TrainingDiverged(UserError):
+    """Too many consecutive steps produced a NaN/Inf loss or gradient."""

@@ -1,0 +1,168 @@
+"""Camera rays: pixel centres to world rays, NDC, camera paths, and tf.data ray batches.
+
+Camera convention (Blender and LLFF after the loader's axis fix): OpenGL, x right, y up,
+the camera looks along -z; poses are camera-to-world [.., 4, 4] (or [.., 3, 4]).
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Optional, Tuple
+
+import numpy as np
+import tensorflow as tf
+
+
+def camera_directions(px: tf.Tensor, py: tf.Tensor, height: int, width: int,
+                      focal: float) -> tf.Tensor:
+    """Camera-space directions through pixel centres.
+
+    Args:
+      px, py: [...] pixel column and row indices (integers or floats); the ray goes
+        through the pixel centre (px + 0.5, py + 0.5).
+    Returns:
+      [..., 3] float32 directions with z = -1 (not normalized).
+    """
+    px = tf.cast(px, tf.float32)
+    py = tf.cast(py, tf.float32)
+    x = (px + 0.5 - 0.5 * width) / focal
+    y = -(py + 0.5 - 0.5 * height) / focal
+    return tf.stack([x, y, -tf.ones_like(x)], axis=-1)
+
+
+def rays_from_pixels(px: tf.Tensor, py: tf.Tensor, c2w: tf.Tensor, height: int, width: int,
+                     focal: float) -> Tuple[tf.Tensor, tf.Tensor]:
+    """World rays through pixel centres.
+
+    Args:
+      px, py: [R] pixel indices.
+      c2w: [R, 4, 4] or [R, 3, 4] camera-to-world per ray (or [4, 4] shared).
+    Returns:
+      origins [R, 3], directions [R, 3] (not normalized: |d| scales the sample deltas).
+    """
+    dirs_cam = camera_directions(px, py, height, width, focal)
+    c2w = tf.convert_to_tensor(c2w, tf.float32)
+    rot = c2w[..., :3, :3]
+    dirs = tf.linalg.matvec(rot, dirs_cam)
+    origins = tf.broadcast_to(c2w[..., :3, 3], tf.shape(dirs))
+    return origins, dirs
+
+
+def image_rays(height: int, width: int, focal: float, c2w) -> Tuple[tf.Tensor, tf.Tensor]:
+    """All rays of one image: origins, directions, each [H, W, 3]."""
+    py, px = tf.meshgrid(tf.range(height), tf.range(width), indexing="ij")
+    c2w = tf.convert_to_tensor(c2w, tf.float32)
+    dirs = tf.linalg.matvec(c2w[:3, :3], camera_directions(px, py, height, width, focal))
+    origins = tf.broadcast_to(c2w[:3, 3], tf.shape(dirs))
+    return origins, dirs
+
+
+def ndc_rays(height: int, width: int, focal: float, near: float, origins: tf.Tensor,
+             directions: tf.Tensor, eps: float = 1e-6) -> Tuple[tf.Tensor, tf.Tensor]:
+    """Map forward-facing rays to normalized device coordinates (NeRF appendix C).
+
+    Origins are first moved onto the plane z = -near. Directions parallel to the image
+    plane (d_z = 0) and origins at z = 0 would divide by zero; both are kept a small eps
+    away from zero with their sign, so every output is finite.
+
+    Args:
+      origins, directions: [..., 3].
+    Returns:
+      NDC origins and directions [..., 3]; t in [0, 1] spans z from -near to -inf.
+    """
+    ox, oy, oz = tf.unstack(tf.cast(origins, tf.float32), axis=-1)
+    dx, dy, dz = tf.unstack(tf.cast(directions, tf.float32), axis=-1)
+    dz = _away_from_zero(dz, eps)
+    t = -(near + oz) / dz
+    ox, oy, oz = ox + t * dx, oy + t * dy, oz + t * dz
+    oz = _away_from_zero(oz, eps)
+    ax, ay = -focal / (0.5 * width), -focal / (0.5 * height)
+    o = tf.stack([ax * ox / oz, ay * oy / oz, 1.0 + 2.0 * near / oz], -1)
+    d = tf.stack([ax * (dx / dz - ox / oz), ay * (dy / dz - oy / oz), -2.0 * near / oz], -1)
+    # A ray nearly parallel to the image plane leaves the frustum at once: clip its huge
+    # NDC coordinates so that later products stay finite.
+    return tf.clip_by_value(o, -1e6, 1e6), tf.clip_by_value(d, -1e6, 1e6)
+
+
+def _away_from_zero(x: tf.Tensor, eps: float) -> tf.Tensor:
+    sign = tf.where(x < 0, -1.0, 1.0)
+    return tf.where(tf.abs(x) < eps, sign * eps, x)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Camera-to-world [4, 4] for a camera at eye looking at target (OpenGL axes)."""
+    eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))
+    forward = target - eye
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, up)
+    if np.linalg.norm(right) < 1e-9:  # looking straight along `up`
+        right = np.cross(forward, np.array([0.0, 1.0, 0.0]))
+    right /= np.linalg.norm(right)
+    cam_up = np.cross(right, forward)
+    c2w = np.eye(4)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, cam_up, -forward, eye
+    return c2w.astype(np.float32)
+
+
+def orbit_pose(theta_deg: float, phi_deg: float, radius: float) -> np.ndarray:
+    """A camera on a sphere around the origin, z up, looking at the origin.
+
+    theta is the azimuth; phi the elevation with the Blender convention (phi = -30 puts
+    the camera 30 degrees above the horizon).
+    """
+    t, e = np.deg2rad(theta_deg), np.deg2rad(-phi_deg)
+    eye = radius * np.array([np.cos(e) * np.sin(t), -np.cos(e) * np.cos(t), np.sin(e)])
+    return look_at(eye, np.zeros(3), np.array([0.0, 0.0, 1.0]))
+
+
+class RayBatcher:
+    """Random training rays as a tf.data pipeline.
+
+    A batch is a pure function of (seed, step): resuming at step s yields the batches an
+    uninterrupted run would have seen, and nothing about the pipeline needs checkpointing.
+    Pixels are drawn uniformly over all training images (with replacement); during the
+    first `precrop_iters` steps only from the central `precrop_frac` of each image.
+    """
+
+    def __init__(self, images: np.ndarray, poses: np.ndarray, focal: float, *,
+                 batch_size: int, seed: int, precrop_iters: int = 0,
+                 precrop_frac: float = 0.5, ndc_near: Optional[float] = None):
+        self.images = tf.constant(images.reshape(-1, 3), tf.float32)  # [N*H*W, 3]
+        self.poses = tf.constant(poses[:, :3, :4], tf.float32)
+        self.n, self.h, self.w = images.shape[:3]
+        self.focal = float(focal)
+        self.batch_size = int(batch_size)
+        self.seed = int(seed)
+        self.precrop_iters = int(precrop_iters)
+        self.ndc_near = ndc_near
+        dh = max(1, int(self.h // 2 * precrop_frac))
+        dw = max(1, int(self.w // 2 * precrop_frac))
+        self.crop = (self.h // 2 - dh, self.h // 2 + dh, self.w // 2 - dw, self.w // 2 + dw)
+
+    def batch(self, step: tf.Tensor) -> Dict[str, tf.Tensor]:
+        """The batch of one step: origins, directions, viewdirs, rgb [B, 3], pixels [B, 3]
+        (image, row, column) and step []."""
+        step = tf.cast(step, tf.int64)
+        seed = tf.stack([tf.constant(self.seed, tf.int64), step])
+        u = tf.random.stateless_uniform([self.batch_size, 3], seed=seed, dtype=tf.float32)
+        r0, r1, c0, c1 = self.crop
+        crop = step < self.precrop_iters
+        lo_r = tf.where(crop, float(r0), 0.0)
+        hi_r = tf.where(crop, float(r1), float(self.h))
+        lo_c = tf.where(crop, float(c0), 0.0)
+        hi_c = tf.where(crop, float(c1), float(self.w))
+        img = tf.minimum(tf.cast(u[:, 0] * self.n, tf.int64), self.n - 1)
+        row = tf.minimum(tf.cast(lo_r + u[:, 1] * (hi_r - lo_r), tf.int64), self.h - 1)
+        col = tf.minimum(tf.cast(lo_c + u[:, 2] * (hi_c - lo_c), tf.int64), self.w - 1)
+        flat = (img * self.h + row) * self.w + col
+        origins, dirs = rays_from_pixels(col, row, tf.gather(self.poses, img), self.h, self.w,
+                                         self.focal)
+        viewdirs = tf.math.l2_normalize(dirs, axis=-1)
+        if self.ndc_near is not None:
+            origins, dirs = ndc_rays(self.h, self.w, self.focal, self.ndc_near, origins, dirs)
+        return {"origins": origins, "directions": dirs, "viewdirs": viewdirs,
+                "rgb": tf.gather(self.images, flat), "pixels": tf.stack([img, row, col], -1),
+                "step": step}
+
+    def dataset(self, start_step: int, end_step: int) -> tf.data.Dataset:
+        ds = tf.data.Dataset.range(start_step, end_step)
+        return ds.map(self.batch, num_parallel_calls=1).prefetch(2)

@@ -1,0 +1,170 @@
+"""Volume rendering as pure tensor functions: no Keras, no flags, no state.
+
+Quadrature of the emission-absorption integral (NeRF eq. 3):
+    tau_i   = sigma_i * delta_i                      optical depth of interval i
+    alpha_i = 1 - exp(-tau_i)
+    T_i     = exp(-sum_{j<i} tau_j)                  transmittance before interval i
+    w_i     = T_i * alpha_i
+    C       = sum_i w_i c_i + (1 - sum_i w_i) * background
+
+Stability by construction: transmittance is exp(-exclusive cumsum), never a cumprod of
+(1 - alpha); alpha uses expm1, exact for tiny tau; tau is capped at TAU_MAX, beyond which
+exp(-tau) is 0 in float32 anyway, so +inf densities and 1e10 deltas stay finite in the
+forward and the backward pass; divisions by the accumulated opacity are guarded. All
+of this runs in float32 (or float64) whatever the MLP's precision.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Tuple
+
+import tensorflow as tf
+
+# exp(-TAU_MAX) underflows to 0 in float32 (the smallest subnormal is about exp(-103.3)),
+# so capping tau there changes no float32 result; it only keeps sums and products finite.
+TAU_MAX = 1e4
+SIGMA_MAX = 1e30
+
+
+def compute_deltas(z_vals: tf.Tensor, directions: tf.Tensor, far) -> tf.Tensor:
+    """Interval lengths in world units for samples z_vals along rays.
+
+    delta_i = (z_{i+1} - z_i) |d| and, for the last sample, (far - z_last) |d|: a
+    finite far bound, not the reference's 1e10, so the last sample is not made opaque.
+
+    Args:
+      z_vals: [R, S] sorted sample parameters.
+      directions: [R, 3] ray directions (not necessarily unit length).
+      far: [R] or scalar far bound.
+    Returns:
+      [R, S] non-negative deltas.
+    """
+    z_vals = tf.convert_to_tensor(z_vals)
+    far = tf.cast(far, z_vals.dtype)
+    far = tf.broadcast_to(tf.reshape(far, [-1, 1]) if far.shape.rank else far,
+                          tf.shape(z_vals[:, -1:]))
+    last = tf.maximum(far - z_vals[:, -1:], 0.0)
+    deltas = tf.concat([z_vals[:, 1:] - z_vals[:, :-1], last], axis=-1)
+    return deltas * tf.norm(tf.cast(directions, z_vals.dtype), axis=-1, keepdims=True)
+
+
+def optical_depth(sigma: tf.Tensor, deltas: tf.Tensor) -> tf.Tensor:
+    """tau = sigma * delta, capped at TAU_MAX, with 0 * inf = 0 and finite gradients.
+
+    Args: sigma, deltas: [...] non-negative. Returns: [...].
+    """
+    sigma = tf.convert_to_tensor(sigma)
+    deltas = tf.cast(deltas, sigma.dtype)
+    # Capping sigma first keeps sigma * delta at most about 1e40 (inf in float32, which
+    # the cap on tau then removes) and keeps d(tau)/d(delta) finite.
+    sigma = tf.minimum(tf.where(deltas > 0, sigma, tf.zeros_like(sigma)), SIGMA_MAX)
+    return tf.minimum(sigma * deltas, TAU_MAX)
+
+
+def compute_weights(sigma: tf.Tensor, deltas: tf.Tensor
+                    ) -> Tuple[tf.Tensor, tf.Tensor, tf.Tensor]:
+    """Compositing weights of a dense sample grid.
+
+    Args:
+      sigma: [R, S] non-negative densities.
+      deltas: [R, S] interval lengths.
+    Returns:
+      weights [R, S] (w_i = T_i alpha_i), transmittance [R, S] (T_i, before sample i),
+      alpha [R, S].
+    """
+    tau = optical_depth(sigma, deltas)
+    alpha = -tf.math.expm1(-tau)
+    trans = tf.exp(-tf.math.cumsum(tau, axis=-1, exclusive=True))
+    return trans * alpha, trans, alpha
+
+
+def composite(rgb: tf.Tensor, weights: tf.Tensor, z_vals: tf.Tensor,
+              background: tf.Tensor) -> Dict[str, tf.Tensor]:
+    """Per-ray colour, depth, disparity and opacity from weights.
+
+    Args:
+      rgb: [R, S, 3]; weights: [R, S]; z_vals: [R, S]; background: [3].
+    Returns:
+      rgb [R, 3], depth [R] (sum w z, NeRF's depth map), disp [R] (1 / normalized depth;
+      0 where the ray is empty), acc [R].
+    """
+    rgb = tf.cast(rgb, weights.dtype)
+    acc = tf.reduce_sum(weights, -1)
+    color = tf.reduce_sum(weights[..., None] * rgb, -2)
+    depth = tf.reduce_sum(weights * tf.cast(z_vals, weights.dtype), -1)
+    return _finish(color, depth, acc, tf.cast(background, weights.dtype))
+
+
+def _finish(color, depth, acc, background) -> Dict[str, tf.Tensor]:
+    rgb = color + (1.0 - acc)[..., None] * background
+    disp = acc / tf.maximum(depth, 1e-10)  # = 1 / (depth / acc), 0 where acc = 0
+    return {"rgb": rgb, "depth": depth, "disp": disp, "acc": acc}
+
+
+def render_dense(rgb: tf.Tensor, sigma: tf.Tensor, z_vals: tf.Tensor, deltas: tf.Tensor,
+                 background: tf.Tensor) -> Dict[str, tf.Tensor]:
+    """Composite every sample. Shapes as compute_weights / composite; adds 'weights'."""
+    weights, _, _ = compute_weights(tf.cast(sigma, tf.float32) if sigma.dtype != tf.float64
+                                    else sigma, deltas)
+    out = composite(rgb, weights, z_vals, background)
+    out["weights"] = weights
+    return out
+
+
+def render_masked(rgb: tf.Tensor, sigma: tf.Tensor, z_vals: tf.Tensor, deltas: tf.Tensor,
+                  background: tf.Tensor, threshold: float = 0.0) -> Dict[str, tf.Tensor]:
+    """Cheaper-NeRF's density mask: composite only samples with sigma > threshold.
+
+    The kept samples are gathered with tf.boolean_mask into flat [K] arrays (row-major,
+    so each ray's samples stay contiguous and in order) and composited with their
+    original deltas, so with threshold 0 the result equals render_dense: a dropped
+    sample has tau = 0 and changes neither T nor the sums. The per-ray exclusive cumsum
+    of tau over the ragged rows is a global cumsum minus each ray's offset; it runs in
+    float64 because the global sum grows with K and a float32 difference of two large
+    sums would lose the transmittance of later rays. Per-ray sums are scattered back with
+    unsorted_segment_sum; a ray with no kept sample gets the background, acc = 0,
+    depth = 0.
+
+    Args:
+      rgb: [R, S, 3]; sigma: [R, S]; z_vals: [R, S]; deltas: [R, S]; background: [3].
+    Returns:
+      rgb [R, 3], depth [R], disp [R], acc [R], weights [R, S] (zeros where dropped),
+      kept [] the number of kept samples.
+    """
+    sigma = tf.cast(sigma, tf.float32) if sigma.dtype != tf.float64 else sigma
+    dtype = sigma.dtype
+    mask = sigma > threshold
+    num_rays = tf.shape(sigma)[0]
+    idx = tf.where(mask)  # [K, 2] (ray, sample), row-major
+    ray_id = tf.cast(idx[:, 0], tf.int32)
+    sig_k = tf.boolean_mask(sigma, mask)
+    tau_k = tf.cast(optical_depth(sig_k, tf.boolean_mask(tf.cast(deltas, dtype), mask)),
+                    tf.float64)
+    rgb_k = tf.cast(tf.boolean_mask(rgb, mask), dtype)
+    z_k = tf.cast(tf.boolean_mask(z_vals, mask), dtype)
+
+    incl = tf.math.cumsum(tau_k)
+    ray_total = tf.math.unsorted_segment_sum(tau_k, ray_id, num_rays)
+    offset = tf.math.cumsum(ray_total, exclusive=True)
+    excl = incl - tau_k - tf.gather(offset, ray_id)
+    # round-off can leave a tiny negative: transmittance never exceeds 1
+    trans_k = tf.cast(tf.exp(-tf.maximum(excl, 0.0)), dtype)
+    w_k = trans_k * tf.cast(-tf.math.expm1(-tau_k), dtype)
+
+    acc = tf.math.unsorted_segment_sum(w_k, ray_id, num_rays)
+    color = tf.math.unsorted_segment_sum(w_k[:, None] * rgb_k, ray_id, num_rays)
+    depth = tf.math.unsorted_segment_sum(w_k * z_k, ray_id, num_rays)
+    out = _finish(color, depth, acc, tf.cast(background, dtype))
+    out["weights"] = tf.scatter_nd(idx, w_k, tf.shape(sigma, out_type=tf.int64))
+    out["kept"] = tf.shape(sig_k)[0]
+    return out
+
+
+def render_samples(rgb, sigma, z_vals, deltas, background, *, use_mask: bool,
+                   threshold: float = 0.0) -> Dict[str, tf.Tensor]:
+    """Dense or masked compositing; both return the same keys ('kept' counts samples)."""
+    if use_mask:
+        return render_masked(rgb, sigma, z_vals, deltas, background, threshold)
+    out = render_dense(rgb, sigma, z_vals, deltas, background)
+    out["kept"] = tf.size(sigma)
+    return out

@@ -1,0 +1,53 @@
+"""Render the scene's camera path (orbit or spiral) to mp4 and PNG frames, rgb and depth."""
+
+import os
+
+import numpy as np
+from absl import flags
+
+from cheaper_nerf_tf import cli
+from cheaper_nerf_tf.errors import UserError
+from cheaper_nerf_tf.flags import config_from_flags, define_flags
+
+define_flags()
+flags.DEFINE_integer("render_frames", 40, "Frames along the path (0: all of it).")
+flags.DEFINE_integer("fps", 15, "Video frame rate.")
+
+
+def main(argv):
+    import imageio.v2 as imageio
+
+    from cheaper_nerf_tf.train_lib import Trainer, _to_uint8
+
+    trainer = Trainer(config_from_flags(), log=cli.log)
+    if not trainer.restore():
+        raise UserError(f"no checkpoint in {trainer.run_dir}/checkpoints: train first")
+    poses = trainer.scene.render_poses
+    if poses is None:
+        raise UserError("this scene has no camera path to render")
+    n = flags.FLAGS.render_frames
+    if n and n < len(poses):
+        poses = poses[np.linspace(0, len(poses) - 1, n).round().astype(int)]
+    out_dir = os.path.join(trainer.run_dir, f"render_{int(trainer.step):06d}")
+    os.makedirs(out_dir, exist_ok=True)
+    rgbs, depths = [], []
+    for i, c2w in enumerate(poses):
+        out = trainer.render_pose(c2w)
+        rgbs.append(_to_uint8(out["rgb"]))
+        depths.append(_to_uint8(trainer.depth_image(out["depth"])))
+        imageio.imwrite(os.path.join(out_dir, f"rgb_{i:03d}.png"), rgbs[-1])
+        imageio.imwrite(os.path.join(out_dir, f"depth_{i:03d}.png"), depths[-1])
+        cli.log(f"frame {i + 1}/{len(poses)}")
+    for name, frames in (("rgb", rgbs), ("depth", depths)):
+        path = os.path.join(out_dir, f"{name}.mp4")
+        # macro_block_size=1: tiny NeRF frames (100x100) are not multiples of 16
+        imageio.mimwrite(path, frames, fps=flags.FLAGS.fps, macro_block_size=1)
+    cli.log(f"wrote {len(poses)} frames and rgb.mp4 / depth.mp4 into {out_dir}")
+
+
+def run():
+    cli.run_main(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -1,0 +1,31 @@
+"""Train NeRF or Cheaper-NeRF: flags -> Config -> Trainer(config).train().
+
+    python -m cheaper_nerf_tf.train --flagfile=experiments/configs/lego.flags --method=cheaper
+"""
+
+from cheaper_nerf_tf import cli
+from cheaper_nerf_tf.flags import config_from_flags, define_flags
+
+define_flags()
+
+
+def main(argv):
+    from cheaper_nerf_tf.train_lib import Trainer
+
+    trainer = Trainer(config_from_flags(), log=cli.log)
+    stats = trainer.train()
+    if stats.get("steps_run"):
+        cli.log(f"trained {stats['steps_run']} steps in {stats['seconds']:.0f} s; "
+                f"checkpoints and TensorBoard logs in {trainer.run_dir}")
+    result = trainer.evaluate("test", max_images=trainer.cfg.train.eval_max_images or 4,
+                              with_lpips=False, out_dir=f"{trainer.run_dir}/final_views")
+    cli.log(f"held-out test views: PSNR {result['psnr']:.2f} dB, SSIM {result['ssim']:.3f} "
+            f"over {result['num_images']} images, rendered into {trainer.run_dir}/final_views")
+
+
+def run():
+    cli.run_main(main)
+
+
+if __name__ == "__main__":
+    run()

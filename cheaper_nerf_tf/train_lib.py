@@ -1,0 +1,432 @@
+"""Trainer: the training loop, checkpoints, summaries, evaluation and rendering.
+
+tf.function is applied here only (make_train_step, make_render_fn), so every other
+module runs eagerly in tests.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import time
+from typing import Callable, Dict, List, Optional
+
+import keras
+import numpy as np
+import tensorflow as tf
+
+from cheaper_nerf_tf import devices, metrics, pipeline, rays
+from cheaper_nerf_tf.config import Config
+from cheaper_nerf_tf.datasets import Scene, load_scene
+from cheaper_nerf_tf.errors import TrainingDiverged, UserError
+from cheaper_nerf_tf.model import NeRFField
+
+Logger = Callable[[str], None]
+
+
+def default_run_dir(cfg: Config) -> str:
+    return os.path.join("runs", f"{cfg.data.scene}-{cfg.render.method}")
+
+
+def build_field(cfg: Config, stage: str, policy: str) -> NeRFField:
+    m = cfg.model
+    fine = stage == "fine"
+    n = cfg.render.n_samples + (cfg.render.n_importance if fine else 0)
+    field = NeRFField(depth=m.netdepth_fine if fine else m.netdepth,
+                      width=m.netwidth_fine if fine else m.netwidth, skips=m.skips,
+                      use_viewdirs=m.use_viewdirs, multires=m.multires,
+                      multires_views=m.multires_views,
+                      pool_factor=cfg.render.stage_pool_factor(stage),
+                      density_activation=m.density_activation, dtype=policy, name=stage)
+    return field.build_for(n)
+
+
+def make_optimizer(cfg: Config) -> keras.optimizers.Optimizer:
+    """Adam with the reference's decay: lr = lrate * 0.1 ** (step / lrate_decay_steps)."""
+    t = cfg.train
+    schedule = keras.optimizers.schedules.ExponentialDecay(t.lrate, t.lrate_decay_steps, 0.1)
+    opt = keras.optimizers.Adam(learning_rate=schedule)
+    if t.precision == "mixed_float16":
+        opt = keras.optimizers.LossScaleOptimizer(opt)
+    return opt
+
+
+class Trainer:
+    """Owns a run: scene, fields, optimizer, checkpoints and the run directory."""
+
+    def __init__(self, config: Config, scene: Optional[Scene] = None,
+                 log: Logger = print):
+        self.cfg = config.validate()
+        self.log = log
+        self.run_dir = self.cfg.train.run_dir or default_run_dir(self.cfg)
+        self.scene = scene if scene is not None else load_scene(self.cfg.data)
+        self.strategy = devices.make_strategy(self.cfg.train.strategy)
+        self.is_chief = devices.is_chief(self.strategy)
+        self.background = tf.constant(self.scene.background, tf.float32)
+        self.near, self.far = float(self.scene.near), float(self.scene.far)
+        # one seed fixes the weight initialisation too (ray batches and samples are
+        # stateless functions of the seed and the step)
+        keras.utils.set_random_seed(self.cfg.train.seed)
+        with self.strategy.scope():
+            policy = self.cfg.train.precision
+            self.coarse = build_field(self.cfg, "coarse", policy)
+            self.fine = (build_field(self.cfg, "fine", policy)
+                         if self.cfg.render.n_importance > 0 else None)
+            self.optimizer = make_optimizer(self.cfg)
+            self.optimizer.build(self.trainable_variables)
+            self.step = tf.Variable(0, dtype=tf.int64, trainable=False, name="step")
+        objects = {"step": self.step, "coarse": self.coarse, "optimizer": self.optimizer}
+        if self.fine is not None:
+            objects["fine"] = self.fine
+        self.checkpoint = tf.train.Checkpoint(**objects)
+        ckpt_dir = os.path.join(self.run_dir, "checkpoints")
+        if not self.is_chief:  # workers write to a throwaway folder (TF's convention)
+            ckpt_dir = os.path.join(self.run_dir, f"worker_tmp_{devices.task_id()}")
+        self.manager = tf.train.CheckpointManager(self.checkpoint, ckpt_dir,
+                                                  max_to_keep=self.cfg.train.keep_checkpoints)
+        self._train_step = None
+        self._render_fn = None
+
+    # --- state ---------------------------------------------------------------------------
+    @property
+    def fields(self) -> List[NeRFField]:
+        return [f for f in (self.coarse, self.fine) if f is not None]
+
+    @property
+    def trainable_variables(self):
+        return [v for f in self.fields for v in f.trainable_variables]
+
+    def restore(self) -> int:
+        """Restore the latest checkpoint if there is one; returns the step."""
+        path = self.manager.latest_checkpoint
+        if path:
+            self.checkpoint.restore(path).assert_existing_objects_matched()
+            self.log(f"resumed from {path} at step {int(self.step)}")
+        return int(self.step)
+
+    def save(self) -> Optional[str]:
+        if not all(bool(tf.reduce_all(tf.math.is_finite(v))) for v in self.trainable_variables):
+            self.log("not saving a checkpoint: the weights hold NaN/Inf")
+            return None
+        return self.manager.save(checkpoint_number=int(self.step))
+
+    def write_config(self) -> None:
+        os.makedirs(self.run_dir, exist_ok=True)
+        resolved = self.cfg.to_dict()
+        resolved["device"] = devices.describe()
+        resolved["scene_summary"] = self.scene.summary()
+        with open(os.path.join(self.run_dir, "config.json"), "w") as f:
+            json.dump(resolved, f, indent=2, sort_keys=True)
+
+    # --- compiled functions --------------------------------------------------------------
+    def make_train_step(self) -> Callable:
+        """The compiled train step: one optimizer update on one global ray batch.
+
+        Returns a function of the batch dict; it returns scalar metrics. A non-finite
+        loss or gradient skips the update (finite = False in the metrics).
+        """
+        cfg, strategy = self.cfg, self.strategy
+        replicas = strategy.num_replicas_in_sync
+        float16 = cfg.train.precision == "mixed_float16"
+
+        def replica_step(batch):
+            ctx = tf.distribute.get_replica_context()
+            replica = tf.cast(ctx.replica_id_in_sync_group, tf.int64)
+            seed = tf.stack([tf.constant(cfg.train.seed, tf.int64),
+                             self.step * replicas + replica + 1])
+            with tf.GradientTape() as tape:
+                out = pipeline.render_rays(self.coarse, self.fine, batch, self.near, self.far,
+                                           self.background, cfg.render, seed=seed,
+                                           noise_std=cfg.model.raw_noise_std)
+                target = batch["rgb"]
+                losses = {s: tf.reduce_mean(tf.square(o["rgb"] - target))
+                          for s, o in out.items()}
+                loss = tf.add_n(list(losses.values()))
+                # the optimizer sums gradients over replicas: scale to the global mean
+                scaled = loss / replicas
+                if float16:
+                    scaled = self.optimizer.scale_loss(scaled)
+            variables = self.trainable_variables
+            grads = tape.gradient(scaled, variables)
+            finite = tf.math.is_finite(loss)
+            if not float16:  # LossScaleOptimizer checks (and skips) scaled gradients itself
+                for g in grads:
+                    finite = tf.logical_and(finite, tf.reduce_all(tf.math.is_finite(g)))
+            # every replica must take the same branch: skip if any replica saw a bad value
+            bad = ctx.all_reduce(tf.distribute.ReduceOp.SUM, 1.0 - tf.cast(finite, tf.float32))
+            finite = bad == 0
+            tf.cond(finite, lambda: self._apply(grads, variables), lambda: tf.no_op())
+            stats = {"loss": loss, "finite": tf.cast(finite, tf.float32)}
+            for s, stage_loss in losses.items():
+                stats[f"psnr_{s}"] = metrics.mse_to_psnr(stage_loss)
+            points = tf.add_n([tf.cast(o["points"], tf.float32) for o in out.values()])
+            kept = tf.add_n([tf.cast(o["kept"], tf.float32) for o in out.values()])
+            stats["mlp_points"] = points
+            stats["kept_fraction"] = kept / points
+            stats["coarse_kept"] = tf.cast(out["coarse"]["kept"], tf.float32)
+            return stats
+
+        def step_fn(batch):
+            per_replica = strategy.run(replica_step, args=(batch,))
+            stats = {k: strategy.reduce(tf.distribute.ReduceOp.MEAN, v, axis=None)
+                     for k, v in per_replica.items()}
+            for k in ("mlp_points", "coarse_kept"):  # totals over replicas, not means
+                stats[k] = stats[k] * replicas
+            self.step.assign_add(1)
+            return stats
+
+        return tf.function(step_fn, reduce_retracing=True)
+
+    def _apply(self, grads, variables):
+        self.optimizer.apply(grads, variables)
+        return tf.no_op()
+
+    def make_render_fn(self) -> Callable:
+        """Compiled deterministic rendering of a chunk of rays [C, 3] (no retracing)."""
+        spec = tf.TensorSpec([None, 3], tf.float32)
+
+        @tf.function(input_signature=[spec, spec, spec])
+        def render_chunk(origins, directions, viewdirs):
+            out = pipeline.render_rays(self.coarse, self.fine,
+                                       {"origins": origins, "directions": directions,
+                                        "viewdirs": viewdirs},
+                                       self.near, self.far, self.background, self.cfg.render)
+            res = dict(pipeline.final(out))
+            res["points"] = tf.add_n([tf.cast(o["points"], tf.int64) for o in out.values()])
+            res["kept"] = tf.add_n([tf.cast(o["kept"], tf.int64) for o in out.values()])
+            return {k: res[k] for k in ("rgb", "depth", "disp", "acc", "points", "kept")}
+
+        return render_chunk
+
+    # --- rendering -----------------------------------------------------------------------
+    def render_pose(self, c2w: np.ndarray) -> Dict[str, np.ndarray]:
+        """Render one whole image from a camera-to-world pose, in chunks of rays.
+
+        Returns rgb [H, W, 3], depth, disp, acc [H, W], and points / kept (totals).
+        """
+        if self._render_fn is None:
+            self._render_fn = self.make_render_fn()
+        s = self.scene
+        o, d = rays.image_rays(s.height, s.width, s.focal, c2w)
+        o, d = tf.reshape(o, [-1, 3]), tf.reshape(d, [-1, 3])
+        v = tf.math.l2_normalize(d, -1)
+        if s.ndc:
+            o, d = rays.ndc_rays(s.height, s.width, s.focal, 1.0, o, d)
+        chunk = self.cfg.render.chunk
+        parts: Dict[str, list] = {}
+        for i in range(0, int(o.shape[0]), chunk):
+            res = self._render_fn(o[i:i + chunk], d[i:i + chunk], v[i:i + chunk])
+            for k, val in res.items():
+                parts.setdefault(k, []).append(val.numpy())
+        out = {k: np.concatenate(parts[k]).reshape(s.height, s.width, -1).squeeze(-1)
+               if k != "rgb" else np.concatenate(parts[k]).reshape(s.height, s.width, 3)
+               for k in ("rgb", "depth", "disp", "acc")}
+        out["points"] = int(sum(parts["points"]))
+        out["kept"] = int(sum(parts["kept"]))
+        return out
+
+    def depth_image(self, depth: np.ndarray) -> np.ndarray:
+        """Depth mapped to [0, 1] between the scene's near and far bounds, for viewing."""
+        lo, hi = self.near, self.far
+        return np.clip((depth - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
+
+    # --- training ------------------------------------------------------------------------
+    def train(self) -> Dict[str, float]:
+        """Train until cfg.train.max_steps, resuming from the latest checkpoint.
+
+        Returns the last logged statistics (and 'steps_run', 'seconds').
+        """
+        t = self.cfg.train
+        start = self.restore()
+        self.write_config()
+        s = self.scene
+        if start >= t.max_steps:
+            self.log(f"already at step {start} >= --max_steps={t.max_steps}: nothing to train")
+            return {"steps_run": 0, "seconds": 0.0}
+        self.log(f"{s.summary()}; method {self.cfg.render.method}; {devices.describe()}")
+        train_idx = s.splits["train"]
+        batcher = rays.RayBatcher(s.images[train_idx], s.poses[train_idx], s.focal,
+                                  batch_size=t.batch_size, seed=t.seed,
+                                  precrop_iters=t.precrop_iters, precrop_frac=t.precrop_frac,
+                                  ndc_near=1.0 if s.ndc else None)
+        dataset = batcher.dataset(start, t.max_steps).map(
+            lambda b: {k: b[k] for k in ("origins", "directions", "viewdirs", "rgb")})
+        if self.strategy.num_replicas_in_sync > 1:
+            dataset = self.strategy.experimental_distribute_dataset(dataset)
+        if self._train_step is None:
+            self._train_step = self.make_train_step()
+        writer = (tf.summary.create_file_writer(self.run_dir) if self.is_chief
+                  else tf.summary.create_noop_writer())
+        stats: Dict[str, float] = {}
+        window_t, window_steps, window_stats = time.perf_counter(), 0, []
+        bad_run = bad_total = all_masked = 0
+        t_begin = time.perf_counter()
+        train_seconds = 0.0
+        with _graceful_interrupt(self):
+            for batch in dataset:
+                t0 = time.perf_counter()
+                out = {k: float(v) for k, v in self._train_step(batch).items()}
+                train_seconds += time.perf_counter() - t0
+                step = int(self.step)
+                window_steps += 1
+                if out["finite"] < 1:
+                    bad_run += 1
+                    bad_total += 1
+                    self.log(f"step {step}: non-finite loss or gradient, update skipped "
+                             f"({bad_run} in a row, {bad_total} in all)")
+                    with writer.as_default(step=step):
+                        tf.summary.scalar("train/bad_steps", bad_total)
+                    if bad_run >= t.max_bad_steps:
+                        raise TrainingDiverged(
+                            f"{bad_run} consecutive steps had a NaN/Inf loss or gradient at "
+                            f"step {step}; the last good checkpoint is kept in {self.run_dir}: "
+                            "lower --lrate, or use --precision=float32")
+                    continue
+                bad_run = 0
+                if self.cfg.render.use_mask and out["coarse_kept"] == 0:
+                    all_masked += 1
+                    if all_masked == 1 or all_masked % 100 == 0:
+                        self.log(f"step {step}: the density mask dropped every coarse sample "
+                                 f"({all_masked} such steps): sigma is 0 everywhere on this "
+                                 "batch, so the loss has no density gradient; if this "
+                                 "persists use --density_activation=softplus")
+                window_stats.append(out)
+                if step % t.log_every == 0 or step == t.max_steps:
+                    stats = self._log_window(writer, step, window_stats, window_t, window_steps,
+                                             all_masked, bad_total)
+                    window_t, window_steps, window_stats = time.perf_counter(), 0, []
+                if t.image_every and step % t.image_every == 0:
+                    self._log_images(writer, step)
+                if t.ckpt_every and step % t.ckpt_every == 0:
+                    self.save()
+            if int(self.step) % max(t.ckpt_every, 1) != 0 or not t.ckpt_every:
+                self.save()
+        writer.flush()
+        stats.update(steps_run=int(self.step) - start, train_seconds=train_seconds,
+                     seconds=time.perf_counter() - t_begin, bad_steps=bad_total,
+                     all_masked_steps=all_masked)
+        return stats
+
+    def _log_window(self, writer, step, window, t_start, n_steps, all_masked, bad_total):
+        t = self.cfg.train
+        dt = max(time.perf_counter() - t_start, 1e-9)
+        mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]} if window else {}
+        sec_per_step = dt / max(n_steps, 1)
+        lr = float(self.optimizer.learning_rate)
+        with writer.as_default(step=step):
+            for k in ("loss", "psnr_coarse", "psnr_fine", "kept_fraction", "mlp_points"):
+                if k in mean:
+                    tf.summary.scalar(f"train/{k}", mean[k])
+            tf.summary.scalar("train/lr", lr)
+            tf.summary.scalar("train/seconds_per_step", sec_per_step)
+            tf.summary.scalar("train/rays_per_second", t.batch_size / sec_per_step)
+            tf.summary.scalar("train/all_masked_steps", all_masked)
+            tf.summary.scalar("train/bad_steps", bad_total)
+        psnr_key = "psnr_fine" if "psnr_fine" in mean else "psnr_coarse"
+        eta = (t.max_steps - step) * sec_per_step
+        extra = (f" kept {mean['kept_fraction']:.3f}" if self.cfg.render.use_mask and mean
+                 else "")
+        if mean:
+            coarse = (f" (coarse {mean['psnr_coarse']:.2f})" if psnr_key == "psnr_fine" else "")
+            self.log(f"step {step}/{t.max_steps} loss {mean['loss']:.5f} psnr "
+                     f"{mean[psnr_key]:.2f}{coarse}{extra} {1 / sec_per_step:.2f} it/s "
+                     f"ETA {_fmt_seconds(eta)}")
+        mean.update(seconds_per_step=sec_per_step, lr=lr)
+        return mean
+
+    def _log_images(self, writer, step) -> None:
+        split = "val" if len(self.scene.splits.get("val", [])) else "test"
+        idx = self.scene.splits[split][0]
+        out = self.render_pose(self.scene.poses[idx])
+        target = self.scene.images[idx]
+        with writer.as_default(step=step):
+            tf.summary.image("heldout/rgb", np.stack([out["rgb"], target])[:, ...], step=step,
+                             max_outputs=2)
+            tf.summary.image("heldout/depth", self.depth_image(out["depth"])[None, ..., None])
+            tf.summary.image("heldout/acc", out["acc"][None, ..., None])
+            tf.summary.scalar("heldout/psnr", metrics.psnr(np.clip(out["rgb"], 0, 1), target))
+
+    # --- evaluation ----------------------------------------------------------------------
+    def evaluate(self, split: str = "test", out_dir: Optional[str] = None,
+                 max_images: int = 0, with_lpips: bool = True,
+                 write: bool = True) -> Dict:
+        """Render a split, score it, and write metrics.json and PNGs into out_dir."""
+        import imageio.v3 as iio
+
+        if split not in self.scene.splits or not len(self.scene.splits[split]):
+            raise UserError(f"the scene has no '{split}' split: use one of "
+                            f"{', '.join(k for k, v in self.scene.splits.items() if len(v))}")
+        idx = self.scene.splits[split]
+        if max_images:
+            idx = idx[:max_images]
+        out_dir = out_dir or os.path.join(self.run_dir, f"eval_{split}")
+        if write:
+            os.makedirs(out_dir, exist_ok=True)
+        per_image, seconds, points, kept = [], 0.0, 0, 0
+        for n, i in enumerate(idx):
+            t0 = time.perf_counter()
+            out = self.render_pose(self.scene.poses[i])
+            seconds += time.perf_counter() - t0
+            pred = np.clip(out["rgb"], 0.0, 1.0)
+            target = self.scene.images[i]
+            m = metrics.image_metrics(pred, target, with_lpips=with_lpips)
+            m["index"] = int(i)
+            per_image.append(m)
+            points += out["points"]
+            kept += out["kept"]
+            if write:
+                iio.imwrite(os.path.join(out_dir, f"{n:03d}_rgb.png"), _to_uint8(pred))
+                iio.imwrite(os.path.join(out_dir, f"{n:03d}_depth.png"),
+                            _to_uint8(self.depth_image(out["depth"])))
+        keys = [k for k in per_image[0] if k != "index"]
+        result = {"split": split, "num_images": len(idx), "step": int(self.step),
+                  **{k: float(np.mean([p[k] for p in per_image])) for k in keys},
+                  "seconds_per_image": seconds / len(idx),
+                  "mlp_points_per_image": points / len(idx),
+                  "kept_fraction": kept / max(points, 1),
+                  "per_image": per_image}
+        if write:
+            with open(os.path.join(out_dir, "metrics.json"), "w") as f:
+                json.dump(result, f, indent=2)
+            with open(os.path.join(self.run_dir, "metrics.json"), "w") as f:
+                json.dump(result, f, indent=2)
+        return result
+
+
+def _to_uint8(img: np.ndarray) -> np.ndarray:
+    return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def _fmt_seconds(s: float) -> str:
+    if not math.isfinite(s):
+        return "?"
+    s = int(s)
+    return f"{s // 3600}h{s // 60 % 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+class _graceful_interrupt:
+    """Ctrl-C or SIGTERM during training saves a checkpoint before the run stops."""
+
+    def __init__(self, trainer: Trainer):
+        self.trainer = trainer
+        self.previous = None
+
+    def __enter__(self):
+        def on_term(signum, frame):
+            raise KeyboardInterrupt
+        try:
+            self.previous = signal.signal(signal.SIGTERM, on_term)
+        except ValueError:  # not the main thread
+            self.previous = None
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if self.previous is not None:
+            signal.signal(signal.SIGTERM, self.previous)
+        if exc_type is KeyboardInterrupt:
+            path = self.trainer.save()
+            self.trainer.log(f"interrupted at step {int(self.trainer.step)}; saved {path}; "
+                             "run the same command again to resume")
+        return False

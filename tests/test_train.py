@@ -1,0 +1,171 @@
+"""Training: smoke runs of both methods, resume, exactness of the mask, no retracing."""
+
+import glob
+import json
+import os
+
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from cheaper_nerf_tf import pipeline
+from cheaper_nerf_tf.config import Config, DataConfig, ModelConfig, RenderConfig, TrainConfig
+from cheaper_nerf_tf.model import NeRFField
+from cheaper_nerf_tf.train_lib import Trainer
+
+
+def tiny_config(data_dir, run_dir, method="vanilla", **train):
+    t = dict(run_dir=str(run_dir), batch_size=64, max_steps=2, log_every=1, image_every=2,
+             ckpt_every=1)
+    t.update(train)
+    return Config(data=DataConfig(scene="embedded", data_dir=data_dir, procedural_size=16),
+                  model=ModelConfig(netdepth=2, netwidth=16, netdepth_fine=2, netwidth_fine=16,
+                                    skips=(), multires=4, multires_views=2),
+                  render=RenderConfig(method=method, n_samples=16, n_importance=8, chunk=256),
+                  train=TrainConfig(**t))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["vanilla", "cheaper"])
+def test_two_step_smoke_training_writes_events_and_checkpoints_and_resumes(
+        tiny_embedded, tmp_path, method):
+    run = tmp_path / "run"
+    logs = []
+    trainer = Trainer(tiny_config(tiny_embedded, run, method), log=logs.append)
+    stats = trainer.train()
+    assert stats["steps_run"] == 2 and int(trainer.step) == 2
+    assert np.isfinite(stats["loss"])
+    assert glob.glob(str(run / "events.out.tfevents.*"))
+    assert os.path.isfile(run / "checkpoints" / "checkpoint")
+    with open(run / "config.json") as f:
+        assert json.load(f)["render"]["method"] == method
+    assert any("step 2/2" in line for line in logs)
+    if method == "cheaper":
+        assert 0 < stats["kept_fraction"] <= 1
+        # 64 rays: 16 coarse samples pooled by 4, 24 fine samples pooled by 4
+        assert stats["mlp_points"] == 64 * (16 + 24) / 4
+
+    weights = [v.numpy() for v in trainer.trainable_variables]
+    again = Trainer(tiny_config(tiny_embedded, run, method, max_steps=3), log=logs.append)
+    assert again.restore() == 2
+    for a, b in zip(weights, again.trainable_variables):
+        np.testing.assert_array_equal(a, b.numpy())
+    assert again.train()["steps_run"] == 1 and int(again.step) == 3
+    assert any("resumed" in line and "step 2" in line for line in logs)
+
+
+@pytest.mark.slow
+def test_resumed_run_equals_uninterrupted_run(tiny_embedded, tmp_path):
+    """A killed run loses nothing but the steps since its checkpoint: same weights."""
+    straight = Trainer(tiny_config(tiny_embedded, tmp_path / "a", max_steps=4,
+                                   image_every=0), log=lambda s: None)
+    straight.train()
+    first = Trainer(tiny_config(tiny_embedded, tmp_path / "b", max_steps=2, image_every=0),
+                    log=lambda s: None)
+    first.train()
+    second = Trainer(tiny_config(tiny_embedded, tmp_path / "b", max_steps=4, image_every=0),
+                     log=lambda s: None)
+    second.train()
+    for a, b in zip(straight.trainable_variables, second.trainable_variables):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_evaluate_writes_metrics_json(tiny_embedded, tmp_path):
+    trainer = Trainer(tiny_config(tiny_embedded, tmp_path / "run", max_steps=1,
+                                  image_every=0), log=lambda s: None)
+    trainer.train()
+    res = trainer.evaluate("test", with_lpips=False)
+    with open(tmp_path / "run" / "metrics.json") as f:
+        saved = json.load(f)
+    assert saved["split"] == "test" and saved["num_images"] == 2 == len(saved["per_image"])
+    assert saved["psnr"] == pytest.approx(res["psnr"])
+    assert os.path.isfile(tmp_path / "run" / "eval_test" / "000_rgb.png")
+
+
+def _loss_and_grads(field, cfg, batch):
+    with tf.GradientTape() as tape:
+        out = pipeline.render_rays(field, None, batch, 2.0, 6.0, tf.ones(3), cfg)["coarse"]
+        loss = tf.reduce_mean(tf.square(out["rgb"] - batch["rgb"]))
+    return out, loss, tape.gradient(loss, field.trainable_variables)
+
+
+def _random_batch(seed, n=128):
+    rng = np.random.default_rng(seed)
+    o = rng.normal(size=(n, 3))
+    o = 4 * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = -o / 4 + rng.normal(0, 0.1, (n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    f = lambda x: tf.constant(x, tf.float32)  # noqa: E731
+    return {"origins": f(o), "directions": f(d), "viewdirs": f(d), "rgb": f(rng.random((n, 3)))}
+
+
+def test_mask_with_pool_factor_one_equals_vanilla_including_gradients():
+    field = NeRFField(depth=4, width=32, skips=(2,), multires=4, multires_views=2)
+    field.build_for(32)
+    batch = _random_batch(0)
+    vanilla = RenderConfig(method="vanilla", n_samples=32, perturb=False)
+    masked = RenderConfig(method="cheaper", n_samples=32, perturb=False, pool_factor=1)
+    out_v, loss_v, grads_v = _loss_and_grads(field, vanilla, batch)
+    out_m, loss_m, grads_m = _loss_and_grads(field, masked, batch)
+    kept = int(out_m["kept"])
+    assert 0 < kept < 128 * 32, "the test needs some samples with sigma == 0"
+    for k in ("rgb", "depth", "acc"):
+        np.testing.assert_allclose(out_m[k].numpy(), out_v[k].numpy(), rtol=1e-5, atol=1e-6)
+    assert float(loss_m) == pytest.approx(float(loss_v), rel=1e-6)
+    for gv, gm, var in zip(grads_v, grads_m, field.trainable_variables):
+        np.testing.assert_allclose(gm.numpy(), gv.numpy(), rtol=1e-4, atol=1e-7,
+                                   err_msg=var.path)
+
+
+@pytest.mark.slow
+def test_train_step_does_not_retrace_across_batches(tiny_embedded, tmp_path):
+    trainer = Trainer(tiny_config(tiny_embedded, tmp_path / "run", "cheaper"),
+                      log=lambda s: None)
+    step = trainer.make_train_step()
+    for seed in range(3):
+        batch = _random_batch(seed, n=64)
+        step(batch)
+    assert step.experimental_get_tracing_count() == 1
+    render = trainer.make_render_fn()
+    for n in (100, 37):
+        b = _random_batch(n, n)
+        render(b["origins"], b["directions"], b["viewdirs"])
+    assert render.experimental_get_tracing_count() == 1
+
+
+def test_cheaper_config_rejects_indivisible_sample_counts():
+    from cheaper_nerf_tf.errors import ConfigError
+
+    cfg = Config(render=RenderConfig(method="cheaper", n_samples=30, pool_factor=4))
+    with pytest.raises(ConfigError, match="n_samples=30 is not divisible by --pool_factor=4"):
+        cfg.validate()
+    Config(render=RenderConfig(method="vanilla", n_samples=30)).validate()
+
+
+def test_all_flagfiles_parse_into_valid_configs():
+    import copy
+    import dataclasses
+
+    from absl import flags as absl_flags
+
+    from cheaper_nerf_tf import config as c
+    from cheaper_nerf_tf.flags import config_from_flags, define_flags
+
+    define_flags()
+    names = [f.name for cls in (c.DataConfig, c.ModelConfig, c.RenderConfig, c.TrainConfig)
+             for f in dataclasses.fields(cls)]
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    files = sorted(glob.glob(os.path.join(root, "experiments", "configs", "*.flags")))
+    scenes = {os.path.basename(f)[:-len(".flags")] for f in files}
+    assert {"drums", "lego", "fern", "flower", "embedded"} <= scenes
+    for path in files:
+        for method in ("vanilla", "cheaper"):
+            fv = absl_flags.FlagValues()  # a private copy: tests must not share flag state
+            for name in names:
+                fv[name] = copy.deepcopy(absl_flags.FLAGS[name])
+            fv(fv.read_flags_from_files(["prog", f"--flagfile={path}", f"--method={method}",
+                                         "--max_steps=7"]))
+            cfg = config_from_flags(fv)
+            assert cfg.render.method == method and cfg.train.max_steps == 7  # CLI beats file
+            assert cfg.data.scene == os.path.basename(path)[:-len(".flags")]
