@@ -96,3 +96,18 @@ def _midpoint_bins(z: tf.Tensor, near: tf.Tensor, far: tf.Tensor) -> tf.Tensor:
 def final(out: Dict[str, Dict[str, tf.Tensor]]) -> Dict[str, tf.Tensor]:
     """The outputs that count: fine when there is a fine stage, else coarse."""
     return out.get("fine", out["coarse"])
+
+
+class PooledField:
+    """Wrap a per-point field (pool factor 1) so that it sees pooled points.
+
+    Used to give the analytic scene the pooled-point embedding's geometry, so the
+    renderer's quadrature can be measured without a network.
+    """
+
+    def __init__(self, field: Field, pool_factor: int):
+        self.field = field
+        self.pool_factor = int(pool_factor)
+
+    def __call__(self, points, viewdirs, **kwargs):
+        return self.field(sampling.group_mean(points, self.pool_factor), viewdirs)

@@ -11,7 +11,7 @@ import math
 import os
 import signal
 import time
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Sequence
 
 import keras
 import numpy as np
@@ -88,6 +88,11 @@ class Trainer:
                                                   max_to_keep=self.cfg.train.keep_checkpoints)
         self._train_step = None
         self._render_fn = None
+        self._batcher = None
+        self._writer = None
+        self.step_times: List[float] = []
+        self.bad_steps = 0
+        self.all_masked_steps = 0
 
     # --- state ---------------------------------------------------------------------------
     @property
@@ -233,51 +238,66 @@ class Trainer:
         return np.clip((depth - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
 
     # --- training ------------------------------------------------------------------------
-    def train(self) -> Dict[str, float]:
-        """Train until cfg.train.max_steps, resuming from the latest checkpoint.
+    def train(self, until: Optional[int] = None) -> Dict[str, float]:
+        """Train until step `until` (default cfg.train.max_steps), resuming from the latest
+        checkpoint.
 
-        Returns the last logged statistics (and 'steps_run', 'seconds').
+        Returns the last logged statistics plus steps_run, train_seconds (time in data and
+        train steps only: no logging, images or checkpoints), seconds (wall time),
+        bad_steps and all_masked_steps. Per-step times are appended to self.step_times.
         """
         t = self.cfg.train
-        start = self.restore()
+        end = t.max_steps if until is None else min(until, t.max_steps)
+        start = self.restore() if int(self.step) == 0 else int(self.step)
         self.write_config()
         s = self.scene
-        if start >= t.max_steps:
-            self.log(f"already at step {start} >= --max_steps={t.max_steps}: nothing to train")
-            return {"steps_run": 0, "seconds": 0.0}
-        self.log(f"{s.summary()}; method {self.cfg.render.method}; {devices.describe()}")
-        train_idx = s.splits["train"]
-        batcher = rays.RayBatcher(s.images[train_idx], s.poses[train_idx], s.focal,
-                                  batch_size=t.batch_size, seed=t.seed,
-                                  precrop_iters=t.precrop_iters, precrop_frac=t.precrop_frac,
-                                  ndc_near=1.0 if s.ndc else None)
-        dataset = batcher.dataset(start, t.max_steps).map(
+        if start >= end:
+            self.log(f"already at step {start} >= {end}: nothing to train")
+            return {"steps_run": 0, "seconds": 0.0, "train_seconds": 0.0}
+        if start == 0 or until is None:
+            self.log(f"{s.summary()}; method {self.cfg.render.method}; {devices.describe()}")
+        if self._batcher is None:
+            train_idx = s.splits["train"]
+            self._batcher = rays.RayBatcher(
+                s.images[train_idx], s.poses[train_idx], s.focal, batch_size=t.batch_size,
+                seed=t.seed, precrop_iters=t.precrop_iters, precrop_frac=t.precrop_frac,
+                ndc_near=1.0 if s.ndc else None)
+        dataset = self._batcher.dataset(start, end).map(
             lambda b: {k: b[k] for k in ("origins", "directions", "viewdirs", "rgb")})
         if self.strategy.num_replicas_in_sync > 1:
             dataset = self.strategy.experimental_distribute_dataset(dataset)
         if self._train_step is None:
             self._train_step = self.make_train_step()
-        writer = (tf.summary.create_file_writer(self.run_dir) if self.is_chief
-                  else tf.summary.create_noop_writer())
+        if self._writer is None:
+            self._writer = (tf.summary.create_file_writer(self.run_dir) if self.is_chief
+                            else tf.summary.create_noop_writer())
+        writer = self._writer
         stats: Dict[str, float] = {}
         window_t, window_steps, window_stats = time.perf_counter(), 0, []
-        bad_run = bad_total = all_masked = 0
+        bad_run = 0
         t_begin = time.perf_counter()
         train_seconds = 0.0
+        batches = iter(dataset)
         with _graceful_interrupt(self):
-            for batch in dataset:
+            while True:
                 t0 = time.perf_counter()
+                try:
+                    batch = next(batches)
+                except StopIteration:
+                    break
                 out = {k: float(v) for k, v in self._train_step(batch).items()}
-                train_seconds += time.perf_counter() - t0
+                dt = time.perf_counter() - t0
+                train_seconds += dt
+                self.step_times.append(dt)
                 step = int(self.step)
                 window_steps += 1
                 if out["finite"] < 1:
                     bad_run += 1
-                    bad_total += 1
+                    self.bad_steps += 1
                     self.log(f"step {step}: non-finite loss or gradient, update skipped "
-                             f"({bad_run} in a row, {bad_total} in all)")
+                             f"({bad_run} in a row, {self.bad_steps} in all)")
                     with writer.as_default(step=step):
-                        tf.summary.scalar("train/bad_steps", bad_total)
+                        tf.summary.scalar("train/bad_steps", self.bad_steps)
                     if bad_run >= t.max_bad_steps:
                         raise TrainingDiverged(
                             f"{bad_run} consecutive steps had a NaN/Inf loss or gradient at "
@@ -286,30 +306,29 @@ class Trainer:
                     continue
                 bad_run = 0
                 if self.cfg.render.use_mask and out["coarse_kept"] == 0:
-                    all_masked += 1
-                    if all_masked == 1 or all_masked % 100 == 0:
+                    self.all_masked_steps += 1
+                    if self.all_masked_steps == 1 or self.all_masked_steps % 100 == 0:
                         self.log(f"step {step}: the density mask dropped every coarse sample "
-                                 f"({all_masked} such steps): sigma is 0 everywhere on this "
-                                 "batch, so the loss has no density gradient; if this "
+                                 f"({self.all_masked_steps} such steps): sigma is 0 everywhere "
+                                 "on this batch, so the loss has no density gradient; if this "
                                  "persists use --density_activation=softplus")
                 window_stats.append(out)
-                if step % t.log_every == 0 or step == t.max_steps:
-                    stats = self._log_window(writer, step, window_stats, window_t, window_steps,
-                                             all_masked, bad_total)
+                if step % t.log_every == 0 or step == end:
+                    stats = self._log_window(writer, step, window_stats, window_t, window_steps)
                     window_t, window_steps, window_stats = time.perf_counter(), 0, []
                 if t.image_every and step % t.image_every == 0:
                     self._log_images(writer, step)
                 if t.ckpt_every and step % t.ckpt_every == 0:
                     self.save()
-            if int(self.step) % max(t.ckpt_every, 1) != 0 or not t.ckpt_every:
+            if bad_run == 0 and (not t.ckpt_every or int(self.step) % t.ckpt_every):
                 self.save()
         writer.flush()
         stats.update(steps_run=int(self.step) - start, train_seconds=train_seconds,
-                     seconds=time.perf_counter() - t_begin, bad_steps=bad_total,
-                     all_masked_steps=all_masked)
+                     seconds=time.perf_counter() - t_begin, bad_steps=self.bad_steps,
+                     all_masked_steps=self.all_masked_steps)
         return stats
 
-    def _log_window(self, writer, step, window, t_start, n_steps, all_masked, bad_total):
+    def _log_window(self, writer, step, window, t_start, n_steps):
         t = self.cfg.train
         dt = max(time.perf_counter() - t_start, 1e-9)
         mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]} if window else {}
@@ -322,8 +341,8 @@ class Trainer:
             tf.summary.scalar("train/lr", lr)
             tf.summary.scalar("train/seconds_per_step", sec_per_step)
             tf.summary.scalar("train/rays_per_second", t.batch_size / sec_per_step)
-            tf.summary.scalar("train/all_masked_steps", all_masked)
-            tf.summary.scalar("train/bad_steps", bad_total)
+            tf.summary.scalar("train/all_masked_steps", self.all_masked_steps)
+            tf.summary.scalar("train/bad_steps", self.bad_steps)
         psnr_key = "psnr_fine" if "psnr_fine" in mean else "psnr_coarse"
         eta = (t.max_steps - step) * sec_per_step
         extra = (f" kept {mean['kept_fraction']:.3f}" if self.cfg.render.use_mask and mean
@@ -350,28 +369,36 @@ class Trainer:
 
     # --- evaluation ----------------------------------------------------------------------
     def evaluate(self, split: str = "test", out_dir: Optional[str] = None,
-                 max_images: int = 0, with_lpips: bool = True,
-                 write: bool = True) -> Dict:
-        """Render a split, score it, and write metrics.json and PNGs into out_dir."""
+                 max_images: int = 0, with_lpips: bool = True, write: bool = True,
+                 indices: Optional[Sequence[int]] = None, nets=("vgg", "alex")) -> Dict:
+        """Render a split, score it, and write metrics.json and PNGs into out_dir.
+
+        indices: positions within the split to score (default: the first max_images, or
+        all). Returns the metrics.json dict; "per_image" holds each image's scores and
+        "images" (not written) the rendered rgb arrays.
+        """
         import imageio.v3 as iio
 
         if split not in self.scene.splits or not len(self.scene.splits[split]):
             raise UserError(f"the scene has no '{split}' split: use one of "
                             f"{', '.join(k for k, v in self.scene.splits.items() if len(v))}")
         idx = self.scene.splits[split]
-        if max_images:
+        if indices is not None:
+            idx = idx[np.asarray(indices, int)]
+        elif max_images:
             idx = idx[:max_images]
         out_dir = out_dir or os.path.join(self.run_dir, f"eval_{split}")
         if write:
             os.makedirs(out_dir, exist_ok=True)
-        per_image, seconds, points, kept = [], 0.0, 0, 0
+        per_image, seconds, points, kept, images = [], 0.0, 0, 0, []
         for n, i in enumerate(idx):
             t0 = time.perf_counter()
             out = self.render_pose(self.scene.poses[i])
             seconds += time.perf_counter() - t0
             pred = np.clip(out["rgb"], 0.0, 1.0)
             target = self.scene.images[i]
-            m = metrics.image_metrics(pred, target, with_lpips=with_lpips)
+            images.append(pred)
+            m = metrics.image_metrics(pred, target, with_lpips=with_lpips, nets=nets)
             m["index"] = int(i)
             per_image.append(m)
             points += out["points"]
@@ -392,6 +419,7 @@ class Trainer:
                 json.dump(result, f, indent=2)
             with open(os.path.join(self.run_dir, "metrics.json"), "w") as f:
                 json.dump(result, f, indent=2)
+        result["images"] = images
         return result
 
 

@@ -144,28 +144,14 @@ def test_cheaper_config_rejects_indivisible_sample_counts():
 
 
 def test_all_flagfiles_parse_into_valid_configs():
-    import copy
-    import dataclasses
+    from cheaper_nerf_tf.flags import config_from_flagfile
 
-    from absl import flags as absl_flags
-
-    from cheaper_nerf_tf import config as c
-    from cheaper_nerf_tf.flags import config_from_flags, define_flags
-
-    define_flags()
-    names = [f.name for cls in (c.DataConfig, c.ModelConfig, c.RenderConfig, c.TrainConfig)
-             for f in dataclasses.fields(cls)]
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     files = sorted(glob.glob(os.path.join(root, "experiments", "configs", "*.flags")))
     scenes = {os.path.basename(f)[:-len(".flags")] for f in files}
     assert {"drums", "lego", "fern", "flower", "embedded"} <= scenes
     for path in files:
         for method in ("vanilla", "cheaper"):
-            fv = absl_flags.FlagValues()  # a private copy: tests must not share flag state
-            for name in names:
-                fv[name] = copy.deepcopy(absl_flags.FLAGS[name])
-            fv(fv.read_flags_from_files(["prog", f"--flagfile={path}", f"--method={method}",
-                                         "--max_steps=7"]))
-            cfg = config_from_flags(fv)
+            cfg = config_from_flagfile(path, [f"--method={method}", "--max_steps=7"])
             assert cfg.render.method == method and cfg.train.max_steps == 7  # CLI beats file
             assert cfg.data.scene == os.path.basename(path)[:-len(".flags")]

@@ -1,0 +1,50 @@
+"""make benchmark-quick: the benchmark pipeline end to end, checked for files and schema."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT
+
+
+@pytest.mark.slow
+def test_benchmark_quick_writes_results_with_the_schema(tmp_path):
+    out = tmp_path / "bench"
+    cmd = [sys.executable, "-m", "experiments.benchmark", "--quick", f"--out_dir={out}",
+           "--memory_probe_steps=2"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for name in ("benchmark.json", "benchmark.md", "error_vs_time.png", "samples.png",
+                 "render_error_vs_time.png"):
+        assert (out / name).is_file() and os.path.getsize(out / name) > 0, name
+    report = json.loads((out / "benchmark.json").read_text())
+    assert {"scene", "device", "tensorflow", "command", "config", "runs", "ratios",
+            "render_study"} <= set(report)
+    assert [r["method"] for r in report["runs"]] == ["vanilla", "cheaper", "vanilla_equal_cost"]
+    for run in report["runs"]:
+        assert {"steps", "train_seconds", "seconds_per_step", "mlp_points_per_step",
+                "kept_fraction", "peak_memory_mb", "final", "curve"} <= set(run)
+        assert set(run["final"]) == {"psnr", "ssim", "lpips_vgg"}
+        assert [p["step"] for p in run["curve"]] == [10, 20]
+        for point in run["curve"]:
+            assert set(point) == {"step", "seconds", "psnr", "ssim", "lpips_vgg"}
+        assert run["curve"][0]["seconds"] <= run["curve"][1]["seconds"] == run["train_seconds"]
+        assert 0 < run["kept_fraction"] <= 1 and run["peak_memory_mb"] > 0
+    v, c, e = report["runs"]
+    assert c["mlp_points_per_step"] == v["mlp_points_per_step"] / 4 == e["mlp_points_per_step"]
+    assert set(report["ratios"]) == {"seconds_per_step", "train_seconds", "psnr_delta_db",
+                                     "seconds_to_vanilla_final_psnr"}
+    assert report["ratios"]["psnr_delta_db"] == pytest.approx(
+        c["final"]["psnr"] - v["final"]["psnr"])
+    study = report["render_study"]["results"]
+    assert {(r["n_samples"], r["pool_factor"]) for r in study} == {(16, 1), (16, 4), (32, 1),
+                                                                  (32, 4)}
+    # more samples, less quadrature error (vanilla path)
+    err = {r["n_samples"]: r["rgb_mean_abs_error"] for r in study if r["pool_factor"] == 1}
+    assert err[32] < err[16]
+    assert "python -m experiments.benchmark" in report["command"]
+    md = (out / "benchmark.md").read_text()
+    assert "vanilla_equal_cost" in md and report["command"] in md
