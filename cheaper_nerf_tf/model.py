@@ -84,8 +84,9 @@ class NeRFField(keras.Model):
         self.density_activation = density_activation
         self.use_viewdirs = bool(use_viewdirs)
         self.embedding = PooledPointEmbedding(pool_factor, multires, multires_views,
-                                              dtype=self.dtype_policy)
-        self.mlp = NeRFMLP(depth, width, skips, use_viewdirs, dtype=self.dtype_policy)
+                                              dtype=self.dtype_policy, name="embedding")
+        self.mlp = NeRFMLP(depth, width, skips, use_viewdirs, dtype=self.dtype_policy,
+                           name="mlp")
         self._arch = {"depth": depth, "width": width, "skips": list(skips),
                       "use_viewdirs": use_viewdirs, "multires": multires,
                       "multires_views": multires_views, "pool_factor": pool_factor,

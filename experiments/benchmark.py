@@ -146,7 +146,7 @@ def compare(scene: str, data_dir: str, run_root: str, methods: List[str]) -> Dic
     trainers = {m: Trainer(make_config(scene, data_dir, run_root, m), log=log) for m in methods}
     first = trainers[methods[0]].scene
     n_test = len(first.splits["test"])
-    eval_pos = sorted(set(np.linspace(0, n_test - 1, FLAGS.eval_images).round().astype(int)))
+    eval_pos = sorted({int(p) for p in np.linspace(0, n_test - 1, FLAGS.eval_images).round()})
     log(f"scoring test images {eval_pos} (positions in the test split of {n_test})")
     runs = {m: {"method": m, "curve": [], "train_seconds": 0.0} for m in methods}
     last_images = {}
