@@ -138,11 +138,16 @@ class RayBatcher:
         dw = max(1, int(self.w // 2 * precrop_frac))
         self.crop = (self.h // 2 - dh, self.h // 2 + dh, self.w // 2 - dw, self.w // 2 + dw)
 
-    def batch(self, step: tf.Tensor) -> Dict[str, tf.Tensor]:
+    def batch(self, step: tf.Tensor, draw: Optional[tf.Tensor] = None) -> Dict[str, tf.Tensor]:
         """The batch of one step: origins, directions, viewdirs, rgb [B, 3], pixels [B, 3]
-        (image, row, column) and step []."""
+        (image, row, column) and step [].
+
+        draw: the counter that seeds the random pixels (default: the step); distributed
+        input pipelines give each replica's share its own draw.
+        """
         step = tf.cast(step, tf.int64)
-        seed = tf.stack([tf.constant(self.seed, tf.int64), step])
+        draw = step if draw is None else tf.cast(draw, tf.int64)
+        seed = tf.stack([tf.constant(self.seed, tf.int64), draw])
         u = tf.random.stateless_uniform([self.batch_size, 3], seed=seed, dtype=tf.float32)
         r0, r1, c0, c1 = self.crop
         crop = step < self.precrop_iters
@@ -163,6 +168,16 @@ class RayBatcher:
                 "rgb": tf.gather(self.images, flat), "pixels": tf.stack([img, row, col], -1),
                 "step": step}
 
-    def dataset(self, start_step: int, end_step: int) -> tf.data.Dataset:
-        ds = tf.data.Dataset.range(start_step, end_step)
-        return ds.map(self.batch, num_parallel_calls=1).prefetch(2)
+    def dataset(self, start_step: int, end_step: int, *, per_step: int = 1,
+                pipeline: int = 0, num_pipelines: int = 1) -> tf.data.Dataset:
+        """Batches for steps [start_step, end_step).
+
+        With per_step > 1 (several local replicas consuming consecutive elements), each
+        step yields per_step batches; element e of input pipeline p draws with counter
+        1 + e * num_pipelines + p, so no two replicas on any worker share their rays.
+        """
+        if per_step == 1 and num_pipelines == 1:
+            return tf.data.Dataset.range(start_step, end_step).map(self.batch).prefetch(2)
+        ds = tf.data.Dataset.range(start_step * per_step, end_step * per_step)
+        return ds.map(lambda e: self.batch(e // per_step, 1 + e * num_pipelines + pipeline)
+                      ).prefetch(2)

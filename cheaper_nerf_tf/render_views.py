@@ -28,7 +28,7 @@ def main(argv):
     n = flags.FLAGS.render_frames
     if n and n < len(poses):
         poses = poses[np.linspace(0, len(poses) - 1, n).round().astype(int)]
-    out_dir = os.path.join(trainer.run_dir, f"render_{int(trainer.step):06d}")
+    out_dir = os.path.join(trainer.run_dir, f"render_{trainer.step_value:06d}")
     os.makedirs(out_dir, exist_ok=True)
     rgbs, depths = [], []
     for i, c2w in enumerate(poses):

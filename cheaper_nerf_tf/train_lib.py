@@ -100,6 +100,11 @@ class Trainer:
         return [f for f in (self.coarse, self.fine) if f is not None]
 
     @property
+    def step_value(self) -> int:
+        """The global step as a Python int (also for a MirroredVariable)."""
+        return int(self.step.numpy())
+
+    @property
     def trainable_variables(self):
         return [v for f in self.fields for v in f.trainable_variables]
 
@@ -108,14 +113,14 @@ class Trainer:
         path = self.manager.latest_checkpoint
         if path:
             self.checkpoint.restore(path).assert_existing_objects_matched()
-            self.log(f"resumed from {path} at step {int(self.step)}")
-        return int(self.step)
+            self.log(f"resumed from {path} at step {self.step_value}")
+        return self.step_value
 
     def save(self) -> Optional[str]:
         if not all(bool(tf.reduce_all(tf.math.is_finite(v))) for v in self.trainable_variables):
             self.log("not saving a checkpoint: the weights hold NaN/Inf")
             return None
-        return self.manager.save(checkpoint_number=int(self.step))
+        return self.manager.save(checkpoint_number=self.step_value)
 
     def write_config(self) -> None:
         os.makedirs(self.run_dir, exist_ok=True)
@@ -129,12 +134,17 @@ class Trainer:
     def make_train_step(self) -> Callable:
         """The compiled train step: one optimizer update on one global ray batch.
 
-        Returns a function of the batch dict; it returns scalar metrics. A non-finite
-        loss or gradient skips the update (finite = False in the metrics).
+        Each replica renders its share of the batch and computes gradients of its loss
+        divided by the number of replicas; the gradients are summed across replicas in
+        cross-replica context (so the update is that of the global mean loss) and applied
+        once, unless the loss or any gradient is non-finite: then the step is skipped
+        (finite = 0 in the returned metrics). Applying in cross-replica context keeps the
+        skip a plain tf.cond, with no synchronisation inside a branch.
         """
         cfg, strategy = self.cfg, self.strategy
         replicas = strategy.num_replicas_in_sync
         float16 = cfg.train.precision == "mixed_float16"
+        variables = self.trainable_variables
 
         def replica_step(batch):
             ctx = tf.distribute.get_replica_context()
@@ -149,21 +159,11 @@ class Trainer:
                 losses = {s: tf.reduce_mean(tf.square(o["rgb"] - target))
                           for s, o in out.items()}
                 loss = tf.add_n(list(losses.values()))
-                # the optimizer sums gradients over replicas: scale to the global mean
                 scaled = loss / replicas
                 if float16:
                     scaled = self.optimizer.scale_loss(scaled)
-            variables = self.trainable_variables
             grads = tape.gradient(scaled, variables)
-            finite = tf.math.is_finite(loss)
-            if not float16:  # LossScaleOptimizer checks (and skips) scaled gradients itself
-                for g in grads:
-                    finite = tf.logical_and(finite, tf.reduce_all(tf.math.is_finite(g)))
-            # every replica must take the same branch: skip if any replica saw a bad value
-            bad = ctx.all_reduce(tf.distribute.ReduceOp.SUM, 1.0 - tf.cast(finite, tf.float32))
-            finite = bad == 0
-            tf.cond(finite, lambda: self._apply(grads, variables), lambda: tf.no_op())
-            stats = {"loss": loss, "finite": tf.cast(finite, tf.float32)}
+            stats = {"loss": loss}
             for s, stage_loss in losses.items():
                 stats[f"psnr_{s}"] = metrics.mse_to_psnr(stage_loss)
             points = tf.add_n([tf.cast(o["points"], tf.float32) for o in out.values()])
@@ -171,14 +171,22 @@ class Trainer:
             stats["mlp_points"] = points
             stats["kept_fraction"] = kept / points
             stats["coarse_kept"] = tf.cast(out["coarse"]["kept"], tf.float32)
-            return stats
+            return stats, grads
 
         def step_fn(batch):
-            per_replica = strategy.run(replica_step, args=(batch,))
+            per_replica, per_replica_grads = strategy.run(replica_step, args=(batch,))
             stats = {k: strategy.reduce(tf.distribute.ReduceOp.MEAN, v, axis=None)
                      for k, v in per_replica.items()}
             for k in ("mlp_points", "coarse_kept"):  # totals over replicas, not means
                 stats[k] = stats[k] * replicas
+            grads = [strategy.reduce(tf.distribute.ReduceOp.SUM, g, axis=None)
+                     for g in per_replica_grads]
+            finite = tf.math.is_finite(stats["loss"])
+            if not float16:  # LossScaleOptimizer checks (and skips) scaled gradients itself
+                for g in grads:
+                    finite = tf.logical_and(finite, tf.reduce_all(tf.math.is_finite(g)))
+            tf.cond(finite, lambda: self._apply(grads, variables), lambda: tf.no_op())
+            stats["finite"] = tf.cast(finite, tf.float32)
             self.step.assign_add(1)
             return stats
 
@@ -248,7 +256,7 @@ class Trainer:
         """
         t = self.cfg.train
         end = t.max_steps if until is None else min(until, t.max_steps)
-        start = self.restore() if int(self.step) == 0 else int(self.step)
+        start = self.restore() if self.step_value == 0 else self.step_value
         self.write_config()
         s = self.scene
         if start >= end:
@@ -256,16 +264,7 @@ class Trainer:
             return {"steps_run": 0, "seconds": 0.0, "train_seconds": 0.0}
         if start == 0 or until is None:
             self.log(f"{s.summary()}; method {self.cfg.render.method}; {devices.describe()}")
-        if self._batcher is None:
-            train_idx = s.splits["train"]
-            self._batcher = rays.RayBatcher(
-                s.images[train_idx], s.poses[train_idx], s.focal, batch_size=t.batch_size,
-                seed=t.seed, precrop_iters=t.precrop_iters, precrop_frac=t.precrop_frac,
-                ndc_near=1.0 if s.ndc else None)
-        dataset = self._batcher.dataset(start, end).map(
-            lambda b: {k: b[k] for k in ("origins", "directions", "viewdirs", "rgb")})
-        if self.strategy.num_replicas_in_sync > 1:
-            dataset = self.strategy.experimental_distribute_dataset(dataset)
+        dataset = self._dataset(start, end)
         if self._train_step is None:
             self._train_step = self.make_train_step()
         if self._writer is None:
@@ -289,7 +288,7 @@ class Trainer:
                 dt = time.perf_counter() - t0
                 train_seconds += dt
                 self.step_times.append(dt)
-                step = int(self.step)
+                step = self.step_value
                 window_steps += 1
                 if out["finite"] < 1:
                     bad_run += 1
@@ -320,13 +319,44 @@ class Trainer:
                     self._log_images(writer, step)
                 if t.ckpt_every and step % t.ckpt_every == 0:
                     self.save()
-            if bad_run == 0 and (not t.ckpt_every or int(self.step) % t.ckpt_every):
+            if bad_run == 0 and (not t.ckpt_every or self.step_value % t.ckpt_every):
                 self.save()
         writer.flush()
-        stats.update(steps_run=int(self.step) - start, train_seconds=train_seconds,
+        stats.update(steps_run=self.step_value - start, train_seconds=train_seconds,
                      seconds=time.perf_counter() - t_begin, bad_steps=self.bad_steps,
                      all_masked_steps=self.all_masked_steps)
         return stats
+
+    def _make_batcher(self, batch_size: int) -> rays.RayBatcher:
+        s, t = self.scene, self.cfg.train
+        train_idx = s.splits["train"]
+        return rays.RayBatcher(s.images[train_idx], s.poses[train_idx], s.focal,
+                               batch_size=batch_size, seed=t.seed,
+                               precrop_iters=t.precrop_iters, precrop_frac=t.precrop_frac,
+                               ndc_near=1.0 if s.ndc else None)
+
+    def _dataset(self, start: int, end: int):
+        """Ray batches for steps [start, end): one global batch per step on one device;
+        with several replicas, each replica draws its own share of the global batch."""
+        keys = ("origins", "directions", "viewdirs", "rgb")
+        replicas = self.strategy.num_replicas_in_sync
+        if replicas == 1:
+            if self._batcher is None:
+                self._batcher = self._make_batcher(self.cfg.train.batch_size)
+            return self._batcher.dataset(start, end).map(lambda b: {k: b[k] for k in keys})
+        if self.cfg.train.batch_size % replicas:
+            raise UserError(f"--batch_size={self.cfg.train.batch_size} does not split over "
+                            f"{replicas} replicas: use a multiple of {replicas}")
+
+        def dataset_fn(ctx: tf.distribute.InputContext):
+            per_replica = ctx.get_per_replica_batch_size(self.cfg.train.batch_size)
+            local = replicas // ctx.num_input_pipelines
+            ds = self._make_batcher(per_replica).dataset(
+                start, end, per_step=local, pipeline=ctx.input_pipeline_id,
+                num_pipelines=ctx.num_input_pipelines)
+            return ds.map(lambda b: {k: b[k] for k in keys})
+
+        return self.strategy.distribute_datasets_from_function(dataset_fn)
 
     def _log_window(self, writer, step, window, t_start, n_steps):
         t = self.cfg.train
@@ -408,7 +438,7 @@ class Trainer:
                 iio.imwrite(os.path.join(out_dir, f"{n:03d}_depth.png"),
                             _to_uint8(self.depth_image(out["depth"])))
         keys = [k for k in per_image[0] if k != "index"]
-        result = {"split": split, "num_images": len(idx), "step": int(self.step),
+        result = {"split": split, "num_images": len(idx), "step": self.step_value,
                   **{k: float(np.mean([p[k] for p in per_image])) for k in keys},
                   "seconds_per_image": seconds / len(idx),
                   "mlp_points_per_image": points / len(idx),
@@ -455,6 +485,6 @@ class _graceful_interrupt:
             signal.signal(signal.SIGTERM, self.previous)
         if exc_type is KeyboardInterrupt:
             path = self.trainer.save()
-            self.trainer.log(f"interrupted at step {int(self.trainer.step)}; saved {path}; "
+            self.trainer.log(f"interrupted at step {self.trainer.step_value}; saved {path}; "
                              "run the same command again to resume")
         return False

@@ -170,7 +170,7 @@ def compare(scene: str, data_dir: str, run_root: str, methods: List[str]) -> Dic
     for m in methods:
         t, run = trainers[m], runs[m]
         warm = t.step_times[min(10, len(t.step_times) - 1):]
-        run.update(steps=int(t.step), seconds_per_step=float(np.median(warm)),
+        run.update(steps=t.step_value, seconds_per_step=float(np.median(warm)),
                    mlp_points_per_step=float(np.mean(run.pop("_mlp_points", [0]))),
                    kept_fraction=float(np.mean(run.pop("_kept_fraction", [1]))),
                    final={k: run["curve"][-1][k] for k in ("psnr", "ssim", "lpips_vgg")},

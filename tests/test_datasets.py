@@ -8,12 +8,12 @@ import sys
 import numpy as np
 import pytest
 import tensorflow as tf
-from conftest import FERN, LEGO_100, ROOT, shared_scene, write_blender_scene
 
 from cheaper_nerf_tf import rays
 from cheaper_nerf_tf.config import DataConfig
 from cheaper_nerf_tf.datasets import load_blender, load_llff, load_scene, procedural
 from cheaper_nerf_tf.errors import DataError
+from conftest import FERN, LEGO_100, ROOT, shared_scene, write_blender_scene
 
 
 def assert_rotations_orthonormal(poses):

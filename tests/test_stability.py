@@ -264,10 +264,9 @@ def test_property_stratified_samples_sorted_and_inside(r, s, lindisp, near, span
 @pytest.mark.slow
 def test_nan_steps_are_skipped_counted_and_stop_the_run_without_losing_the_checkpoint(
         tiny_embedded, tmp_path):
-    from test_train import tiny_config
-
     from cheaper_nerf_tf.errors import TrainingDiverged
     from cheaper_nerf_tf.train_lib import Trainer
+    from test_train import tiny_config
 
     run = tmp_path / "run"
     good = Trainer(tiny_config(tiny_embedded, run, max_steps=2, image_every=0),
@@ -292,9 +291,8 @@ def test_nan_steps_are_skipped_counted_and_stop_the_run_without_losing_the_check
 @pytest.mark.slow
 @pytest.mark.parametrize("precision", ["mixed_bfloat16", "mixed_float16"])
 def test_mixed_precision_trains(tiny_embedded, tmp_path, precision):
-    from test_train import tiny_config
-
     from cheaper_nerf_tf.train_lib import Trainer
+    from test_train import tiny_config
 
     trainer = Trainer(tiny_config(tiny_embedded, tmp_path / precision, "cheaper", max_steps=3,
                                   image_every=0, precision=precision), log=lambda s: None)
