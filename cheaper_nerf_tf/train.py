@@ -17,6 +17,8 @@ def main(argv):
     if stats.get("steps_run"):
         cli.log(f"trained {stats['steps_run']} steps in {stats['seconds']:.0f} s; "
                 f"checkpoints and TensorBoard logs in {trainer.run_dir}")
+    if not trainer.is_chief:  # evaluation, like checkpoints and logs, is the chief's
+        return
     result = trainer.evaluate("test", max_images=trainer.cfg.train.eval_max_images or 4,
                               with_lpips=False, out_dir=f"{trainer.run_dir}/final_views")
     cli.log(f"held-out test views: PSNR {result['psnr']:.2f} dB, SSIM {result['ssim']:.3f} "
