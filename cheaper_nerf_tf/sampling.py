@@ -91,22 +91,20 @@ def check_poolable(num_samples: int, pool_factor: int) -> None:
                           f"{pool_factor}: make the sample count a multiple of the pool factor")
 
 
+def _grouped(x: tf.Tensor, k: int) -> tf.Tensor:
+    """[R, S, ...] -> [R, S/k, k, ...]: consecutive samples side by side."""
+    shape = tf.shape(x)
+    return tf.reshape(x, tf.concat([[shape[0], shape[1] // k, k], shape[2:]], 0))
+
+
 def group_mean(x: tf.Tensor, k: int) -> tf.Tensor:
     """Mean of every k consecutive entries along axis 1: [R, S, ...] -> [R, S/k, ...]."""
-    if k == 1:
-        return x
-    shape = tf.shape(x)
-    grouped = tf.reshape(x, tf.concat([[shape[0], shape[1] // k, k], shape[2:]], 0))
-    return tf.reduce_mean(grouped, axis=2)
+    return x if k == 1 else tf.reduce_mean(_grouped(x, k), axis=2)
 
 
 def group_sum(x: tf.Tensor, k: int) -> tf.Tensor:
     """Sum of every k consecutive entries along axis 1: [R, S, ...] -> [R, S/k, ...]."""
-    if k == 1:
-        return x
-    shape = tf.shape(x)
-    grouped = tf.reshape(x, tf.concat([[shape[0], shape[1] // k, k], shape[2:]], 0))
-    return tf.reduce_sum(grouped, axis=2)
+    return x if k == 1 else tf.reduce_sum(_grouped(x, k), axis=2)
 
 
 def pool_samples(z_vals: tf.Tensor, deltas: tf.Tensor, k: int) -> Tuple[tf.Tensor, tf.Tensor]:
