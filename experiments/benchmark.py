@@ -384,9 +384,10 @@ def main(argv):
               file=sys.stderr)
         sys.exit(2)
     scene, data_dir = default_scene()
+    suffix = "" if FLAGS.precision == "float32" else f"-{FLAGS.precision}"
     out_dir = FLAGS.out_dir or os.path.join(
         ROOT, "runs" if FLAGS.quick else "experiments", "benchmark-quick" if FLAGS.quick
-        else os.path.join("results", scene))
+        else os.path.join("results", scene + suffix))
     os.makedirs(out_dir, exist_ok=True)
     if FLAGS.quick:
         FLAGS.steps, FLAGS.eval_every, FLAGS.eval_images = (
