@@ -155,3 +155,27 @@ def test_all_flagfiles_parse_into_valid_configs():
             cfg = config_from_flagfile(path, [f"--method={method}", "--max_steps=7"])
             assert cfg.render.method == method and cfg.train.max_steps == 7  # CLI beats file
             assert cfg.data.scene == os.path.basename(path)[:-len(".flags")]
+
+
+@pytest.mark.slow
+def test_train_entry_point_trains_resumes_and_reports(tmp_path):
+    """`make train` in miniature: the absl entry point with the embedded flagfile."""
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cmd = [sys.executable, "-m", "cheaper_nerf_tf.train",
+           "--flagfile=experiments/configs/embedded.flags", "--method=cheaper",
+           f"--data_dir={tmp_path / 'scene'}", "--procedural_size=16", "--netwidth=16",
+           "--netdepth=2", "--batch_size=64", "--max_steps=2", "--log_every=1",
+           f"--run_dir={tmp_path / 'run'}", "--image_every=0"]
+    first = subprocess.run(cmd, capture_output=True, text=True, cwd=root, timeout=300)
+    assert first.returncode == 0, first.stderr[-2000:]
+    assert "step 2/2" in first.stdout and "held-out test views: PSNR" in first.stdout
+    assert (tmp_path / "run" / "final_views" / "000_rgb.png").is_file()
+    again = subprocess.run(cmd[:-3] + ["--max_steps=3", f"--run_dir={tmp_path / 'run'}",
+                                       "--image_every=0"],
+                           capture_output=True, text=True, cwd=root, timeout=300)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "resumed from" in again.stdout and "at step 2" in again.stdout
+    assert "step 3/3" in again.stdout
