@@ -285,7 +285,8 @@ def write_plots(out_dir: str, report: Dict, cmp: Dict) -> None:
         axes[0, i].imshow(np.clip(img, 0, 1))
         axes[0, i].set_title(m)
         axes[1, i].imshow(np.abs(img - target).mean(-1), cmap="magma", vmin=0, vmax=0.5)
-        axes[1, i].set_title(f"|error|, PSNR {report['runs'][i - 1]['final']['psnr']:.2f}")
+        err = float(np.mean((np.clip(img, 0, 1) - target) ** 2))
+        axes[1, i].set_title(f"|error|, this view {-10 * np.log10(err):.2f} dB")
     for ax in axes.ravel():
         ax.set_xticks([])
         ax.set_yticks([])
