@@ -50,6 +50,8 @@ flags.DEFINE_string("precision", "float32", "MLP precision for all runs.")
 flags.DEFINE_list("extra", [], "Extra --flag=value overrides for every run.")
 flags.DEFINE_integer("memory_probe_steps", 20, "Steps of the per-method memory probe (0: off).")
 flags.DEFINE_string("probe", "", "Internal: run the memory probe of this method and exit.")
+flags.DEFINE_bool("update_memory", False, "Re-measure only the peak memory of the runs in an "
+                  "existing benchmark.json (same flags as the run) and rewrite its tables.")
 FLAGS = flags.FLAGS
 
 
@@ -104,7 +106,17 @@ def peak_memory_mb() -> float:
 
     if tf.config.list_physical_devices("GPU"):
         return tf.config.experimental.get_memory_info("GPU:0")["peak"] / 2 ** 20
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kB on Linux
+    # VmHWM is this process's own high-water mark. getrusage's ru_maxrss is not: Linux
+    # carries it across fork and exec, so a probe started by a large parent would report
+    # the parent's size.
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return float(line.split()[1]) / 1024.0  # kB
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def probe_memory(method: str) -> None:
@@ -322,10 +334,13 @@ def write_markdown(out_dir: str, report: Dict) -> None:
     lines = [f"# Benchmark: {report['scene']}", "",
              f"Device: {report['device']}; TensorFlow {report['tensorflow']}; "
              f"{report['config']['steps']} steps; test images {report['config']['eval_indices']}.",
-             "", "Command:", "", f"    {report['command']}", "",
-             "| method | samples/ray | MLP points/step | s/step | training s | PSNR | SSIM | "
-             "LPIPS (VGG) | kept by mask | peak MB |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "", "Command:", "", f"    {report['command']}", ""]
+    if report.get("memory_command"):
+        lines += ["Peak memory re-measured (per method, in a fresh process) with:", "",
+                  f"    {report['memory_command']}", ""]
+    lines += ["| method | samples/ray | MLP points/step | s/step | training s | PSNR | SSIM | "
+              "LPIPS (VGG) | kept by mask | peak MB |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in report["runs"]:
         f = r["final"]
         lines.append(f"| {r['method']} | {r['n_samples']} (k={r['pool_factor']}) | "
@@ -367,6 +382,21 @@ def write_markdown(out_dir: str, report: Dict) -> None:
         f.write("\n".join(lines) + "\n")
 
 
+def update_memory(out_dir: str) -> None:
+    """Re-run the per-method memory probes for an existing report; rewrite JSON and tables."""
+    path = os.path.join(out_dir, "benchmark.json")
+    with open(path) as f:
+        report = json.load(f)
+    for run in report["runs"]:
+        run["peak_memory_mb"] = measure_memory(run["method"])
+        log(f"{run['method']}: peak {run['peak_memory_mb']:.0f} MB")
+    report["memory_command"] = "python -m experiments.benchmark " + " ".join(
+        shlex.quote(a) for a in sys.argv[1:])
+    with open(path, "w") as f:
+        json.dump(report, f, indent=2)
+    write_markdown(out_dir, report)
+
+
 def main(argv):
     from absl import logging
 
@@ -390,6 +420,9 @@ def main(argv):
         ROOT, "runs" if FLAGS.quick else "experiments", "benchmark-quick" if FLAGS.quick
         else os.path.join("results", scene + suffix))
     os.makedirs(out_dir, exist_ok=True)
+    if FLAGS.update_memory:
+        update_memory(out_dir)
+        return
     if FLAGS.quick:
         FLAGS.steps, FLAGS.eval_every, FLAGS.eval_images = (
             min(FLAGS.steps, 20), min(FLAGS.eval_every, 10), 1)
