@@ -13,7 +13,8 @@ SCENES := $(sort $(basename $(notdir $(wildcard experiments/configs/*.flags))))
 TF_EXTRA := $(shell nvidia-smi >/dev/null 2>&1 && echo gpu || echo cpu)
 STAMP := $(VENV)/.installed-$(TF_EXTRA)
 RUN_ARGS = --flagfile=$(FLAGFILE) --method=$(METHOD) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(ARGS)
-BENCH_ARGS = $(if $(filter-out embedded,$(SCENE)),--scene=$(SCENE)) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(if $(STEPS),--steps=$(STEPS)) $(ARGS)
+# without SCENE on the command line the benchmark picks lego_100 when ../shared has it
+BENCH_ARGS = $(if $(filter command line environment,$(origin SCENE)),--scene=$(SCENE)) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(if $(STEPS),--steps=$(STEPS)) $(ARGS)
 
 .PHONY: help install train eval render benchmark benchmark-quick tensorboard test lint clean check-scene
 
