@@ -101,11 +101,16 @@ def _finish(color, depth, acc, background) -> Dict[str, tf.Tensor]:
     return {"rgb": rgb, "depth": depth, "disp": disp, "acc": acc}
 
 
+def _at_least_float32(sigma) -> tf.Tensor:
+    """Compositing never runs in 16 bits: float64 stays, anything else becomes float32."""
+    sigma = tf.convert_to_tensor(sigma)
+    return sigma if sigma.dtype == tf.float64 else tf.cast(sigma, tf.float32)
+
+
 def render_dense(rgb: tf.Tensor, sigma: tf.Tensor, z_vals: tf.Tensor, deltas: tf.Tensor,
                  background: tf.Tensor) -> Dict[str, tf.Tensor]:
     """Composite every sample. Shapes as compute_weights / composite; adds 'weights'."""
-    weights, _, _ = compute_weights(tf.cast(sigma, tf.float32) if sigma.dtype != tf.float64
-                                    else sigma, deltas)
+    weights, _, _ = compute_weights(_at_least_float32(sigma), deltas)
     out = composite(rgb, weights, z_vals, background)
     out["weights"] = weights
     return out
@@ -131,7 +136,7 @@ def render_masked(rgb: tf.Tensor, sigma: tf.Tensor, z_vals: tf.Tensor, deltas: t
       rgb [R, 3], depth [R], disp [R], acc [R], weights [R, S] (zeros where dropped),
       kept [] the number of kept samples.
     """
-    sigma = tf.cast(sigma, tf.float32) if sigma.dtype != tf.float64 else sigma
+    sigma = _at_least_float32(sigma)
     dtype = sigma.dtype
     mask = sigma > threshold
     num_rays = tf.shape(sigma)[0]
