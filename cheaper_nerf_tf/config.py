@@ -1,6 +1,6 @@
 """One typed configuration, built once from flags at the entry point.
 
-Library code takes these dataclasses (or plain arguments), never absl FLAGS.
+Library code takes these dataclasses (or plain arguments), never the parsed absl flags.
 Defaults follow the NeRF TensorFlow reference implementation where it has one.
 """
 
