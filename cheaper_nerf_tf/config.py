@@ -12,7 +12,8 @@ from typing import Any, Optional, Tuple
 
 from cheaper_nerf_tf.errors import ConfigError
 
-METHODS = ("vanilla", "cheaper")
+METHODS = ("vanilla", "cheaper", "cheaper_occ")
+RAY_CLIPS = ("auto", "aabb", "none")
 PRECISIONS = ("float32", "mixed_bfloat16", "mixed_float16")
 DENSITY_ACTIVATIONS = ("relu", "softplus")
 DATASET_TYPES = ("auto", "blender", "llff", "procedural")
@@ -60,17 +61,36 @@ class RenderConfig:
     pool_coarse: bool = True
     pool_fine: bool = True
     mask_threshold: float = 0.0  # Cheaper-NeRF: keep samples with sigma > threshold
+    # cheaper_occ: Cheaper-NeRF plus an occupancy grid that prunes samples before the MLP
+    ray_clip: str = "auto"  # clip rays to the scene box: auto = for cheaper_occ only
+    aabb: Tuple[float, ...] = ()  # the box, xmin,ymin,zmin,xmax,ymax,zmax; () = the scene's
+    occ_resolution: int = 64  # cells per axis
+    occ_threshold: float = 0.01  # a cell is empty when its opacity estimate is below this
+    occ_decay: float = 0.95  # per-visit decay of a cell's estimate
+    occ_warmup: int = 200  # steps before the first refresh (nothing is pruned before it)
+    occ_update_every: int = 16  # steps between refreshes
+    occ_update_fraction: float = 0.0625  # random cells per refresh (and as many occupied)
+    early_stop: float = 1e-4  # stop a ray where transmittance falls below this (0: off)
+    march_segments: int = 4  # pieces a ray is marched in, checking transmittance between
 
     def stage_pool_factor(self, stage: str) -> int:
         """The pool factor of one stage ('coarse' or 'fine'); 1 for vanilla."""
-        if self.method != "cheaper":
+        if self.method == "vanilla":
             return 1
         enabled = self.pool_coarse if stage == "coarse" else self.pool_fine
         return self.pool_factor if enabled else 1
 
     @property
     def use_mask(self) -> bool:
-        return self.method == "cheaper"
+        return self.method in ("cheaper", "cheaper_occ")
+
+    @property
+    def use_grid(self) -> bool:
+        return self.method == "cheaper_occ"
+
+    @property
+    def clips_rays(self) -> bool:
+        return self.ray_clip == "aabb" or (self.ray_clip == "auto" and self.use_grid)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,6 +128,7 @@ class Config:
         _choice("density_activation", m.density_activation, DENSITY_ACTIVATIONS)
         _choice("dataset_type", d.dataset_type, DATASET_TYPES)
         _choice("strategy", t.strategy, STRATEGIES)
+        _choice("ray_clip", r.ray_clip, RAY_CLIPS)
         for name, value in [("n_samples", r.n_samples), ("batch_size", t.batch_size),
                             ("pool_factor", r.pool_factor), ("netdepth", m.netdepth),
                             ("netwidth", m.netwidth), ("chunk", r.chunk),
@@ -129,6 +150,22 @@ class Config:
                     f"choose sample counts that are multiples of {k}")
         if r.mask_threshold < 0:
             raise ConfigError(f"--mask_threshold={r.mask_threshold} must be >= 0")
+        if r.aabb and (len(r.aabb) != 6 or any(lo >= hi for lo, hi in zip(r.aabb[:3],
+                                                                          r.aabb[3:]))):
+            raise ConfigError(f"--aabb={','.join(str(a) for a in r.aabb)} must be 6 numbers "
+                              "xmin,ymin,zmin,xmax,ymax,zmax with each min below its max")
+        if not 1 <= r.occ_resolution <= 512:
+            raise ConfigError(f"--occ_resolution={r.occ_resolution} must be in [1, 512] "
+                              "(64 to 128 is usual)")
+        if r.occ_threshold < 0 or not 0 < r.occ_decay <= 1:
+            raise ConfigError(f"--occ_threshold={r.occ_threshold} must be >= 0 and "
+                              f"--occ_decay={r.occ_decay} in (0, 1]")
+        if r.occ_update_every < 1 or r.occ_warmup < 0 or r.occ_update_fraction <= 0:
+            raise ConfigError("--occ_update_every must be >= 1, --occ_warmup >= 0 and "
+                              "--occ_update_fraction > 0")
+        if not 0 <= r.early_stop < 1 or r.march_segments < 1:
+            raise ConfigError(f"--early_stop={r.early_stop} must be in [0, 1) and "
+                              f"--march_segments={r.march_segments} at least 1")
         if not 0 < t.precrop_frac <= 1:
             raise ConfigError(f"--precrop_frac={t.precrop_frac} must be in (0, 1]")
         return self
@@ -147,8 +184,9 @@ class Config:
             unknown = set(values) - set(names)
             if unknown:
                 raise ConfigError(f"unknown {sub_cls.__name__} keys: {sorted(unknown)}")
-            if "skips" in values:
-                values["skips"] = tuple(values["skips"])
+            for key in ("skips", "aabb"):
+                if key in values:
+                    values[key] = tuple(values[key])
             return sub_cls(**values)
 
         return cls(data=build(DataConfig, d.get("data")),

@@ -51,7 +51,8 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
            config_lib.DENSITY_ACTIVATIONS, "Activation giving sigma >= 0.")
     define("float", "raw_noise_std", m.raw_noise_std, "Noise on density logits in training.")
     # render
-    define("enum", "method", r.method, config_lib.METHODS, "vanilla NeRF or Cheaper-NeRF.")
+    define("enum", "method", r.method, config_lib.METHODS,
+           "vanilla NeRF, Cheaper-NeRF, or Cheaper-NeRF with an occupancy grid.")
     define("integer", "n_samples", r.n_samples, "Coarse samples per ray.")
     define("integer", "n_importance", r.n_importance, "Extra fine samples (0: no fine MLP).")
     define("bool", "perturb", r.perturb, "Jitter stratified samples during training.")
@@ -62,6 +63,24 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
     define("bool", "pool_fine", r.pool_fine, "Cheaper-NeRF: pool the fine samples.")
     define("float", "mask_threshold", r.mask_threshold,
            "Cheaper-NeRF: drop samples with sigma <= threshold before compositing.")
+    define("enum", "ray_clip", r.ray_clip, config_lib.RAY_CLIPS,
+           "Clip rays to the scene box (auto: for cheaper_occ only).")
+    define("list", "aabb", [str(a) for a in r.aabb],
+           "Scene box xmin,ymin,zmin,xmax,ymax,zmax (default: the scene's own).")
+    define("integer", "occ_resolution", r.occ_resolution, "cheaper_occ: grid cells per axis.")
+    define("float", "occ_threshold", r.occ_threshold,
+           "cheaper_occ: opacity (sigma * step) at or below which a cell is empty.")
+    define("float", "occ_decay", r.occ_decay, "cheaper_occ: decay of a cell's estimate.")
+    define("integer", "occ_warmup", r.occ_warmup, "cheaper_occ: steps before any pruning.")
+    define("integer", "occ_update_every", r.occ_update_every,
+           "cheaper_occ: steps between grid refreshes.")
+    define("float", "occ_update_fraction", r.occ_update_fraction,
+           "cheaper_occ: random cells per refresh, as a fraction of all (and as many "
+           "occupied ones).")
+    define("float", "early_stop", r.early_stop,
+           "cheaper_occ: stop rays whose transmittance is below this (0: off).")
+    define("integer", "march_segments", r.march_segments,
+           "cheaper_occ: pieces a ray is marched in for early stopping.")
     # train
     define("string", "run_dir", t.run_dir, "Run folder; default runs/<scene>-<method>.")
     define("integer", "seed", t.seed, "Seed of every random choice.")
@@ -91,6 +110,13 @@ def config_from_flags(values: flags.FlagValues = flags.FLAGS) -> config_lib.Conf
             value = values[f.name].value
             if f.name == "skips":
                 value = tuple(int(s) for s in value)
+            elif f.name == "aabb":
+                try:
+                    value = tuple(float(a) for a in value)
+                except ValueError:
+                    raise config_lib.ConfigError(
+                        f"--aabb={','.join(value)} must be 6 numbers "
+                        "xmin,ymin,zmin,xmax,ymax,zmax") from None
             out[f.name] = value
         return cls(**out)
 

@@ -4,7 +4,10 @@ Field contract (what render/train code relies on):
     field(points [R, S, 3], viewdirs [R, 3]) -> rgb [R, S / k, 3], sigma [R, S / k]
 with k = field.pool_factor (1 for vanilla NeRF), rgb in [0, 1] and sigma >= 0, both in
 float32 whatever precision the MLP runs in. The analytic scene's field satisfies the same
-contract with k = 1.
+contract with k = 1. A field may also offer the flat, unpooled forms that pruning needs
+(pipeline.query_points falls back to the contract above when it does not):
+    field.query(points [N, 3], viewdirs [N, 3]) -> rgb [N, 3], sigma [N]
+    field.density(points [N, 3]) -> sigma [N]
 """
 
 from __future__ import annotations
@@ -47,12 +50,21 @@ class NeRFMLP(keras.Model):
         else:
             self.output_head = keras.layers.Dense(4, dtype=policy, name="output")
 
-    def call(self, points, views=None):
+    def _trunk(self, points):
         h = points
         for i, layer in enumerate(self.hidden):
             h = layer(h)
             if i in self.skips:
                 h = tf.concat([tf.cast(points, h.dtype), h], -1)
+        return h
+
+    def density_logit(self, points):
+        """The density logit alone [P, 1] (no view branch): for occupancy refreshes."""
+        h = self._trunk(points)
+        return self.output_head(h)[:, 3:] if not self.use_viewdirs else self.density_head(h)
+
+    def call(self, points, views=None):
+        h = self._trunk(points)
         if not self.use_viewdirs:
             out = self.output_head(h)
             return out[:, :3], out[:, 3:]
@@ -107,13 +119,32 @@ class NeRFField(keras.Model):
         shape = tf.shape(pooled)
         flat = tf.reshape(feats, [-1, self.embedding.point_dim])
         flat_views = None if views is None else tf.reshape(views, [-1, self.embedding.view_dim])
-        rgb_logits, raw = self.mlp(flat, flat_views)
+        rgb, sigma = self._heads(flat, flat_views, noise_std, noise_seed)
+        return tf.reshape(rgb, tf.concat([shape[:2], [3]], 0)), tf.reshape(sigma, shape[:2])
+
+    def query(self, points, viewdirs=None, noise_std: float = 0.0,
+              noise_seed: Optional[tf.Tensor] = None):
+        """The field at flat points [N, 3] (already pooled: no pooling here), each with its
+        own view direction [N, 3] -> rgb [N, 3], sigma [N]."""
+        feats = self.embedding.point_encoding(tf.convert_to_tensor(points))
+        views = (self.embedding.view_encoding(tf.convert_to_tensor(viewdirs))
+                 if self.use_viewdirs else None)
+        return self._heads(feats, views, noise_std, noise_seed)
+
+    def density(self, points):
+        """sigma [N] at flat points [N, 3], without the view branch."""
+        raw = self.mlp.density_logit(self.embedding.point_encoding(tf.convert_to_tensor(points)))
+        return self._activate(tf.cast(raw[:, 0], tf.float32))
+
+    def _heads(self, feats, views, noise_std, noise_seed):
+        rgb_logits, raw = self.mlp(feats, views)
         raw = tf.cast(raw[:, 0], tf.float32)
         if noise_std > 0 and noise_seed is not None:
             raw += noise_std * tf.random.stateless_normal(tf.shape(raw), seed=noise_seed)
-        sigma = tf.nn.relu(raw) if self.density_activation == "relu" else tf.nn.softplus(raw)
-        rgb = tf.sigmoid(tf.cast(rgb_logits, tf.float32))
-        return tf.reshape(rgb, tf.concat([shape[:2], [3]], 0)), tf.reshape(sigma, shape[:2])
+        return tf.sigmoid(tf.cast(rgb_logits, tf.float32)), self._activate(raw)
+
+    def _activate(self, raw):
+        return tf.nn.relu(raw) if self.density_activation == "relu" else tf.nn.softplus(raw)
 
     def get_config(self):
         return {**super().get_config(), **self._arch}

@@ -17,10 +17,10 @@ import keras
 import numpy as np
 import tensorflow as tf
 
-from cheaper_nerf_tf import devices, metrics, pipeline, rays
+from cheaper_nerf_tf import devices, metrics, occupancy, pipeline, rays
 from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.datasets import Scene, load_scene
-from cheaper_nerf_tf.errors import TrainingDiverged, UserError
+from cheaper_nerf_tf.errors import ConfigError, TrainingDiverged, UserError
 from cheaper_nerf_tf.model import NeRFField
 
 Logger = Callable[[str], None]
@@ -41,6 +41,29 @@ def build_field(cfg: Config, stage: str, policy: str) -> NeRFField:
                       pool_factor=cfg.render.stage_pool_factor(stage),
                       density_activation=m.density_activation, dtype=policy, name=stage)
     return field.build_for(n)
+
+
+def scene_box(cfg: Config, scene: Scene) -> Optional[np.ndarray]:
+    """[2, 3] the box rays are clipped to and the grid covers: --aabb, else the scene's."""
+    if cfg.render.aabb:
+        return np.asarray(cfg.render.aabb, np.float32).reshape(2, 3)
+    return None if scene.aabb is None else np.asarray(scene.aabb, np.float32).reshape(2, 3)
+
+
+def build_grid(cfg: Config, scene: Scene) -> occupancy.OccupancyGrid:
+    """The occupancy grid of cheaper_occ, over the scene box.
+
+    Its threshold is on opacity over the coarse stage's pooled sample spacing,
+    (far - near) k / n_samples: the interval a kept sample stands for.
+    """
+    r = cfg.render
+    box = scene_box(cfg, scene)
+    if box is None:
+        raise ConfigError(f"--method={r.method} needs the scene's bounding box and "
+                          f"{scene.name} has none: pass --aabb=xmin,ymin,zmin,xmax,ymax,zmax")
+    step = (scene.far - scene.near) * r.stage_pool_factor("coarse") / r.n_samples
+    return occupancy.OccupancyGrid(box, r.occ_resolution, threshold=r.occ_threshold,
+                                   decay=r.occ_decay, step_size=step, name="grid")
 
 
 def make_optimizer(cfg: Config) -> keras.optimizers.Optimizer:
@@ -77,9 +100,16 @@ class Trainer:
             self.optimizer = make_optimizer(self.cfg)
             self.optimizer.build(self.trainable_variables)
             self.step = tf.Variable(0, dtype=tf.int64, trainable=False, name="step")
+            self.grid = build_grid(self.cfg, self.scene) if self.cfg.render.use_grid else None
+        self.aabb = scene_box(self.cfg, self.scene)
+        if self.cfg.render.clips_rays and self.aabb is None:
+            raise ConfigError(f"--ray_clip={self.cfg.render.ray_clip} needs a scene box and "
+                              f"{self.scene.name} has none: pass --aabb=... or --ray_clip=none")
         objects = {"step": self.step, "coarse": self.coarse, "optimizer": self.optimizer}
         if self.fine is not None:
             objects["fine"] = self.fine
+        if self.grid is not None:
+            objects["grid"] = self.grid
         self.checkpoint = tf.train.Checkpoint(**objects)
         ckpt_dir = os.path.join(self.run_dir, "checkpoints")
         if not self.is_chief:  # workers write to a throwaway folder (TF's convention)
@@ -88,6 +118,8 @@ class Trainer:
                                                   max_to_keep=self.cfg.train.keep_checkpoints)
         self._train_step = None
         self._render_fn = None
+        self._refresh_fns: Dict[bool, Callable] = {}
+        self.grid_points = 0  # density evaluations spent on grid refreshes
         self._batcher = None
         self._writer = None
         self.step_times: List[float] = []
@@ -154,7 +186,8 @@ class Trainer:
             with tf.GradientTape() as tape:
                 out = pipeline.render_rays(self.coarse, self.fine, batch, self.near, self.far,
                                            self.background, cfg.render, seed=seed,
-                                           noise_std=cfg.model.raw_noise_std)
+                                           noise_std=cfg.model.raw_noise_std,
+                                           grid=self.grid, aabb=self.aabb)
                 target = batch["rgb"]
                 losses = {s: tf.reduce_mean(tf.square(o["rgb"] - target))
                           for s, o in out.items()}
@@ -192,6 +225,31 @@ class Trainer:
 
         return tf.function(step_fn, reduce_retracing=True)
 
+    # --- occupancy grid ------------------------------------------------------------------
+    def grid_density(self, points: tf.Tensor) -> tf.Tensor:
+        """sigma [N] at points [N, 3]: the largest over the fields (each stage is pruned
+        by the same grid, so a cell is kept where any field sees matter)."""
+        sigmas = [f.density(points) for f in self.fields]
+        return sigmas[0] if len(sigmas) == 1 else tf.reduce_max(tf.stack(sigmas), 0)
+
+    def refresh_due(self, step: int) -> bool:
+        r = self.cfg.render
+        return (self.grid is not None and step >= r.occ_warmup
+                and (step - r.occ_warmup) % r.occ_update_every == 0)
+
+    def refresh_grid(self) -> Dict[str, float]:
+        """One grid refresh from the fields' density: every cell the first time, then a
+        random subset (--occ_update_fraction). Deterministic in (seed, step)."""
+        full = int(self.grid.refreshes.numpy()) == 0
+        if full not in self._refresh_fns:
+            fraction = 1.0 if full else self.cfg.render.occ_update_fraction
+            self._refresh_fns[full] = tf.function(
+                lambda seed: self.grid.refresh(self.grid_density, seed, fraction=fraction))
+        seed = tf.constant([self.cfg.train.seed, 1_000_003 + self.step_value], tf.int64)
+        out = {k: float(v) for k, v in self._refresh_fns[full](seed).items()}
+        self.grid_points += int(out["points"])
+        return out
+
     def _apply(self, grads, variables):
         self.optimizer.apply(grads, variables)
         return tf.no_op()
@@ -205,7 +263,8 @@ class Trainer:
             out = pipeline.render_rays(self.coarse, self.fine,
                                        {"origins": origins, "directions": directions,
                                         "viewdirs": viewdirs},
-                                       self.near, self.far, self.background, self.cfg.render)
+                                       self.near, self.far, self.background, self.cfg.render,
+                                       grid=self.grid, aabb=self.aabb)
             res = dict(pipeline.final(out))
             res["points"] = tf.add_n([tf.cast(o["points"], tf.int64) for o in out.values()])
             res["kept"] = tf.add_n([tf.cast(o["kept"], tf.int64) for o in out.values()])
@@ -285,6 +344,10 @@ class Trainer:
                 except StopIteration:
                     break
                 out = {k: float(v) for k, v in self._train_step(batch).items()}
+                if self.refresh_due(self.step_value):  # part of the step's cost
+                    out["occupied_fraction"] = self.refresh_grid()["occupied_fraction"]
+                elif self.grid is not None:
+                    out["occupied_fraction"] = float(self.grid.occupied_fraction())
                 dt = time.perf_counter() - t0
                 train_seconds += dt
                 self.step_times.append(dt)
@@ -307,10 +370,12 @@ class Trainer:
                 if self.cfg.render.use_mask and out["coarse_kept"] == 0:
                     self.all_masked_steps += 1
                     if self.all_masked_steps == 1 or self.all_masked_steps % 100 == 0:
-                        self.log(f"step {step}: the density mask dropped every coarse sample "
-                                 f"({self.all_masked_steps} such steps): sigma is 0 everywhere "
-                                 "on this batch, so the loss has no density gradient; if this "
-                                 "persists use --density_activation=softplus")
+                        why = (" (or the occupancy grid pruned them: see "
+                               "train/occupied_fraction)" if self.grid is not None else "")
+                        self.log(f"step {step}: the density mask dropped every coarse sample"
+                                 f"{why} ({self.all_masked_steps} such steps): sigma is 0 "
+                                 "everywhere on this batch, so the loss has no density "
+                                 "gradient; if this persists use --density_activation=softplus")
                 window_stats.append(out)
                 if step % t.log_every == 0 or step == end:
                     stats = self._log_window(writer, step, window_stats, window_t, window_steps)
@@ -324,7 +389,7 @@ class Trainer:
         writer.flush()
         stats.update(steps_run=self.step_value - start, train_seconds=train_seconds,
                      seconds=time.perf_counter() - t_begin, bad_steps=self.bad_steps,
-                     all_masked_steps=self.all_masked_steps)
+                     all_masked_steps=self.all_masked_steps, grid_points=self.grid_points)
         return stats
 
     def _make_batcher(self, batch_size: int) -> rays.RayBatcher:
@@ -365,7 +430,8 @@ class Trainer:
         sec_per_step = dt / max(n_steps, 1)
         lr = float(self.optimizer.learning_rate)
         with writer.as_default(step=step):
-            for k in ("loss", "psnr_coarse", "psnr_fine", "kept_fraction", "mlp_points"):
+            for k in ("loss", "psnr_coarse", "psnr_fine", "kept_fraction", "mlp_points",
+                      "occupied_fraction"):
                 if k in mean:
                     tf.summary.scalar(f"train/{k}", mean[k])
             tf.summary.scalar("train/lr", lr)
@@ -377,6 +443,9 @@ class Trainer:
         eta = (t.max_steps - step) * sec_per_step
         extra = (f" kept {mean['kept_fraction']:.3f}" if self.cfg.render.use_mask and mean
                  else "")
+        if self.grid is not None and mean:
+            extra += (f" MLP points {mean['mlp_points']:.0f} occupied "
+                      f"{mean['occupied_fraction']:.3f}")
         if mean:
             coarse = (f" (coarse {mean['psnr_coarse']:.2f})" if psnr_key == "psnr_fine" else "")
             self.log(f"step {step}/{t.max_steps} loss {mean['loss']:.5f} psnr "

@@ -136,6 +136,22 @@ class AnalyticScene:
             total += prim.density * tf.cast(self._contains(prim, points), points.dtype)
         return total
 
+    def box_occupancy(self, bounds) -> np.ndarray:
+        """Exactly whether each box [N, 2, 3] (lower, upper corner) overlaps a primitive,
+        i.e. holds points of non-zero density (an open overlap: touching is not enough)."""
+        bounds = np.asarray(bounds, np.float64)
+        lo, hi = bounds[:, 0], bounds[:, 1]
+        hit = np.zeros(len(bounds), bool)
+        for prim in self.primitives:
+            c = np.asarray(prim.center)
+            if prim.kind == "sphere":
+                nearest = np.clip(c, lo, hi)
+                hit |= np.sum((nearest - c) ** 2, -1) < prim.size[0] ** 2
+            else:
+                half = np.asarray(prim.size)
+                hit |= np.all((lo < c + half) & (hi > c - half), -1)
+        return hit
+
     # --- exact rendering --------------------------------------------------------------
     def render_exact(self, origins, directions, near, far) -> Dict[str, tf.Tensor]:
         """Closed-form volume rendering of rays [R, 3] over [near, far] (float64).

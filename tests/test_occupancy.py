@@ -1,0 +1,198 @@
+"""The occupancy grid (cheaper_occ): exact where it should be, empty-safe, checkpointed."""
+
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from cheaper_nerf_tf import occupancy, pipeline, rays
+from cheaper_nerf_tf.config import Config, DataConfig, ModelConfig, RenderConfig, TrainConfig
+from cheaper_nerf_tf.datasets import procedural
+from cheaper_nerf_tf.errors import ConfigError
+from cheaper_nerf_tf.flags import config_from_flagfile
+from cheaper_nerf_tf.model import NeRFField
+from cheaper_nerf_tf.train_lib import Trainer
+
+SCENE = procedural.AnalyticScene()
+
+
+def exact_grid(resolution=32):
+    grid = occupancy.OccupancyGrid(procedural.AABB, resolution, threshold=0.0)
+    grid.set_occupied(SCENE.box_occupancy(grid.cell_bounds().numpy()))
+    return grid
+
+
+def view_rays(size=24, pose_seed=3):
+    focal = 0.5 * size / np.tan(0.5 * procedural.CAMERA_ANGLE_X)
+    c2w = procedural.camera_poses(1, seed=pose_seed, random=False)[0]
+    o, d = rays.image_rays(size, size, focal, c2w)
+    o, d = tf.reshape(o, [-1, 3]), tf.reshape(d, [-1, 3])
+    return {"origins": o, "directions": d, "viewdirs": tf.math.l2_normalize(d, -1)}
+
+
+def test_cell_index_and_cell_points_are_inverse():
+    grid = occupancy.OccupancyGrid([[-1, -2, 0], [1, 2, 3]], 8)
+    cells = tf.range(grid.num_cells)
+    jitter = tf.random.stateless_uniform([grid.num_cells, 3], [0, 1], 0.01, 0.99)
+    idx, inside = grid.cell_index(grid.cell_points(cells, jitter))
+    np.testing.assert_array_equal(idx.numpy(), cells.numpy())
+    assert inside.numpy().all()
+    corners = tf.constant([[-1, -2, 0], [1, 2, 3], [1.01, 0, 1], [0, 0, -0.01]], tf.float32)
+    idx, inside = grid.cell_index(corners)
+    np.testing.assert_array_equal(inside.numpy(), [True, True, False, False])
+    assert idx.numpy()[1] == grid.num_cells - 1  # the upper corner belongs to the last cell
+
+
+def test_grid_refreshed_from_the_analytic_density_keeps_every_occupied_cell():
+    """The refresh code of training, run on the true density, misses no cell that holds
+    matter (exact box-primitive overlap), while pruning most of the box."""
+    grid = occupancy.OccupancyGrid(procedural.AABB, 32, threshold=0.0, step_size=0.25)
+    stats = grid.refresh(SCENE.density, tf.constant([0, 7]), samples_per_cell=8, dilation=1)
+    truth = SCENE.box_occupancy(grid.cell_bounds().numpy())
+    bits = grid.occupied.numpy()
+    assert truth.any() and not (truth & ~bits).any(), "a cell with matter was pruned"
+    assert bits.mean() < 0.25 and truth.mean() < bits.mean()
+    assert int(stats["points"]) == 8 * grid.num_cells
+    assert int(grid.refreshes.numpy()) == 1
+
+
+def test_partial_refresh_decays_and_visits_random_and_occupied_cells():
+    grid = occupancy.OccupancyGrid([[0, 0, 0], [1, 1, 1]], 4, threshold=0.5, decay=0.5)
+    grid.refresh(lambda p: tf.ones(tf.shape(p)[:1]), tf.constant([0, 1]))
+    assert grid.occupied.numpy().all()
+    np.testing.assert_allclose(grid.estimate.numpy(), 1.0)
+    stats = grid.refresh(lambda p: tf.zeros(tf.shape(p)[:1]), tf.constant([0, 2]),
+                         fraction=0.25)
+    est = grid.estimate.numpy()
+    assert int(stats["points"]) == 2 * 16  # 16 random cells and 16 occupied ones
+    assert set(np.unique(est)) <= {0.5, 1.0} and (est == 0.5).any()
+    # visited cells decayed to 0.5, at the threshold (min(mean, 0.5) = 0.5): empty
+    np.testing.assert_array_equal(grid.occupied.numpy(), est > 0.5)
+
+
+@pytest.mark.parametrize("pool", [1, 4])
+def test_pruned_rendering_equals_dense_rendering_where_the_grid_is_exact(pool):
+    batch = view_rays()
+    field = pipeline.PooledField(SCENE.field, pool)
+    common = dict(n_samples=128, pool_factor=pool, perturb=False, ray_clip="none")
+    dense_cfg = RenderConfig(method="cheaper", **common)  # the mask is exact: dense
+    occ_cfg = RenderConfig(method="cheaper_occ", early_stop=0.0, **common)
+    bg = tf.constant([1.0, 1.0, 1.0])
+    dense = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, dense_cfg)["coarse"]
+    pruned = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, occ_cfg,
+                                  grid=exact_grid())["coarse"]
+    for key in ("rgb", "depth", "acc"):
+        np.testing.assert_allclose(pruned[key].numpy(), dense[key].numpy(), atol=1e-5,
+                                   err_msg=key)
+    assert int(pruned["points"]) < 0.5 * int(dense["points"])
+    assert int(pruned["kept"]) == int(dense["kept"])
+
+    # clipping to the box and stopping opaque rays early change the result by < 1e-3
+    stop_cfg = RenderConfig(method="cheaper_occ", early_stop=1e-4, march_segments=4,
+                            **{**common, "ray_clip": "aabb"})
+    clipped_dense_cfg = RenderConfig(method=dense_cfg.method, **{**common, "ray_clip": "aabb"})
+    ref = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, clipped_dense_cfg,
+                               aabb=procedural.AABB)["coarse"]
+    fast = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, stop_cfg,
+                                grid=exact_grid(), aabb=procedural.AABB)["coarse"]
+    np.testing.assert_allclose(fast["rgb"].numpy(), ref["rgb"].numpy(), atol=1e-3)
+    assert int(fast["points"]) < int(pruned["points"])
+
+
+def test_an_all_empty_grid_renders_the_background_with_a_network():
+    field = NeRFField(depth=2, width=16, skips=(), multires=2, multires_views=1,
+                      pool_factor=4).build_for(16)
+    grid = occupancy.OccupancyGrid(procedural.AABB, 8)
+    grid.set_occupied(np.zeros(grid.num_cells, bool))
+    cfg = RenderConfig(method="cheaper_occ", n_samples=16, n_importance=8)
+    batch = view_rays(size=8)
+    bg = tf.constant([0.2, 0.4, 0.6])
+    with tf.GradientTape() as tape:
+        out = pipeline.render_rays(field, field, batch, 2.0, 6.0, bg, cfg,
+                                   seed=tf.constant([1, 2]), grid=grid, aabb=procedural.AABB)
+        loss = tf.reduce_mean(out["fine"]["rgb"])
+    grads = tape.gradient(loss, field.trainable_variables)
+    for stage in ("coarse", "fine"):
+        o = out[stage]
+        np.testing.assert_allclose(o["rgb"].numpy(), np.tile(bg.numpy(), (64, 1)), atol=1e-6)
+        assert float(tf.reduce_max(o["acc"])) == 0.0 and int(o["points"]) == 0
+        assert np.isfinite(o["depth"].numpy()).all() and np.isfinite(o["disp"].numpy()).all()
+    assert all(g is None or np.isfinite(g.numpy()).all() for g in grads)
+
+
+def test_flat_query_and_density_match_the_pooled_field_call():
+    field = NeRFField(depth=3, width=32, skips=(1,), multires=3, multires_views=2,
+                      pool_factor=4).build_for(8)
+    pts = tf.random.stateless_normal([5, 8, 3], [0, 3])
+    views = tf.math.l2_normalize(tf.random.stateless_normal([5, 3], [0, 4]), -1)
+    rgb, sigma = field(pts, views)
+    pooled = tf.reshape(tf.reduce_mean(tf.reshape(pts, [5, 2, 4, 3]), 2), [-1, 3])
+    q_rgb, q_sigma = field.query(pooled, tf.repeat(views, 2, axis=0))
+    np.testing.assert_allclose(q_rgb.numpy(), tf.reshape(rgb, [-1, 3]).numpy(), atol=1e-6)
+    np.testing.assert_allclose(q_sigma.numpy(), tf.reshape(sigma, [-1]).numpy(), atol=1e-5)
+    np.testing.assert_allclose(field.density(pooled).numpy(), q_sigma.numpy(), atol=1e-5)
+
+
+def test_clip_to_box_matches_brute_force():
+    rng = np.random.default_rng(0)
+    o = rng.normal(0, 3, (200, 3)).astype(np.float32)
+    d = rng.normal(0, 1, (200, 3)).astype(np.float32)
+    d[:10, 0] = 0.0  # parallel to a slab
+    near, far = np.zeros(200, np.float32), np.full(200, 8.0, np.float32)
+    lo, hi = (x.numpy() for x in occupancy.clip_to_box(o, d, near, far, procedural.AABB))
+    t = np.linspace(0, 8, 8001)
+    pts = o[:, None] + d[:, None] * t[None, :, None]
+    inside = np.all(np.abs(pts) <= 1.5, -1)
+    for i in range(200):
+        if inside[i].any():
+            assert lo[i] == pytest.approx(t[inside[i]].min(), abs=2e-3)
+            assert hi[i] == pytest.approx(t[inside[i]].max(), abs=2e-3)
+        else:
+            assert lo[i] == hi[i] == far[i]
+
+
+def occ_config(data_dir, run_dir, **train):
+    t = dict(run_dir=str(run_dir), batch_size=64, max_steps=4, log_every=1, image_every=0,
+             ckpt_every=1)
+    t.update(train)
+    return Config(data=DataConfig(scene="embedded", data_dir=data_dir, procedural_size=16),
+                  model=ModelConfig(netdepth=2, netwidth=16, skips=(), multires=4,
+                                    multires_views=2),
+                  render=RenderConfig(method="cheaper_occ", n_samples=16, chunk=256,
+                                      occ_resolution=16, occ_warmup=1, occ_update_every=1,
+                                      occ_update_fraction=0.25),
+                  train=TrainConfig(**t))
+
+
+@pytest.mark.slow
+def test_grid_state_is_checkpointed_and_a_resumed_run_equals_a_straight_one(
+        tiny_embedded, tmp_path):
+    straight = Trainer(occ_config(tiny_embedded, tmp_path / "a"), log=lambda s: None)
+    stats = straight.train()
+    assert int(straight.grid.refreshes.numpy()) == 4 and stats["grid_points"] > 0
+    assert stats["mlp_points"] < 64 * 16  # the grid pruned samples before the MLP
+    first = Trainer(occ_config(tiny_embedded, tmp_path / "b", max_steps=2), log=lambda s: None)
+    first.train()
+    second = Trainer(occ_config(tiny_embedded, tmp_path / "b"), log=lambda s: None)
+    assert second.restore() == 2
+    np.testing.assert_array_equal(second.grid.occupied.numpy(), first.grid.occupied.numpy())
+    np.testing.assert_array_equal(second.grid.estimate.numpy(), first.grid.estimate.numpy())
+    assert int(second.grid.refreshes.numpy()) == 2
+    second.train()
+    np.testing.assert_array_equal(second.grid.occupied.numpy(), straight.grid.occupied.numpy())
+    for a, b in zip(straight.trainable_variables, second.trainable_variables):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-5, atol=1e-6)
+    res = second.evaluate("test", with_lpips=False, write=False)
+    assert np.isfinite(res["psnr"]) and res["mlp_points_per_image"] < 16 * 16 * 16
+
+
+def test_cheaper_occ_config_errors_are_one_line():
+    with pytest.raises(ConfigError, match="aabb"):
+        config_from_flagfile("experiments/configs/lego.flags", ["--aabb=1,2,3"])
+    with pytest.raises(ConfigError, match="aabb"):
+        config_from_flagfile("experiments/configs/lego.flags", ["--aabb=a,b,c,d,e,f"])
+    with pytest.raises(ConfigError, match="occ_resolution"):
+        config_from_flagfile("experiments/configs/lego.flags", ["--occ_resolution=0"])
+    cfg = config_from_flagfile("experiments/configs/lego.flags", ["--method=cheaper_occ"])
+    assert cfg.render.use_grid and cfg.render.use_mask and cfg.render.clips_rays
+    assert cfg.render.stage_pool_factor("coarse") == 4
+    assert not cfg.replace(render={"method": "cheaper"}).render.clips_rays
