@@ -1,9 +1,11 @@
 """make benchmark: Cheaper-NeRF against vanilla NeRF, error against run time.
 
-Three runs train from scratch on one scene with one seed, data and step budget:
+Four runs train from scratch on one scene with one seed, data and step budget:
   vanilla             NeRF, S samples per ray
   cheaper             Cheaper-NeRF: S samples pooled by k (S/k MLP points), density mask
   vanilla_equal_cost  NeRF with S/k samples: the same MLP points per step as cheaper
+  cheaper_occ         Cheaper-NeRF plus an occupancy grid and rays clipped to the scene
+                      box: the MLP runs only on pooled points in occupied cells
 They train in rounds of --eval_every steps, in turn (the order rotates each round), so
 that a machine's changing load falls on all of them alike; after each round each is
 scored on a fixed subset of the test split (evaluation time is not training time).
@@ -33,7 +35,10 @@ from absl import app, flags  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHARED_LEGO = os.path.join(ROOT, "..", "shared", "data", "nerf_synthetic", "lego_100")
-METHODS = ("vanilla", "cheaper", "vanilla_equal_cost")
+METHODS = ("vanilla", "cheaper", "vanilla_equal_cost", "cheaper_occ")
+# the --method each benchmark run trains with
+TRAIN_METHOD = {"vanilla": "vanilla", "vanilla_equal_cost": "vanilla", "cheaper": "cheaper",
+                "cheaper_occ": "cheaper_occ"}
 
 flags.DEFINE_string("scene", "", "Scene (a flagfile in experiments/configs); default lego on "
                     "../shared/data/nerf_synthetic/lego_100 when present, else embedded.")
@@ -71,7 +76,7 @@ def default_scene() -> tuple:
 
 def run_overrides(scene: str, data_dir: str, run_root: str, method: str) -> List[str]:
     """The flags of one run, applied after the scene's flagfile."""
-    base = ["--method=" + ("vanilla" if method.startswith("vanilla") else "cheaper"),
+    base = ["--method=" + TRAIN_METHOD[method],
             f"--max_steps={FLAGS.steps}", f"--run_dir={os.path.join(run_root, method)}",
             f"--seed={FLAGS.seed}", "--image_every=0", "--ckpt_every=0",
             f"--log_every={max(FLAGS.eval_every, 1)}", f"--precision={FLAGS.precision}"]
@@ -82,7 +87,8 @@ def run_overrides(scene: str, data_dir: str, run_root: str, method: str) -> List
         base += ["--procedural_size=100", "--netwidth=256", "--lrate=5e-4"]
     if FLAGS.quick:
         base += ["--procedural_size=32", "--netdepth=2", "--netwidth=32", "--n_samples=16",
-                 "--batch_size=128", "--multires=4", "--multires_views=2", "--chunk=1024"]
+                 "--batch_size=128", "--multires=4", "--multires_views=2", "--chunk=1024",
+                 "--occ_resolution=16", "--occ_warmup=5", "--occ_update_every=5"]
     base += [f"--{x.lstrip('-')}" for x in FLAGS.extra]
     return base
 
@@ -175,7 +181,8 @@ def compare(scene: str, data_dir: str, run_root: str, methods: List[str]) -> Dic
             last_images[m] = res["images"][0]
             run["curve"].append({"step": stop, "seconds": run["train_seconds"],
                                  "psnr": res["psnr"], "ssim": res["ssim"],
-                                 "lpips_vgg": res["lpips_vgg"]})
+                                 "lpips_vgg": res["lpips_vgg"],
+                                 "mlp_points": stats.get("mlp_points", float("nan"))})
             log(f"[{m}] step {stop}: {run['train_seconds']:.1f} s training, test PSNR "
                 f"{res['psnr']:.2f}, SSIM {res['ssim']:.4f}, LPIPS {res['lpips_vgg']:.4f}")
     out = []
@@ -188,7 +195,10 @@ def compare(scene: str, data_dir: str, run_root: str, methods: List[str]) -> Dic
                    final={k: run["curve"][-1][k] for k in ("psnr", "ssim", "lpips_vgg")},
                    n_samples=t.cfg.render.n_samples,
                    pool_factor=t.cfg.render.stage_pool_factor("coarse"),
-                   all_masked_steps=t.all_masked_steps, bad_steps=t.bad_steps)
+                   all_masked_steps=t.all_masked_steps, bad_steps=t.bad_steps,
+                   grid_points_per_step=t.grid_points / max(t.step_value, 1),
+                   occupied_fraction=(None if t.grid is None
+                                      else float(t.grid.occupied_fraction())))
         out.append(run)
     target = first.images[first.splits["test"][eval_pos[0]]]
     return {"runs": out, "eval_indices": [int(p) for p in eval_pos],
@@ -196,11 +206,12 @@ def compare(scene: str, data_dir: str, run_root: str, methods: List[str]) -> Dic
             "config": {m: trainers[m].cfg.to_dict() for m in methods}}
 
 
-def ratios(runs: List[Dict]) -> Dict:
+def ratios(runs: List[Dict], method: str = "cheaper") -> Dict:
+    """method against vanilla: time ratios, PSNR difference, time to vanilla's PSNR."""
     by = {r["method"]: r for r in runs}
-    if "vanilla" not in by or "cheaper" not in by:
+    if "vanilla" not in by or method not in by:
         return {}
-    v, c = by["vanilla"], by["cheaper"]
+    v, c = by["vanilla"], by[method]
     goal = v["final"]["psnr"]
     reach = next((p["seconds"] for p in c["curve"] if p["psnr"] >= goal), None)
     return {"seconds_per_step": c["seconds_per_step"] / v["seconds_per_step"],
@@ -267,14 +278,21 @@ def write_plots(out_dir: str, report: Dict, cmp: Dict) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    fig, axes = plt.subplots(1, 4, figsize=(20, 4.2))
     for run in report["runs"]:
         secs = [max(p["seconds"], 1e-3) for p in run["curve"]]
         for ax, key, fn in ((axes[0], "psnr", lambda x: x), (axes[1], "ssim", lambda x: 1 - x),
                             (axes[2], "lpips_vgg", lambda x: x)):
             ax.plot(secs, [fn(p[key]) for p in run["curve"]], "o-", label=run["method"])
-    for ax, label in zip(axes, ("test PSNR (dB), higher is better", "1 - SSIM",
-                                "LPIPS (VGG)")):
+        axes[3].plot([p["step"] for p in run["curve"]],
+                     [p.get("mlp_points", float("nan")) for p in run["curve"]], "o-",
+                     label=run["method"])
+    axes[3].set_xlabel("training step")
+    axes[3].set_ylabel("MLP points per step (log)")
+    axes[3].set_yscale("log")
+    axes[3].grid(True, which="both", alpha=0.3)
+    for ax, label in zip(axes[:3], ("test PSNR (dB), higher is better", "1 - SSIM",
+                                    "LPIPS (VGG)")):
         ax.set_xscale("log")
         ax.set_xlabel("training seconds (log)")
         ax.set_ylabel(label)
@@ -338,16 +356,28 @@ def write_markdown(out_dir: str, report: Dict) -> None:
     if report.get("memory_command"):
         lines += ["Peak memory re-measured (per method, in a fresh process) with:", "",
                   f"    {report['memory_command']}", ""]
-    lines += ["| method | samples/ray | MLP points/step | s/step | training s | PSNR | SSIM | "
-              "LPIPS (VGG) | kept by mask | peak MB |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+    lines += ["| method | samples/ray | MLP points/step | grid refresh points/step | s/step | "
+              "training s | PSNR | SSIM | LPIPS (VGG) | kept by mask | peak MB |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in report["runs"]:
         f = r["final"]
+        grid = r.get("grid_points_per_step", 0.0)
         lines.append(f"| {r['method']} | {r['n_samples']} (k={r['pool_factor']}) | "
-                     f"{r['mlp_points_per_step']:.0f} | {r['seconds_per_step']:.3f} | "
+                     f"{r['mlp_points_per_step']:.0f} | {grid:.0f} | "
+                     f"{r['seconds_per_step']:.3f} | "
                      f"{r['train_seconds']:.0f} | {f['psnr']:.2f} | {f['ssim']:.4f} | "
                      f"{f['lpips_vgg']:.4f} | {r['kept_fraction']:.3f} | "
                      f"{r['peak_memory_mb']:.0f} |")
+    if any(r.get("occupied_fraction") is not None for r in report["runs"]):
+        lines += ["", "MLP points per step (mean over the last logging window) by step; "
+                  "occupied fraction of the grid at the end:", "",
+                  "| method | " + " | ".join(str(p["step"]) for p in report["runs"][0]["curve"])
+                  + " | occupied |", "|---|" + "---|" * (len(report["runs"][0]["curve"]) + 1)]
+        for r in report["runs"]:
+            occ = r.get("occupied_fraction")
+            lines.append(f"| {r['method']} | " + " | ".join(
+                f"{p.get('mlp_points', float('nan')):.0f}" for p in r["curve"])
+                + f" | {'-' if occ is None else f'{occ:.3f}'} |")
     steps = [p["step"] for p in report["runs"][0]["curve"]]
     lines += ["", "Test PSNR (dB) by step:", "",
               "| method | " + " | ".join(str(s) for s in steps) + " |",
@@ -355,10 +385,11 @@ def write_markdown(out_dir: str, report: Dict) -> None:
     for r in report["runs"]:
         lines.append(f"| {r['method']} | " + " | ".join(f"{p['psnr']:.2f}" for p in r["curve"])
                      + " |")
-    if report["ratios"]:
-        q = report["ratios"]
+    by_method = report.get("ratios_by_method") or (
+        {"cheaper": report["ratios"]} if report["ratios"] else {})
+    for method, q in by_method.items():
         reach = q["seconds_to_vanilla_final_psnr"]
-        lines += ["", "Cheaper-NeRF against vanilla NeRF:", "",
+        lines += ["", f"{method} against vanilla NeRF:", "",
                   f"- seconds per step: {q['seconds_per_step']:.3f}x",
                   f"- training seconds: {q['train_seconds']:.3f}x",
                   f"- PSNR difference: {q['psnr_delta_db']:+.2f} dB",
@@ -446,7 +477,9 @@ def main(argv):
                          "netdepth": first_cfg["model"]["netdepth"],
                          "netwidth": first_cfg["model"]["netwidth"],
                          "image_size": None, "runs": cmp["config"]},
-              "runs": cmp["runs"], "ratios": ratios(cmp["runs"])}
+              "runs": cmp["runs"], "ratios": ratios(cmp["runs"]),
+              "ratios_by_method": {m: ratios(cmp["runs"], m) for m in FLAGS.methods
+                                   if m != "vanilla" and ratios(cmp["runs"], m)}}
     report["config"]["image_size"] = list(cmp["target"].shape[:2])
     if FLAGS.render_study:
         report["render_study"] = render_study(FLAGS.quick)

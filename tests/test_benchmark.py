@@ -23,18 +23,24 @@ def test_benchmark_quick_writes_results_with_the_schema(tmp_path):
     report = json.loads((out / "benchmark.json").read_text())
     assert {"scene", "device", "tensorflow", "command", "config", "runs", "ratios",
             "render_study"} <= set(report)
-    assert [r["method"] for r in report["runs"]] == ["vanilla", "cheaper", "vanilla_equal_cost"]
+    assert [r["method"] for r in report["runs"]] == ["vanilla", "cheaper", "vanilla_equal_cost",
+                                                     "cheaper_occ"]
     for run in report["runs"]:
         assert {"steps", "train_seconds", "seconds_per_step", "mlp_points_per_step",
                 "kept_fraction", "peak_memory_mb", "final", "curve"} <= set(run)
         assert set(run["final"]) == {"psnr", "ssim", "lpips_vgg"}
         assert [p["step"] for p in run["curve"]] == [10, 20]
         for point in run["curve"]:
-            assert set(point) == {"step", "seconds", "psnr", "ssim", "lpips_vgg"}
+            assert set(point) == {"step", "seconds", "psnr", "ssim", "lpips_vgg", "mlp_points"}
         assert run["curve"][0]["seconds"] <= run["curve"][1]["seconds"] == run["train_seconds"]
         assert 0 < run["kept_fraction"] <= 1 and run["peak_memory_mb"] > 0
-    v, c, e = report["runs"]
+    v, c, e, o = report["runs"]
     assert c["mlp_points_per_step"] == v["mlp_points_per_step"] / 4 == e["mlp_points_per_step"]
+    # the grid (refreshed from step 5 on) prunes pooled points before the MLP
+    assert o["mlp_points_per_step"] < c["mlp_points_per_step"] and o["grid_points_per_step"] > 0
+    assert 0 < o["occupied_fraction"] <= 1 and v["occupied_fraction"] is None
+    assert set(report["ratios_by_method"]) == {"cheaper", "vanilla_equal_cost", "cheaper_occ"}
+    assert report["ratios_by_method"]["cheaper"] == report["ratios"]
     assert set(report["ratios"]) == {"seconds_per_step", "train_seconds", "psnr_delta_db",
                                      "seconds_to_vanilla_final_psnr"}
     assert report["ratios"]["psnr_delta_db"] == pytest.approx(
@@ -48,3 +54,4 @@ def test_benchmark_quick_writes_results_with_the_schema(tmp_path):
     assert "python -m experiments.benchmark" in report["command"]
     md = (out / "benchmark.md").read_text()
     assert "vanilla_equal_cost" in md and report["command"] in md
+    assert "cheaper_occ against vanilla NeRF" in md

@@ -11,6 +11,7 @@ from cheaper_nerf_tf.errors import ConfigError
 from cheaper_nerf_tf.flags import config_from_flagfile
 from cheaper_nerf_tf.model import NeRFField
 from cheaper_nerf_tf.train_lib import Trainer
+from conftest import FERN, shared_scene
 
 SCENE = procedural.AnalyticScene()
 
@@ -196,3 +197,17 @@ def test_cheaper_occ_config_errors_are_one_line():
     assert cfg.render.use_grid and cfg.render.use_mask and cfg.render.clips_rays
     assert cfg.render.stage_pool_factor("coarse") == 4
     assert not cfg.replace(render={"method": "cheaper"}).render.clips_rays
+
+
+@pytest.mark.slow
+def test_cheaper_occ_trains_on_forward_facing_llff_in_ndc(tmp_path):
+    cfg = config_from_flagfile("experiments/configs/fern.flags", [
+        f"--data_dir={shared_scene(FERN)}", "--method=cheaper_occ", "--max_steps=3",
+        f"--run_dir={tmp_path}", "--netdepth=2", "--netwidth=16", "--multires=4",
+        "--batch_size=128", "--occ_warmup=1", "--occ_update_every=1",
+        "--occ_resolution=16", "--image_every=0", "--ckpt_every=0"])
+    trainer = Trainer(cfg, log=lambda s: None)
+    np.testing.assert_array_equal(trainer.aabb, [[-1.5, -1.5, -1], [1.5, 1.5, 1]])
+    stats = trainer.train()
+    assert np.isfinite(stats["loss"]) and int(trainer.grid.refreshes.numpy()) == 3
+    assert 0 < float(trainer.grid.occupied_fraction()) <= 1

@@ -10,6 +10,7 @@ from cheaper_nerf_tf.datasets.base import Scene, read_image, require_dir, requir
 from cheaper_nerf_tf.errors import DataError
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+NDC_AABB = np.array([[-1.5, -1.5, -1.0], [1.5, 1.5, 1.0]], np.float32)
 
 
 def _normalize(v: np.ndarray) -> np.ndarray:
@@ -153,9 +154,13 @@ def load_llff(root: str, *, factor: int = 8, llffhold: int = 8, do_spherify: boo
     train = np.array([i for i in range(n) if i not in set(test)])
     use_ndc = ndc and not do_spherify
     near, far = (0.0, 1.0) if use_ndc else (float(bounds.min() * 0.9), float(bounds.max()))
+    # In NDC the reference camera's frustum is [-1, 1]^3; the other training cameras' rays
+    # reach a little past its sides, hence the margin in x and y. Without NDC (spherify)
+    # the content's extent is not known: cheaper_occ then asks for --aabb.
+    aabb = NDC_AABB if use_ndc else None
     return Scene(images=images, poses=_to_44(poses34).astype(np.float32), height=int(h),
                  width=int(w), focal=focal, near=near, far=far,
                  splits={"train": train, "val": test, "test": test},
                  background=np.zeros(3, np.float32),
                  name=name or os.path.basename(os.path.normpath(root)), ndc=use_ndc,
-                 render_poses=render_poses.astype(np.float32))
+                 render_poses=render_poses.astype(np.float32), aabb=aabb)
