@@ -19,7 +19,7 @@ BENCH_ARGS = $(if $(filter command line environment,$(origin SCENE)),--scene=$(S
 .PHONY: help install train eval render benchmark benchmark-quick tensorboard test lint clean check-scene
 
 help:  ## list the targets
-	@echo "make train [SCENE=embedded|lego|drums|fern|...] [METHOD=vanilla|cheaper] [DATA_DIR=...] [ARGS='--max_steps=2000']"
+	@echo "make train [SCENE=embedded|lego|drums|fern|...] [METHOD=vanilla|cheaper|cheaper_occ] [DATA_DIR=...] [ARGS='--max_steps=2000']"
 	@echo "make eval | make render   (same variables: the run's latest checkpoint)"
 	@echo "make benchmark [SCENE=...] [STEPS=1000]   vanilla vs Cheaper-NeRF, error against time"
 	@echo "make benchmark-quick      the same pipeline in under 2 minutes"

@@ -237,6 +237,15 @@ class Trainer:
         return (self.grid is not None and step >= r.occ_warmup
                 and (step - r.occ_warmup) % r.occ_update_every == 0)
 
+    def refreshes_due(self, step: int) -> int:
+        """How many refreshes a run has made by the end of step `step`."""
+        r = self.cfg.render
+        if self.grid is None or step < r.occ_warmup or step == 0:
+            return 0
+        first = max(r.occ_warmup, 1)
+        first += (-(first - r.occ_warmup)) % r.occ_update_every  # the first due step
+        return 0 if step < first else 1 + (step - first) // r.occ_update_every
+
     def refresh_grid(self) -> Dict[str, float]:
         """One grid refresh from the fields' density: every cell the first time, then a
         random subset (--occ_update_fraction). Deterministic in (seed, step)."""
@@ -316,6 +325,8 @@ class Trainer:
         t = self.cfg.train
         end = t.max_steps if until is None else min(until, t.max_steps)
         start = self.restore() if self.step_value == 0 else self.step_value
+        if self.grid is not None and int(self.grid.refreshes.numpy()) < self.refreshes_due(start):
+            self.refresh_grid()  # a run stopped between its step and that step's refresh
         self.write_config()
         s = self.scene
         if start >= end:

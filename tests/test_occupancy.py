@@ -211,3 +211,15 @@ def test_cheaper_occ_trains_on_forward_facing_llff_in_ndc(tmp_path):
     stats = trainer.train()
     assert np.isfinite(stats["loss"]) and int(trainer.grid.refreshes.numpy()) == 3
     assert 0 < float(trainer.grid.occupied_fraction()) <= 1
+
+
+@pytest.mark.parametrize("warmup,every", [(0, 16), (1, 1), (200, 16), (3, 4)])
+def test_refreshes_due_counts_the_refresh_steps(warmup, every):
+    """The count a resumed run checks its grid against (a run killed between a step and
+    its refresh makes that refresh on resume)."""
+    cfg = Config(render=RenderConfig(method="cheaper_occ", occ_warmup=warmup,
+                                     occ_update_every=every))
+    fake = type("FakeTrainer", (), {"grid": object(), "cfg": cfg})()
+    due = [Trainer.refresh_due(fake, s) for s in range(1, 260)]
+    for step in range(260):
+        assert Trainer.refreshes_due(fake, step) == sum(due[:step])
