@@ -369,8 +369,8 @@ def write_markdown(out_dir: str, report: Dict) -> None:
                      f"{f['lpips_vgg']:.4f} | {r['kept_fraction']:.3f} | "
                      f"{r['peak_memory_mb']:.0f} |")
     if any(r.get("occupied_fraction") is not None for r in report["runs"]):
-        lines += ["", "MLP points per step (mean over the last logging window) by step; "
-                  "occupied fraction of the grid at the end:", "",
+        lines += ["", "MLP points per step (mean over the steps since the previous "
+                  "evaluation) by step; occupied fraction of the grid at the end:", "",
                   "| method | " + " | ".join(str(p["step"]) for p in report["runs"][0]["curve"])
                   + " | occupied |", "|---|" + "---|" * (len(report["runs"][0]["curve"]) + 1)]
         for r in report["runs"]:

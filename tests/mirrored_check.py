@@ -35,7 +35,10 @@ def main(method: str) -> None:
                               skips=(), multires=4, multires_views=2),
             # deterministic sampling: each replica draws its own jitter, a single device
             # another, so only without jitter can the two steps agree exactly
-            render=RenderConfig(method=method, n_samples=16, n_importance=8, perturb=False),
+            render=RenderConfig(method=method, n_samples=16, n_importance=8, perturb=False,
+                                # cheaper_occ: the grid is refreshed after every step
+                                # from step 1 on (the compared step is before any pruning)
+                                occ_resolution=8, occ_warmup=1, occ_update_every=1),
             train=TrainConfig(run_dir=os.path.join(tmp, strategy), batch_size=64,
                               max_steps=1, strategy=strategy))
         trainer = Trainer(cfg, log=lambda s: None)
@@ -69,7 +72,9 @@ def main(method: str) -> None:
                       "loss_mirrored": m["loss"], "init_diff": init_diff,
                       "weight_diff": weight_diff, "update_size": moved,
                       "train_steps": run.step_value, "train_loss": stats["loss"],
-                      "checkpoint": run.manager.latest_checkpoint}))
+                      "checkpoint": run.manager.latest_checkpoint,
+                      "grid_refreshes": (None if run.grid is None
+                                         else int(run.grid.refreshes.numpy()))}))
 
 
 def trainer_batch(trainer):

@@ -120,6 +120,28 @@ def test_an_all_empty_grid_renders_the_background_with_a_network():
     assert all(g is None or np.isfinite(g.numpy()).all() for g in grads)
 
 
+def test_rays_that_miss_the_box_cost_no_field_evaluation():
+    calls = []
+
+    def field(points, viewdirs):
+        calls.append(int(points.shape[0]))
+        return SCENE.field(points, viewdirs)
+
+    grid = occupancy.OccupancyGrid(procedural.AABB, 8)  # all cells occupied
+    o = tf.constant([[0.0, 3.0, 4.0], [5.0, 0.0, 0.0], [0.0, 0.0, 4.0]])
+    d = tf.math.l2_normalize(tf.constant([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0],
+                                          [0.0, 0.0, -1.0]]), -1)
+    batch = {"origins": o, "directions": d, "viewdirs": d}
+    cfg = RenderConfig(method="cheaper_occ", n_samples=32, perturb=False, early_stop=0.0)
+    out = pipeline.render_rays(field, None, batch, 2.0, 6.0, tf.ones(3), cfg, grid=grid,
+                               aabb=procedural.AABB)["coarse"]
+    # only the third ray (down the z axis, through the box) reaches the field, with all
+    # but its last sample, which sits on the clipped far bound (an interval of length 0)
+    assert int(out["points"]) == 31 and sum(calls) == 31
+    np.testing.assert_allclose(out["rgb"].numpy()[:2], 1.0)
+    assert float(out["acc"][2]) > 0.9
+
+
 def test_flat_query_and_density_match_the_pooled_field_call():
     field = NeRFField(depth=3, width=32, skips=(1,), multires=3, multires_views=2,
                       pool_factor=4).build_for(8)

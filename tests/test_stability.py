@@ -289,13 +289,17 @@ def test_nan_steps_are_skipped_counted_and_stop_the_run_without_losing_the_check
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("precision", ["mixed_bfloat16", "mixed_float16"])
-def test_mixed_precision_trains(tiny_embedded, tmp_path, precision):
+@pytest.mark.parametrize("precision,method", [("mixed_bfloat16", "cheaper"),
+                                              ("mixed_float16", "cheaper"),
+                                              ("mixed_bfloat16", "cheaper_occ")])
+def test_mixed_precision_trains(tiny_embedded, tmp_path, precision, method):
     from cheaper_nerf_tf.train_lib import Trainer
     from test_train import tiny_config
 
-    trainer = Trainer(tiny_config(tiny_embedded, tmp_path / precision, "cheaper", max_steps=3,
-                                  image_every=0, precision=precision), log=lambda s: None)
+    cfg = tiny_config(tiny_embedded, tmp_path / precision, method, max_steps=3,
+                      image_every=0, precision=precision)
+    cfg = cfg.replace(render={"occ_warmup": 1, "occ_update_every": 1, "occ_resolution": 8})
+    trainer = Trainer(cfg, log=lambda s: None)
     stats = trainer.train()
     assert np.isfinite(stats["loss"]) and trainer.bad_steps == 0
     assert trainer.coarse.mlp.hidden[0].compute_dtype == precision.split("_")[1]

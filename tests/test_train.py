@@ -119,8 +119,10 @@ def test_mask_with_pool_factor_one_equals_vanilla_including_gradients():
 
 
 @pytest.mark.slow
-def test_train_step_does_not_retrace_across_batches(tiny_embedded, tmp_path):
-    trainer = Trainer(tiny_config(tiny_embedded, tmp_path / "run", "cheaper"),
+@pytest.mark.parametrize("method", ["cheaper", "cheaper_occ"])
+def test_train_step_does_not_retrace_across_batches(tiny_embedded, tmp_path, method):
+    """Kept-point counts change every batch (mask, grid): shapes are dynamic, one trace."""
+    trainer = Trainer(tiny_config(tiny_embedded, tmp_path / "run", method),
                       log=lambda s: None)
     step = trainer.make_train_step()
     for seed in range(3):
@@ -151,7 +153,7 @@ def test_all_flagfiles_parse_into_valid_configs():
     scenes = {os.path.basename(f)[:-len(".flags")] for f in files}
     assert {"drums", "lego", "fern", "flower", "embedded"} <= scenes
     for path in files:
-        for method in ("vanilla", "cheaper"):
+        for method in ("vanilla", "cheaper", "cheaper_occ"):
             cfg = config_from_flagfile(path, [f"--method={method}", "--max_steps=7"])
             assert cfg.render.method == method and cfg.train.max_steps == 7  # CLI beats file
             assert cfg.data.scene == os.path.basename(path)[:-len(".flags")]
