@@ -245,3 +245,15 @@ def test_refreshes_due_counts_the_refresh_steps(warmup, every):
     due = [Trainer.refresh_due(fake, s) for s in range(1, 260)]
     for step in range(260):
         assert Trainer.refreshes_due(fake, step) == sum(due[:step])
+
+
+def test_a_scene_without_a_box_asks_for_aabb(tiny_embedded, tmp_path):
+    from cheaper_nerf_tf.datasets import load_scene
+
+    cfg = occ_config(tiny_embedded, tmp_path / "run")
+    scene = load_scene(cfg.data)
+    scene.aabb = None  # as for a spherified LLFF capture
+    with pytest.raises(ConfigError, match="--aabb=xmin,ymin,zmin,xmax,ymax,zmax"):
+        Trainer(cfg, scene=scene, log=lambda s: None)
+    boxed = cfg.replace(render={"aabb": (-1.5, -1.5, -1.5, 1.5, 1.5, 1.5)})
+    assert Trainer(boxed, scene=scene, log=lambda s: None).grid.resolution == 16
