@@ -165,7 +165,7 @@ def clip_to_box(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far:
     d = tf.cast(directions, tf.float32)
     o = tf.cast(origins, tf.float32)
     tiny = 1e-12
-    safe = tf.where(tf.abs(d) < tiny, tf.where(d < 0, -tiny, tiny) * tf.ones_like(d), d)
+    safe = tf.where(tf.abs(d) < tiny, tf.where(d < 0, -tiny, tiny), d)
     t0 = (aabb[0] - o) / safe
     t1 = (aabb[1] - o) / safe
     t_in = tf.reduce_max(tf.minimum(t0, t1), -1)

@@ -192,6 +192,5 @@ class PooledField:
         return self.field(sampling.group_mean(points, self.pool_factor), viewdirs)
 
     def query(self, points, viewdirs, **kwargs):
-        """Flat points [N, 3] are pooled already: the wrapped field at each."""
-        rgb, sigma = self.field(points[:, None, :], viewdirs)
-        return rgb[:, 0], sigma[:, 0]
+        """Flat points [N, 3] are pooled already: the wrapped (per-point) field at each."""
+        return query_points(self.field, points, viewdirs)

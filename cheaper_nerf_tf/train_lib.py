@@ -50,17 +50,13 @@ def scene_box(cfg: Config, scene: Scene) -> Optional[np.ndarray]:
     return None if scene.aabb is None else np.asarray(scene.aabb, np.float32).reshape(2, 3)
 
 
-def build_grid(cfg: Config, scene: Scene) -> occupancy.OccupancyGrid:
-    """The occupancy grid of cheaper_occ, over the scene box.
+def build_grid(cfg: Config, scene: Scene, box: np.ndarray) -> occupancy.OccupancyGrid:
+    """The occupancy grid of cheaper_occ over box [2, 3].
 
     Its threshold is on opacity over the coarse stage's pooled sample spacing,
     (far - near) k / n_samples: the interval a kept sample stands for.
     """
     r = cfg.render
-    box = scene_box(cfg, scene)
-    if box is None:
-        raise ConfigError(f"--method={r.method} needs the scene's bounding box and "
-                          f"{scene.name} has none: pass --aabb=xmin,ymin,zmin,xmax,ymax,zmax")
     step = (scene.far - scene.near) * r.stage_pool_factor("coarse") / r.n_samples
     return occupancy.OccupancyGrid(box, r.occ_resolution, threshold=r.occ_threshold,
                                    decay=r.occ_decay, step_size=step, name="grid")
@@ -89,6 +85,12 @@ class Trainer:
         self.is_chief = devices.is_chief(self.strategy)
         self.background = tf.constant(self.scene.background, tf.float32)
         self.near, self.far = float(self.scene.near), float(self.scene.far)
+        r = self.cfg.render
+        self.aabb = scene_box(self.cfg, self.scene)
+        if (r.use_grid or r.clips_rays) and self.aabb is None:
+            why = f"--method={r.method}" if r.use_grid else f"--ray_clip={r.ray_clip}"
+            raise ConfigError(f"{why} needs the scene's bounding box and {self.scene.name} has "
+                              "none: pass --aabb=xmin,ymin,zmin,xmax,ymax,zmax")
         # one seed fixes the weight initialisation too (ray batches and samples are
         # stateless functions of the seed and the step)
         keras.utils.set_random_seed(self.cfg.train.seed)
@@ -100,11 +102,8 @@ class Trainer:
             self.optimizer = make_optimizer(self.cfg)
             self.optimizer.build(self.trainable_variables)
             self.step = tf.Variable(0, dtype=tf.int64, trainable=False, name="step")
-            self.grid = build_grid(self.cfg, self.scene) if self.cfg.render.use_grid else None
-        self.aabb = scene_box(self.cfg, self.scene)
-        if self.cfg.render.clips_rays and self.aabb is None:
-            raise ConfigError(f"--ray_clip={self.cfg.render.ray_clip} needs a scene box and "
-                              f"{self.scene.name} has none: pass --aabb=... or --ray_clip=none")
+            self.grid = (build_grid(self.cfg, self.scene, self.aabb)
+                         if self.cfg.render.use_grid else None)
         objects = {"step": self.step, "coarse": self.coarse, "optimizer": self.optimizer}
         if self.fine is not None:
             objects["fine"] = self.fine
@@ -119,6 +118,7 @@ class Trainer:
         self._train_step = None
         self._render_fn = None
         self._refresh_fns: Dict[bool, Callable] = {}
+        self._occupied_fraction: Optional[float] = None
         self.grid_points = 0  # density evaluations spent on grid refreshes
         self._batcher = None
         self._writer = None
@@ -145,6 +145,7 @@ class Trainer:
         path = self.manager.latest_checkpoint
         if path:
             self.checkpoint.restore(path).assert_existing_objects_matched()
+            self._occupied_fraction = None
             self.log(f"resumed from {path} at step {self.step_value}")
         return self.step_value
 
@@ -238,13 +239,13 @@ class Trainer:
                 and (step - r.occ_warmup) % r.occ_update_every == 0)
 
     def refreshes_due(self, step: int) -> int:
-        """How many refreshes a run has made by the end of step `step`."""
+        """How many refreshes a run has made by the end of step `step` (the steps
+        refresh_due marks in 1..step)."""
         r = self.cfg.render
-        if self.grid is None or step < r.occ_warmup or step == 0:
+        if self.grid is None or step < r.occ_warmup:
             return 0
-        first = max(r.occ_warmup, 1)
-        first += (-(first - r.occ_warmup)) % r.occ_update_every  # the first due step
-        return 0 if step < first else 1 + (step - first) // r.occ_update_every
+        n = (step - r.occ_warmup) // r.occ_update_every + 1
+        return n - 1 if r.occ_warmup == 0 else n  # step 0 is never trained
 
     def refresh_grid(self) -> Dict[str, float]:
         """One grid refresh from the fields' density: every cell the first time, then a
@@ -257,7 +258,16 @@ class Trainer:
         seed = tf.constant([self.cfg.train.seed, 1_000_003 + self.step_value], tf.int64)
         out = {k: float(v) for k, v in self._refresh_fns[full](seed).items()}
         self.grid_points += int(out["points"])
+        self._occupied_fraction = out["occupied_fraction"]
         return out
+
+    @property
+    def occupied_fraction(self) -> float:
+        """The grid's occupied fraction; it changes only at refreshes (and restores), so
+        it is read from the grid once and then kept, not read back every step."""
+        if self._occupied_fraction is None:
+            self._occupied_fraction = float(self.grid.occupied_fraction())
+        return self._occupied_fraction
 
     def _apply(self, grads, variables):
         self.optimizer.apply(grads, variables)
@@ -355,14 +365,14 @@ class Trainer:
                 except StopIteration:
                     break
                 out = {k: float(v) for k, v in self._train_step(batch).items()}
-                if self.refresh_due(self.step_value):  # part of the step's cost
-                    out["occupied_fraction"] = self.refresh_grid()["occupied_fraction"]
-                elif self.grid is not None:
-                    out["occupied_fraction"] = float(self.grid.occupied_fraction())
+                step = self.step_value
+                if self.refresh_due(step):  # part of the step's cost
+                    self.refresh_grid()
+                if self.grid is not None:
+                    out["occupied_fraction"] = self.occupied_fraction
                 dt = time.perf_counter() - t0
                 train_seconds += dt
                 self.step_times.append(dt)
-                step = self.step_value
                 window_steps += 1
                 if out["finite"] < 1:
                     bad_run += 1

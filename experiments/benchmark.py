@@ -478,8 +478,8 @@ def main(argv):
                          "netwidth": first_cfg["model"]["netwidth"],
                          "image_size": None, "runs": cmp["config"]},
               "runs": cmp["runs"], "ratios": ratios(cmp["runs"]),
-              "ratios_by_method": {m: ratios(cmp["runs"], m) for m in FLAGS.methods
-                                   if m != "vanilla" and ratios(cmp["runs"], m)}}
+              "ratios_by_method": {m: q for m in FLAGS.methods if m != "vanilla"
+                                   for q in [ratios(cmp["runs"], m)] if q}}
     report["config"]["image_size"] = list(cmp["target"].shape[:2])
     if FLAGS.render_study:
         report["render_study"] = render_study(FLAGS.quick)
