@@ -32,6 +32,11 @@ def run_main(main: Callable) -> None:
         except UserError as e:
             print(f"error: {e}", file=sys.stderr)
             sys.exit(2)
+        except OSError as e:  # a file the run writes or reads outside the checked paths
+            where = f" {e.filename}" if e.filename else ""
+            print(f"error: cannot access{where}: {e.strerror or e} (check the path, its "
+                  "permissions and the free disk space)", file=sys.stderr)
+            sys.exit(2)
         except KeyboardInterrupt:
             sys.exit(130)
 

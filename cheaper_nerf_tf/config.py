@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from typing import Any, Optional, Tuple
 
 from cheaper_nerf_tf.errors import ConfigError
@@ -39,14 +40,22 @@ class DataConfig:
 class ModelConfig:
     netdepth: int = 8
     netwidth: int = 256
-    netdepth_fine: int = 8
-    netwidth_fine: int = 256
+    netdepth_fine: int = 0  # 0: the coarse network's depth
+    netwidth_fine: int = 0  # 0: the coarse network's width
     skips: Tuple[int, ...] = (4,)
     multires: int = 10  # log2 of the max frequency for positions
     multires_views: int = 4  # the same for view directions
     use_viewdirs: bool = True
     density_activation: str = "relu"
     raw_noise_std: float = 0.0
+
+    @property
+    def fine_depth(self) -> int:
+        return self.netdepth_fine or self.netdepth
+
+    @property
+    def fine_width(self) -> int:
+        return self.netwidth_fine or self.netwidth
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,6 +120,8 @@ class TrainConfig:
     max_bad_steps: int = 20  # consecutive NaN/Inf steps before the run stops
     strategy: str = "default"
     eval_max_images: int = 0  # 0: the whole test split
+    fresh: bool = False  # start over: move the run's checkpoints aside first
+    stall_steps: int = 200  # warn when a stage has not learned for this many steps (0: off)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,16 +140,13 @@ class Config:
         _choice("dataset_type", d.dataset_type, DATASET_TYPES)
         _choice("strategy", t.strategy, STRATEGIES)
         _choice("ray_clip", r.ray_clip, RAY_CLIPS)
-        for name, value in [("n_samples", r.n_samples), ("batch_size", t.batch_size),
-                            ("pool_factor", r.pool_factor), ("netdepth", m.netdepth),
-                            ("netwidth", m.netwidth), ("chunk", r.chunk),
-                            ("downscale", d.downscale), ("testskip", d.testskip)]:
-            if value < 1:
-                raise ConfigError(f"--{name}={value} must be at least 1")
-        if r.n_importance < 0:
-            raise ConfigError(f"--n_importance={r.n_importance} must be >= 0 (0: no fine network)")
-        if t.max_steps < 0:
-            raise ConfigError(f"--max_steps={t.max_steps} must be >= 0")
+        for section in (d, m, r, t):
+            for f in dataclasses.fields(section):
+                if f.name in RANGES:
+                    _check_range(f.name, getattr(section, f.name))
+        if any(not 0 <= skip <= 64 for skip in m.skips):
+            raise ConfigError(f"--skips={','.join(map(str, m.skips))}: each skip must be a "
+                              "layer index in [0, 64]")
         for stage, n in [("coarse", r.n_samples), ("fine", r.n_samples + r.n_importance)]:
             k = r.stage_pool_factor(stage)
             if stage == "fine" and r.n_importance == 0:
@@ -148,26 +156,11 @@ class Config:
                 raise ConfigError(
                     f"{flag}={n} is not divisible by --pool_factor={k} ({stage} stage): "
                     f"choose sample counts that are multiples of {k}")
-        if r.mask_threshold < 0:
-            raise ConfigError(f"--mask_threshold={r.mask_threshold} must be >= 0")
-        if r.aabb and (len(r.aabb) != 6 or any(lo >= hi for lo, hi in zip(r.aabb[:3],
-                                                                          r.aabb[3:]))):
-            raise ConfigError(f"--aabb={','.join(str(a) for a in r.aabb)} must be 6 numbers "
-                              "xmin,ymin,zmin,xmax,ymax,zmax with each min below its max")
-        if not 1 <= r.occ_resolution <= 512:
-            raise ConfigError(f"--occ_resolution={r.occ_resolution} must be in [1, 512] "
-                              "(64 to 128 is usual)")
-        if r.occ_threshold < 0 or not 0 < r.occ_decay <= 1:
-            raise ConfigError(f"--occ_threshold={r.occ_threshold} must be >= 0 and "
-                              f"--occ_decay={r.occ_decay} in (0, 1]")
-        if r.occ_update_every < 1 or r.occ_warmup < 0 or r.occ_update_fraction <= 0:
-            raise ConfigError("--occ_update_every must be >= 1, --occ_warmup >= 0 and "
-                              "--occ_update_fraction > 0")
-        if not 0 <= r.early_stop < 1 or r.march_segments < 1:
-            raise ConfigError(f"--early_stop={r.early_stop} must be in [0, 1) and "
-                              f"--march_segments={r.march_segments} at least 1")
-        if not 0 < t.precrop_frac <= 1:
-            raise ConfigError(f"--precrop_frac={t.precrop_frac} must be in (0, 1]")
+        if r.aabb and (len(r.aabb) != 6 or not all(math.isfinite(x) for x in r.aabb)
+                       or any(lo >= hi for lo, hi in zip(r.aabb[:3], r.aabb[3:]))):
+            raise ConfigError(f"--aabb={','.join(str(a) for a in r.aabb)} must be 6 finite "
+                              "numbers xmin,ymin,zmin,xmax,ymax,zmax with each min below its "
+                              "max")
         return self
 
     def to_dict(self) -> dict:
@@ -201,6 +194,43 @@ class Config:
             current = getattr(self, name)
             out[name] = dataclasses.replace(current, **sections.get(name, {}))
         return Config(**out)
+
+
+# The accepted range of every numeric setting, as an interval ('[' and ']' include the
+# end, '(' and ')' exclude it; inf: no upper bound). Checked at configuration time, so a
+# bad value is one line naming the flag, not an error deep inside TensorFlow.
+RANGES = {
+    # data
+    "downscale": "[1, 64]", "testskip": "[1, 100000]", "llff_factor": "[1, 64]",
+    "llffhold": "[1, 100000]", "procedural_size": "[4, 2048]",
+    # model
+    "netdepth": "[1, 64]", "netwidth": "[1, 8192]", "netdepth_fine": "[0, 64]",
+    "netwidth_fine": "[0, 8192]", "multires": "[0, 24]", "multires_views": "[0, 24]",
+    "raw_noise_std": "[0, 1000]",
+    # render
+    "n_samples": "[1, 8192]", "n_importance": "[0, 8192]", "chunk": "[1, 4194304]",
+    "pool_factor": "[1, 64]", "mask_threshold": "[0, 1e6]", "occ_resolution": "[1, 512]",
+    "occ_threshold": "[0, 1e6]", "occ_decay": "(0, 1]", "occ_warmup": "[0, inf)",
+    "occ_update_every": "[1, inf)", "occ_update_fraction": "(0, 1]", "early_stop": "[0, 1)",
+    "march_segments": "[1, 256]",
+    # train
+    "seed": "[0, 2147483647]", "batch_size": "[1, 16777216]", "max_steps": "[0, 1e9]",
+    "lrate": "(0, 1]", "lrate_decay_steps": "[1, 1e12]", "precrop_iters": "[0, inf)",
+    "precrop_frac": "(0, 1]", "log_every": "[1, inf)", "image_every": "[0, inf)",
+    "ckpt_every": "[0, inf)", "keep_checkpoints": "[1, 1000]", "max_bad_steps": "[1, inf)",
+    "eval_max_images": "[0, inf)", "stall_steps": "[0, inf)",
+}
+
+
+def _check_range(name: str, value) -> None:
+    """Raise ConfigError unless value lies in RANGES[name] (NaN never does)."""
+    spec = RANGES[name]
+    lo_s, hi_s = (x.strip() for x in spec[1:-1].split(","))
+    lo, hi = float(lo_s), float(hi_s)
+    ok = ((value >= lo if spec[0] == "[" else value > lo) and
+          (value <= hi if spec[-1] == "]" else value < hi))
+    if not ok:  # also for NaN, which fails every comparison
+        raise ConfigError(f"--{name}={value} is out of range: it must lie in {spec}")
 
 
 def _choice(name: str, value: str, allowed: Tuple[str, ...]) -> None:

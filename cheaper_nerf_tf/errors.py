@@ -18,3 +18,15 @@ class ConfigError(UserError):
 
 class TrainingDiverged(UserError):
     """Too many consecutive steps produced a NaN/Inf loss or gradient."""
+
+
+class CheckpointError(UserError):
+    """No checkpoint of a run can be read, or one does not fit the configured model."""
+
+
+class RunDirError(UserError):
+    """The run directory cannot be written (permissions, a full disk, a bad path)."""
+
+
+class RunLocked(UserError):
+    """Another live process is training into the same run directory."""

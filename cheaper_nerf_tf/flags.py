@@ -41,8 +41,10 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
     # model
     define("integer", "netdepth", m.netdepth, "Layers of the coarse MLP.")
     define("integer", "netwidth", m.netwidth, "Units per layer of the coarse MLP.")
-    define("integer", "netdepth_fine", m.netdepth_fine, "Layers of the fine MLP.")
-    define("integer", "netwidth_fine", m.netwidth_fine, "Units per layer of the fine MLP.")
+    define("integer", "netdepth_fine", m.netdepth_fine,
+           "Layers of the fine MLP (0: as many as the coarse one).")
+    define("integer", "netwidth_fine", m.netwidth_fine,
+           "Units per layer of the fine MLP (0: as many as the coarse one).")
     define("list", "skips", [str(s) for s in m.skips], "Layers followed by the input skip.")
     define("integer", "multires", m.multires, "Positional-encoding frequencies (points).")
     define("integer", "multires_views", m.multires_views, "Frequencies (view directions).")
@@ -100,6 +102,11 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
            "Consecutive NaN/Inf steps that stop the run.")
     define("enum", "strategy", t.strategy, config_lib.STRATEGIES, "tf.distribute strategy.")
     define("integer", "eval_max_images", t.eval_max_images, "Images scored (0: all).")
+    define("bool", "fresh", t.fresh, "Start the run over: move its checkpoints aside first "
+           "(without it, a run resumes from its newest readable checkpoint).")
+    define("integer", "stall_steps", t.stall_steps,
+           "Warn when a stage's density stays 0, or its PSNR flat while another stage "
+           "improves, for this many steps (0: never).")
 
 
 def config_from_flags(values: flags.FlagValues = flags.FLAGS) -> config_lib.Config:

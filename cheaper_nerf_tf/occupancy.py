@@ -174,3 +174,68 @@ def clip_to_box(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far:
     hi = tf.minimum(far, t_out)
     hit = lo < hi
     return tf.where(hit, lo, far), tf.where(hit, hi, far)
+
+
+class GridSchedule:
+    """When a run refreshes its grid, and the refreshes themselves.
+
+    A refresh follows every step s >= warmup with (s - warmup) % every == 0; the first
+    visits every cell, later ones a random `fraction` (and as many occupied cells).
+    Refreshes are deterministic in (seed, step), so a resumed run refreshes as an
+    uninterrupted one.
+
+    Args:
+      grid: the run's OccupancyGrid.
+      density_fn: sigma [N] at points [N, 3] (the largest over the run's fields).
+      warmup, every, fraction: --occ_warmup, --occ_update_every, --occ_update_fraction.
+      seed: the run's seed.
+    """
+
+    def __init__(self, grid: OccupancyGrid, density_fn: DensityFn, *, warmup: int,
+                 every: int, fraction: float, seed: int):
+        self.grid, self.density_fn = grid, density_fn
+        self.warmup, self.every, self.fraction, self.seed = warmup, every, fraction, seed
+        self._fns: Dict[bool, Callable] = {}
+        self._occupied: Optional[float] = None
+        self.points = 0  # density evaluations spent on refreshes in this process
+
+    def due(self, step: int) -> bool:
+        return step >= self.warmup and (step - self.warmup) % self.every == 0
+
+    def due_count(self, step: int) -> int:
+        """How many refreshes a run has made by the end of step `step` (the steps due()
+        marks in 1..step)."""
+        if step < self.warmup:
+            return 0
+        n = (step - self.warmup) // self.every + 1
+        return n - 1 if self.warmup == 0 else n  # step 0 is never trained
+
+    def refresh(self, step: int) -> Dict[str, float]:
+        """One refresh after step `step`; returns its statistics (points, occupied_fraction)."""
+        full = int(self.grid.refreshes.numpy()) == 0
+        if full not in self._fns:
+            fraction = 1.0 if full else self.fraction
+            self._fns[full] = tf.function(
+                lambda seed: self.grid.refresh(self.density_fn, seed, fraction=fraction))
+        seed = tf.constant([self.seed, 1_000_003 + step], tf.int64)
+        out = {k: float(v) for k, v in self._fns[full](seed).items()}
+        self.points += int(out["points"])
+        self._occupied = out["occupied_fraction"]
+        return out
+
+    def catch_up(self, step: int) -> None:
+        """Make the refresh a run stopped between step `step` and its refresh missed."""
+        if int(self.grid.refreshes.numpy()) < self.due_count(step):
+            self.refresh(step)
+
+    @property
+    def occupied_fraction(self) -> float:
+        """The occupied fraction; it changes only at refreshes (and restores), so it is
+        read from the grid once and then kept, not read back every step."""
+        if self._occupied is None:
+            self._occupied = float(self.grid.occupied_fraction())
+        return self._occupied
+
+    def forget(self) -> None:
+        """After a restore: the grid's bits came from the checkpoint."""
+        self._occupied = None

@@ -91,7 +91,8 @@ def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions
 
     Returns:
       the compositing outputs (rgb [R, 3], depth, disp, acc [R], weights [R, S/k],
-      kept []) plus z_vals [R, S/k] (the pooled parameters) and points [] (MLP points).
+      kept []) plus z_vals [R, S/k] (the pooled parameters), points [] (MLP points) and
+      live [] (MLP points with sigma > 0).
     """
     k = getattr(field, "pool_factor", 1)
     deltas = render.compute_deltas(z_vals, directions, far)
@@ -113,6 +114,9 @@ def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions
                                 use_mask=use_mask, threshold=mask_threshold)
     out["z_vals"] = z_pooled
     out["points"] = count
+    # evaluated points with density > 0 (pruned ones have sigma 0 and are not counted in
+    # `points`): 0 on every sample means a dead stage, whatever the method
+    out["live"] = tf.math.count_nonzero(sigma > 0, dtype=tf.int32)
     return out
 
 

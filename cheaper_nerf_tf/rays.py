@@ -6,10 +6,12 @@ the camera looks along -z; poses are camera-to-world [.., 4, 4] (or [.., 3, 4]).
 
 from __future__ import annotations
 
-from typing import Dict, Optional, Tuple
+from typing import Callable, Dict, Optional, Tuple
 
 import numpy as np
 import tensorflow as tf
+
+from cheaper_nerf_tf.errors import UserError
 
 
 def camera_directions(px: tf.Tensor, py: tf.Tensor, height: int, width: int,
@@ -181,3 +183,34 @@ class RayBatcher:
         ds = tf.data.Dataset.range(start_step * per_step, end_step * per_step)
         return ds.map(lambda e: self.batch(e // per_step, 1 + e * num_pipelines + pipeline)
                       ).prefetch(2)
+
+
+TRAIN_KEYS = ("origins", "directions", "viewdirs", "rgb")
+
+
+def train_dataset(batcher_for: Callable[[int], RayBatcher], strategy: tf.distribute.Strategy,
+                  batch_size: int, start: int, end: int):
+    """Ray batches for training steps [start, end) under a tf.distribute strategy.
+
+    One global batch of batch_size rays per step on one device (from batcher_for(batch_size));
+    with several replicas, each replica draws its own share of the global batch from its
+    own input pipeline. Each element holds TRAIN_KEYS, each [B, 3].
+    """
+    def keys(b):
+        return {k: b[k] for k in TRAIN_KEYS}
+
+    replicas = strategy.num_replicas_in_sync
+    if replicas == 1:
+        return batcher_for(batch_size).dataset(start, end).map(keys)
+    if batch_size % replicas:
+        raise UserError(f"--batch_size={batch_size} does not split over {replicas} "
+                        f"replicas: use a multiple of {replicas}")
+
+    def dataset_fn(ctx: tf.distribute.InputContext):
+        local = replicas // ctx.num_input_pipelines
+        ds = batcher_for(ctx.get_per_replica_batch_size(batch_size)).dataset(
+            start, end, per_step=local, pipeline=ctx.input_pipeline_id,
+            num_pipelines=ctx.num_input_pipelines)
+        return ds.map(keys)
+
+    return strategy.distribute_datasets_from_function(dataset_fn)

@@ -17,7 +17,8 @@ flags.DEFINE_integer("fps", 15, "Video frame rate.")
 def main(argv):
     import imageio.v2 as imageio
 
-    from cheaper_nerf_tf.train_lib import Trainer, _to_uint8
+    from cheaper_nerf_tf.train_lib import Trainer
+    from cheaper_nerf_tf.views import to_uint8
 
     trainer = Trainer(config_from_flags(), log=cli.log)
     if not trainer.restore():
@@ -33,8 +34,8 @@ def main(argv):
     rgbs, depths = [], []
     for i, c2w in enumerate(poses):
         out = trainer.render_pose(c2w)
-        rgbs.append(_to_uint8(out["rgb"]))
-        depths.append(_to_uint8(trainer.depth_image(out["depth"])))
+        rgbs.append(to_uint8(out["rgb"]))
+        depths.append(to_uint8(trainer.depth_image(out["depth"])))
         imageio.imwrite(os.path.join(out_dir, f"rgb_{i:03d}.png"), rgbs[-1])
         imageio.imwrite(os.path.join(out_dir, f"depth_{i:03d}.png"), depths[-1])
         cli.log(f"frame {i + 1}/{len(poses)}")

@@ -1,13 +1,12 @@
-"""Trainer: the training loop, checkpoints, summaries, evaluation and rendering.
+"""Trainer: owns a run (scene, fields, optimizer, grid, run directory) and its loop.
 
-tf.function is applied here only (make_train_step, make_render_fn), so every other
-module runs eagerly in tests.
+The Trainer composes the run's parts: compiled functions (train_step.py), checkpoints
+(checkpoints.py), the one-writer lock (runlock.py), progress and stage health
+(summaries.py), and whole-image rendering and scoring (views.py).
 """
 
 from __future__ import annotations
 
-import json
-import math
 import os
 import signal
 import time
@@ -17,25 +16,36 @@ import keras
 import numpy as np
 import tensorflow as tf
 
-from cheaper_nerf_tf import devices, metrics, occupancy, pipeline, rays
+from cheaper_nerf_tf import (
+    checkpoints,
+    devices,
+    metrics,
+    occupancy,
+    rays,
+    rundir,
+    summaries,
+    train_step,
+    views,
+)
 from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.datasets import Scene, load_scene
-from cheaper_nerf_tf.errors import ConfigError, TrainingDiverged, UserError
+from cheaper_nerf_tf.errors import CheckpointError, ConfigError, TrainingDiverged
 from cheaper_nerf_tf.model import NeRFField
+from cheaper_nerf_tf.runlock import RunLock
 
 Logger = Callable[[str], None]
 
 
 def default_run_dir(cfg: Config) -> str:
-    return os.path.join("runs", f"{cfg.data.scene}-{cfg.render.method}")
+    return rundir.default_run_dir(cfg.data.scene, cfg.render.method)
 
 
 def build_field(cfg: Config, stage: str, policy: str) -> NeRFField:
     m = cfg.model
     fine = stage == "fine"
     n = cfg.render.n_samples + (cfg.render.n_importance if fine else 0)
-    field = NeRFField(depth=m.netdepth_fine if fine else m.netdepth,
-                      width=m.netwidth_fine if fine else m.netwidth, skips=m.skips,
+    field = NeRFField(depth=m.fine_depth if fine else m.netdepth,
+                      width=m.fine_width if fine else m.netwidth, skips=m.skips,
                       use_viewdirs=m.use_viewdirs, multires=m.multires,
                       multires_views=m.multires_views,
                       pool_factor=cfg.render.stage_pool_factor(stage),
@@ -73,7 +83,7 @@ def make_optimizer(cfg: Config) -> keras.optimizers.Optimizer:
 
 
 class Trainer:
-    """Owns a run: scene, fields, optimizer, checkpoints and the run directory."""
+    """Owns a run: scene, fields, optimizer, grid, checkpoints and the run directory."""
 
     def __init__(self, config: Config, scene: Optional[Scene] = None,
                  log: Logger = print):
@@ -109,22 +119,27 @@ class Trainer:
             objects["fine"] = self.fine
         if self.grid is not None:
             objects["grid"] = self.grid
-        self.checkpoint = tf.train.Checkpoint(**objects)
         ckpt_dir = os.path.join(self.run_dir, "checkpoints")
         if not self.is_chief:  # workers write to a throwaway folder (TF's convention)
             ckpt_dir = os.path.join(self.run_dir, f"worker_tmp_{devices.task_id()}")
-        self.manager = tf.train.CheckpointManager(self.checkpoint, ckpt_dir,
-                                                  max_to_keep=self.cfg.train.keep_checkpoints)
+        self.checkpoints = checkpoints.CheckpointStore(
+            tf.train.Checkpoint(**objects), ckpt_dir, self.cfg.train.keep_checkpoints, log)
+        self.lock = RunLock(self.run_dir, log)
         self._train_step = None
         self._render_fn = None
-        self._refresh_fns: Dict[bool, Callable] = {}
-        self._occupied_fraction: Optional[float] = None
-        self.grid_points = 0  # density evaluations spent on grid refreshes
+        r = self.cfg.render
+        self.grid_schedule = (None if self.grid is None else occupancy.GridSchedule(
+            self.grid, self.grid_density, warmup=r.occ_warmup, every=r.occ_update_every,
+            fraction=r.occ_update_fraction, seed=self.cfg.train.seed))
+        self._fresh_done = False
         self._batcher = None
         self._writer = None
         self.step_times: List[float] = []
         self.bad_steps = 0
         self.all_masked_steps = 0
+        self.monitor = summaries.StageMonitor([s for s in ("coarse", "fine")
+                                               if s == "coarse" or self.fine is not None],
+                                              patience=self.cfg.train.stall_steps)
 
     # --- state ---------------------------------------------------------------------------
     @property
@@ -141,11 +156,19 @@ class Trainer:
         return [v for f in self.fields for v in f.trainable_variables]
 
     def restore(self) -> int:
-        """Restore the latest checkpoint if there is one; returns the step."""
-        path = self.manager.latest_checkpoint
+        """Restore the newest readable checkpoint if there is one; returns the step."""
+        if self.checkpoints.recorded():
+            rundir.check_settings(self.run_dir, self.cfg.to_dict(), self.log)
+        try:
+            path = self.checkpoints.restore()
+        except (ValueError, AssertionError) as e:  # settings the config.json check missed
+            raise CheckpointError(
+                f"the checkpoint in {self.checkpoints.directory} does not fit this model "
+                f"({checkpoints.first_line(e)}): pass the flags it was trained with, or "
+                "another --run_dir") from None
+        if path and self.grid_schedule is not None:
+            self.grid_schedule.forget()
         if path:
-            self.checkpoint.restore(path).assert_existing_objects_matched()
-            self._occupied_fraction = None
             self.log(f"resumed from {path} at step {self.step_value}")
         return self.step_value
 
@@ -153,78 +176,27 @@ class Trainer:
         if not all(bool(tf.reduce_all(tf.math.is_finite(v))) for v in self.trainable_variables):
             self.log("not saving a checkpoint: the weights hold NaN/Inf")
             return None
-        return self.manager.save(checkpoint_number=self.step_value)
+        return self.checkpoints.save(self.step_value)
 
     def write_config(self) -> None:
-        os.makedirs(self.run_dir, exist_ok=True)
+        """The resolved config (plus device and scene) as <run_dir>/config.json."""
         resolved = self.cfg.to_dict()
         resolved["device"] = devices.describe()
         resolved["scene_summary"] = self.scene.summary()
-        with open(os.path.join(self.run_dir, "config.json"), "w") as f:
-            json.dump(resolved, f, indent=2, sort_keys=True)
+        rundir.write_config(self.run_dir, resolved)
+
+    def start_fresh(self) -> None:
+        """--fresh: move the run's checkpoints aside (never deleted) and start at step 0."""
+        moved = self.checkpoints.move_aside()
+        if moved:
+            self.log(f"--fresh: moved the old checkpoints to {moved}; training from step 0")
 
     # --- compiled functions --------------------------------------------------------------
     def make_train_step(self) -> Callable:
-        """The compiled train step: one optimizer update on one global ray batch.
+        return train_step.make_train_step(self)
 
-        Each replica renders its share of the batch and computes gradients of its loss
-        divided by the number of replicas; the gradients are summed across replicas in
-        cross-replica context (so the update is that of the global mean loss) and applied
-        once, unless the loss or any gradient is non-finite: then the step is skipped
-        (finite = 0 in the returned metrics). Applying in cross-replica context keeps the
-        skip a plain tf.cond, with no synchronisation inside a branch.
-        """
-        cfg, strategy = self.cfg, self.strategy
-        replicas = strategy.num_replicas_in_sync
-        float16 = cfg.train.precision == "mixed_float16"
-        variables = self.trainable_variables
-
-        def replica_step(batch):
-            ctx = tf.distribute.get_replica_context()
-            replica = tf.cast(ctx.replica_id_in_sync_group, tf.int64)
-            seed = tf.stack([tf.constant(cfg.train.seed, tf.int64),
-                             self.step * replicas + replica + 1])
-            with tf.GradientTape() as tape:
-                out = pipeline.render_rays(self.coarse, self.fine, batch, self.near, self.far,
-                                           self.background, cfg.render, seed=seed,
-                                           noise_std=cfg.model.raw_noise_std,
-                                           grid=self.grid, aabb=self.aabb)
-                target = batch["rgb"]
-                losses = {s: tf.reduce_mean(tf.square(o["rgb"] - target))
-                          for s, o in out.items()}
-                loss = tf.add_n(list(losses.values()))
-                scaled = loss / replicas
-                if float16:
-                    scaled = self.optimizer.scale_loss(scaled)
-            grads = tape.gradient(scaled, variables)
-            stats = {"loss": loss}
-            for s, stage_loss in losses.items():
-                stats[f"psnr_{s}"] = metrics.mse_to_psnr(stage_loss)
-            points = tf.add_n([tf.cast(o["points"], tf.float32) for o in out.values()])
-            kept = tf.add_n([tf.cast(o["kept"], tf.float32) for o in out.values()])
-            stats["mlp_points"] = points
-            stats["kept_fraction"] = kept / points
-            stats["coarse_kept"] = tf.cast(out["coarse"]["kept"], tf.float32)
-            return stats, grads
-
-        def step_fn(batch):
-            per_replica, per_replica_grads = strategy.run(replica_step, args=(batch,))
-            stats = {k: strategy.reduce(tf.distribute.ReduceOp.MEAN, v, axis=None)
-                     for k, v in per_replica.items()}
-            for k in ("mlp_points", "coarse_kept"):  # totals over replicas, not means
-                stats[k] = stats[k] * replicas
-            grads = [strategy.reduce(tf.distribute.ReduceOp.SUM, g, axis=None)
-                     for g in per_replica_grads]
-            finite = tf.math.is_finite(stats["loss"])
-            if not float16:  # LossScaleOptimizer checks (and skips) scaled gradients itself
-                for g in grads:
-                    finite = tf.logical_and(finite, tf.reduce_all(tf.math.is_finite(g)))
-            tf.cond(finite, lambda: self._apply(grads, variables), lambda: tf.no_op())
-            stats["finite"] = tf.cast(finite, tf.float32)
-            self.step.assign_add(1)
-            return stats
-
-        return tf.function(step_fn, reduce_retracing=True)
+    def make_render_fn(self) -> Callable:
+        return train_step.make_render_fn(self)
 
     # --- occupancy grid ------------------------------------------------------------------
     def grid_density(self, points: tf.Tensor) -> tf.Tensor:
@@ -233,118 +205,45 @@ class Trainer:
         sigmas = [f.density(points) for f in self.fields]
         return sigmas[0] if len(sigmas) == 1 else tf.reduce_max(tf.stack(sigmas), 0)
 
-    def refresh_due(self, step: int) -> bool:
-        r = self.cfg.render
-        return (self.grid is not None and step >= r.occ_warmup
-                and (step - r.occ_warmup) % r.occ_update_every == 0)
-
-    def refreshes_due(self, step: int) -> int:
-        """How many refreshes a run has made by the end of step `step` (the steps
-        refresh_due marks in 1..step)."""
-        r = self.cfg.render
-        if self.grid is None or step < r.occ_warmup:
-            return 0
-        n = (step - r.occ_warmup) // r.occ_update_every + 1
-        return n - 1 if r.occ_warmup == 0 else n  # step 0 is never trained
-
-    def refresh_grid(self) -> Dict[str, float]:
-        """One grid refresh from the fields' density: every cell the first time, then a
-        random subset (--occ_update_fraction). Deterministic in (seed, step)."""
-        full = int(self.grid.refreshes.numpy()) == 0
-        if full not in self._refresh_fns:
-            fraction = 1.0 if full else self.cfg.render.occ_update_fraction
-            self._refresh_fns[full] = tf.function(
-                lambda seed: self.grid.refresh(self.grid_density, seed, fraction=fraction))
-        seed = tf.constant([self.cfg.train.seed, 1_000_003 + self.step_value], tf.int64)
-        out = {k: float(v) for k, v in self._refresh_fns[full](seed).items()}
-        self.grid_points += int(out["points"])
-        self._occupied_fraction = out["occupied_fraction"]
-        return out
-
     @property
-    def occupied_fraction(self) -> float:
-        """The grid's occupied fraction; it changes only at refreshes (and restores), so
-        it is read from the grid once and then kept, not read back every step."""
-        if self._occupied_fraction is None:
-            self._occupied_fraction = float(self.grid.occupied_fraction())
-        return self._occupied_fraction
-
-    def _apply(self, grads, variables):
-        self.optimizer.apply(grads, variables)
-        return tf.no_op()
-
-    def make_render_fn(self) -> Callable:
-        """Compiled deterministic rendering of a chunk of rays [C, 3] (no retracing)."""
-        spec = tf.TensorSpec([None, 3], tf.float32)
-
-        @tf.function(input_signature=[spec, spec, spec])
-        def render_chunk(origins, directions, viewdirs):
-            out = pipeline.render_rays(self.coarse, self.fine,
-                                       {"origins": origins, "directions": directions,
-                                        "viewdirs": viewdirs},
-                                       self.near, self.far, self.background, self.cfg.render,
-                                       grid=self.grid, aabb=self.aabb)
-            res = dict(pipeline.final(out))
-            res["points"] = tf.add_n([tf.cast(o["points"], tf.int64) for o in out.values()])
-            res["kept"] = tf.add_n([tf.cast(o["kept"], tf.int64) for o in out.values()])
-            return {k: res[k] for k in ("rgb", "depth", "disp", "acc", "points", "kept")}
-
-        return render_chunk
-
-    # --- rendering -----------------------------------------------------------------------
-    def render_pose(self, c2w: np.ndarray) -> Dict[str, np.ndarray]:
-        """Render one whole image from a camera-to-world pose, in chunks of rays.
-
-        Returns rgb [H, W, 3], depth, disp, acc [H, W], and points / kept (totals).
-        """
-        if self._render_fn is None:
-            self._render_fn = self.make_render_fn()
-        s = self.scene
-        o, d = rays.image_rays(s.height, s.width, s.focal, c2w)
-        o, d = tf.reshape(o, [-1, 3]), tf.reshape(d, [-1, 3])
-        v = tf.math.l2_normalize(d, -1)
-        if s.ndc:
-            o, d = rays.ndc_rays(s.height, s.width, s.focal, 1.0, o, d)
-        chunk = self.cfg.render.chunk
-        parts: Dict[str, list] = {}
-        for i in range(0, int(o.shape[0]), chunk):
-            res = self._render_fn(o[i:i + chunk], d[i:i + chunk], v[i:i + chunk])
-            for k, val in res.items():
-                parts.setdefault(k, []).append(val.numpy())
-        out = {k: np.concatenate(parts[k]).reshape(s.height, s.width, -1).squeeze(-1)
-               if k != "rgb" else np.concatenate(parts[k]).reshape(s.height, s.width, 3)
-               for k in ("rgb", "depth", "disp", "acc")}
-        out["points"] = int(sum(parts["points"]))
-        out["kept"] = int(sum(parts["kept"]))
-        return out
-
-    def depth_image(self, depth: np.ndarray) -> np.ndarray:
-        """Depth mapped to [0, 1] between the scene's near and far bounds, for viewing."""
-        lo, hi = self.near, self.far
-        return np.clip((depth - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
+    def grid_points(self) -> int:
+        """Density evaluations spent on grid refreshes in this process."""
+        return 0 if self.grid_schedule is None else self.grid_schedule.points
 
     # --- training ------------------------------------------------------------------------
     def train(self, until: Optional[int] = None) -> Dict[str, float]:
-        """Train until step `until` (default cfg.train.max_steps), resuming from the latest
-        checkpoint.
+        """Train until step `until` (default cfg.train.max_steps), resuming from the newest
+        readable checkpoint; the chief holds the run directory's lock meanwhile.
 
         Returns the last logged statistics plus steps_run, train_seconds (time in data and
         train steps only: no logging, images or checkpoints), seconds (wall time),
-        bad_steps and all_masked_steps. Per-step times are appended to self.step_times.
+        bad_steps, all_masked_steps and stage_warnings. Per-step times are appended to
+        self.step_times.
         """
+        if not self.is_chief:
+            return self._train(until)
+        with self.lock:
+            return self._train(until)
+
+    def _train(self, until: Optional[int]) -> Dict[str, float]:
         t = self.cfg.train
         end = t.max_steps if until is None else min(until, t.max_steps)
+        if t.fresh and not self._fresh_done:
+            self.start_fresh()
+        self._fresh_done = True
         start = self.restore() if self.step_value == 0 else self.step_value
-        if self.grid is not None and int(self.grid.refreshes.numpy()) < self.refreshes_due(start):
-            self.refresh_grid()  # a run stopped between its step and that step's refresh
+        grid = self.grid_schedule
+        if grid is not None:
+            grid.catch_up(start)  # a run stopped between its step and that step's refresh
         self.write_config()
-        s = self.scene
         if start >= end:
             self.log(f"already at step {start} >= {end}: nothing to train")
             return {"steps_run": 0, "seconds": 0.0, "train_seconds": 0.0}
         if start == 0 or until is None:
-            self.log(f"{s.summary()}; method {self.cfg.render.method}; {devices.describe()}")
-        dataset = self._dataset(start, end)
+            self.log(f"{self.scene.summary()}; method {self.cfg.render.method}; "
+                     f"{devices.describe()}")
+        dataset = rays.train_dataset(self._batcher_for, self.strategy,
+                                     t.batch_size, start, end)
         if self._train_step is None:
             self._train_step = self.make_train_step()
         if self._writer is None:
@@ -366,37 +265,19 @@ class Trainer:
                     break
                 out = {k: float(v) for k, v in self._train_step(batch).items()}
                 step = self.step_value
-                if self.refresh_due(step):  # part of the step's cost
-                    self.refresh_grid()
-                if self.grid is not None:
-                    out["occupied_fraction"] = self.occupied_fraction
+                if grid is not None:
+                    if grid.due(step):  # part of the step's cost
+                        grid.refresh(step)
+                    out["occupied_fraction"] = grid.occupied_fraction
                 dt = time.perf_counter() - t0
                 train_seconds += dt
                 self.step_times.append(dt)
                 window_steps += 1
                 if out["finite"] < 1:
-                    bad_run += 1
-                    self.bad_steps += 1
-                    self.log(f"step {step}: non-finite loss or gradient, update skipped "
-                             f"({bad_run} in a row, {self.bad_steps} in all)")
-                    with writer.as_default(step=step):
-                        tf.summary.scalar("train/bad_steps", self.bad_steps)
-                    if bad_run >= t.max_bad_steps:
-                        raise TrainingDiverged(
-                            f"{bad_run} consecutive steps had a NaN/Inf loss or gradient at "
-                            f"step {step}; the last good checkpoint is kept in {self.run_dir}: "
-                            "lower --lrate, or use --precision=float32")
+                    bad_run = self._bad_step(writer, step, bad_run + 1)
                     continue
                 bad_run = 0
-                if self.cfg.render.use_mask and out["coarse_kept"] == 0:
-                    self.all_masked_steps += 1
-                    if self.all_masked_steps == 1 or self.all_masked_steps % 100 == 0:
-                        why = (" (or the occupancy grid pruned them: see "
-                               "train/occupied_fraction)" if self.grid is not None else "")
-                        self.log(f"step {step}: the density mask dropped every coarse sample"
-                                 f"{why} ({self.all_masked_steps} such steps): sigma is 0 "
-                                 "everywhere on this batch, so the loss has no density "
-                                 "gradient; if this persists use --density_activation=softplus")
+                self._watch(step, out)
                 window_stats.append(out)
                 if step % t.log_every == 0 or step == end:
                     stats = self._log_window(writer, step, window_stats, window_t, window_steps)
@@ -410,68 +291,65 @@ class Trainer:
         writer.flush()
         stats.update(steps_run=self.step_value - start, train_seconds=train_seconds,
                      seconds=time.perf_counter() - t_begin, bad_steps=self.bad_steps,
-                     all_masked_steps=self.all_masked_steps, grid_points=self.grid_points)
+                     all_masked_steps=self.all_masked_steps, grid_points=self.grid_points,
+                     stage_warnings=self.monitor.warnings)
         return stats
 
-    def _make_batcher(self, batch_size: int) -> rays.RayBatcher:
-        s, t = self.scene, self.cfg.train
-        train_idx = s.splits["train"]
-        return rays.RayBatcher(s.images[train_idx], s.poses[train_idx], s.focal,
-                               batch_size=batch_size, seed=t.seed,
-                               precrop_iters=t.precrop_iters, precrop_frac=t.precrop_frac,
-                               ndc_near=1.0 if s.ndc else None)
-
-    def _dataset(self, start: int, end: int):
-        """Ray batches for steps [start, end): one global batch per step on one device;
-        with several replicas, each replica draws its own share of the global batch."""
-        keys = ("origins", "directions", "viewdirs", "rgb")
-        replicas = self.strategy.num_replicas_in_sync
-        if replicas == 1:
-            if self._batcher is None:
-                self._batcher = self._make_batcher(self.cfg.train.batch_size)
-            return self._batcher.dataset(start, end).map(lambda b: {k: b[k] for k in keys})
-        if self.cfg.train.batch_size % replicas:
-            raise UserError(f"--batch_size={self.cfg.train.batch_size} does not split over "
-                            f"{replicas} replicas: use a multiple of {replicas}")
-
-        def dataset_fn(ctx: tf.distribute.InputContext):
-            per_replica = ctx.get_per_replica_batch_size(self.cfg.train.batch_size)
-            local = replicas // ctx.num_input_pipelines
-            ds = self._make_batcher(per_replica).dataset(
-                start, end, per_step=local, pipeline=ctx.input_pipeline_id,
-                num_pipelines=ctx.num_input_pipelines)
-            return ds.map(lambda b: {k: b[k] for k in keys})
-
-        return self.strategy.distribute_datasets_from_function(dataset_fn)
-
-    def _log_window(self, writer, step, window, t_start, n_steps):
-        t = self.cfg.train
-        dt = max(time.perf_counter() - t_start, 1e-9)
-        mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]} if window else {}
-        sec_per_step = dt / max(n_steps, 1)
-        lr = float(self.optimizer.learning_rate)
+    def _bad_step(self, writer, step: int, bad_run: int) -> int:
+        """Count a skipped (non-finite) step; stop the run after max_bad_steps in a row."""
+        self.bad_steps += 1
+        self.log(f"step {step}: non-finite loss or gradient, update skipped "
+                 f"({bad_run} in a row, {self.bad_steps} in all)")
         with writer.as_default(step=step):
-            for k in ("loss", "psnr_coarse", "psnr_fine", "kept_fraction", "mlp_points",
-                      "occupied_fraction"):
-                if k in mean:
-                    tf.summary.scalar(f"train/{k}", mean[k])
-            tf.summary.scalar("train/lr", lr)
-            tf.summary.scalar("train/seconds_per_step", sec_per_step)
-            tf.summary.scalar("train/rays_per_second", t.batch_size / sec_per_step)
-            tf.summary.scalar("train/all_masked_steps", self.all_masked_steps)
             tf.summary.scalar("train/bad_steps", self.bad_steps)
-        psnr_key = "psnr_fine" if "psnr_fine" in mean else "psnr_coarse"
-        eta = (t.max_steps - step) * sec_per_step
-        extra = (f" kept {mean['kept_fraction']:.3f}" if self.cfg.render.use_mask and mean
-                 else "")
-        if self.grid is not None and mean:
-            extra += (f" MLP points {mean['mlp_points']:.0f} occupied "
-                      f"{mean['occupied_fraction']:.3f}")
+        if bad_run >= self.cfg.train.max_bad_steps:
+            raise TrainingDiverged(
+                f"{bad_run} consecutive steps had a NaN/Inf loss or gradient at step {step}; "
+                f"the last good checkpoint is kept in {self.run_dir}: lower --lrate, or use "
+                "--precision=float32")
+        return bad_run
+
+    def _watch(self, step: int, out: Dict[str, float]) -> None:
+        """Say when the mask dropped every coarse sample, or when a stage stopped learning."""
+        if self.cfg.render.use_mask and out["coarse_kept"] == 0:
+            self.all_masked_steps += 1
+            if self.all_masked_steps == 1 or self.all_masked_steps % 100 == 0:
+                why = (" (or the occupancy grid pruned them: see train/occupied_fraction)"
+                       if self.grid is not None else "")
+                self.log(f"step {step}: the density mask dropped every coarse sample{why} "
+                         f"({self.all_masked_steps} such steps): sigma is 0 everywhere on "
+                         "this batch, so the loss has no density gradient; if this persists "
+                         "use --density_activation=softplus")
+        stages = self.monitor.stages
+        for line in self.monitor.update(
+                step, {s: out[f"psnr_{s}"] for s in stages if f"psnr_{s}" in out},
+                {s: out[f"kept_fraction_{s}"] for s in stages if f"kept_fraction_{s}" in out}):
+            self.log(f"warning: {line}")
+
+    def _batcher_for(self, batch_size: int) -> rays.RayBatcher:
+        """The training-ray batcher of batch_size rays (cached: it holds the images)."""
+        if self._batcher is None or self._batcher.batch_size != batch_size:
+            s, t = self.scene, self.cfg.train
+            train_idx = s.splits["train"]
+            self._batcher = rays.RayBatcher(
+                s.images[train_idx], s.poses[train_idx], s.focal, batch_size=batch_size,
+                seed=t.seed, precrop_iters=t.precrop_iters, precrop_frac=t.precrop_frac,
+                ndc_near=1.0 if s.ndc else None)
+        return self._batcher
+
+    def _log_window(self, writer, step, window, t_start, n_steps) -> Dict[str, float]:
+        t = self.cfg.train
+        sec_per_step = max(time.perf_counter() - t_start, 1e-9) / max(n_steps, 1)
+        mean = summaries.window_means(window)
+        lr = float(self.optimizer.learning_rate)
+        summaries.write_scalars(writer, step, mean, {
+            "lr": lr, "seconds_per_step": sec_per_step,
+            "rays_per_second": t.batch_size / sec_per_step,
+            "all_masked_steps": self.all_masked_steps, "bad_steps": self.bad_steps,
+            "stage_warnings": self.monitor.warnings})
         if mean:
-            coarse = (f" (coarse {mean['psnr_coarse']:.2f})" if psnr_key == "psnr_fine" else "")
-            self.log(f"step {step}/{t.max_steps} loss {mean['loss']:.5f} psnr "
-                     f"{mean[psnr_key]:.2f}{coarse}{extra} {1 / sec_per_step:.2f} it/s "
-                     f"ETA {_fmt_seconds(eta)}")
+            self.log(summaries.progress_line(step, t.max_steps, mean, sec_per_step,
+                                             self.cfg.render.use_mask, self.grid is not None))
         mean.update(seconds_per_step=sec_per_step, lr=lr)
         return mean
 
@@ -480,78 +358,26 @@ class Trainer:
         idx = self.scene.splits[split][0]
         out = self.render_pose(self.scene.poses[idx])
         target = self.scene.images[idx]
-        with writer.as_default(step=step):
-            tf.summary.image("heldout/rgb", np.stack([out["rgb"], target])[:, ...], step=step,
-                             max_outputs=2)
-            tf.summary.image("heldout/depth", self.depth_image(out["depth"])[None, ..., None])
-            tf.summary.image("heldout/acc", out["acc"][None, ..., None])
-            tf.summary.scalar("heldout/psnr", metrics.psnr(np.clip(out["rgb"], 0, 1), target))
+        summaries.write_images(writer, step, out, target, self.depth_image(out["depth"]),
+                               metrics.psnr(np.clip(out["rgb"], 0, 1), target))
 
-    # --- evaluation ----------------------------------------------------------------------
+    # --- rendering and evaluation --------------------------------------------------------
+    def render_pose(self, c2w: np.ndarray) -> Dict[str, np.ndarray]:
+        """One whole image from pose c2w [4, 4]: see views.render_pose."""
+        if self._render_fn is None:
+            self._render_fn = self.make_render_fn()
+        return views.render_pose(self._render_fn, self.scene, self.cfg.render.chunk, c2w)
+
+    def depth_image(self, depth: np.ndarray) -> np.ndarray:
+        return views.depth_image(depth, self.near, self.far)
+
     def evaluate(self, split: str = "test", out_dir: Optional[str] = None,
                  max_images: int = 0, with_lpips: bool = True, write: bool = True,
                  indices: Optional[Sequence[int]] = None, nets=("vgg", "alex")) -> Dict:
-        """Render a split, score it, and write metrics.json and PNGs into out_dir.
-
-        indices: positions within the split to score (default: the first max_images, or
-        all). Returns the metrics.json dict; "per_image" holds each image's scores and
-        "images" (not written) the rendered rgb arrays.
-        """
-        import imageio.v3 as iio
-
-        if split not in self.scene.splits or not len(self.scene.splits[split]):
-            raise UserError(f"the scene has no '{split}' split: use one of "
-                            f"{', '.join(k for k, v in self.scene.splits.items() if len(v))}")
-        idx = self.scene.splits[split]
-        if indices is not None:
-            idx = idx[np.asarray(indices, int)]
-        elif max_images:
-            idx = idx[:max_images]
-        out_dir = out_dir or os.path.join(self.run_dir, f"eval_{split}")
-        if write:
-            os.makedirs(out_dir, exist_ok=True)
-        per_image, seconds, points, kept, images = [], 0.0, 0, 0, []
-        for n, i in enumerate(idx):
-            t0 = time.perf_counter()
-            out = self.render_pose(self.scene.poses[i])
-            seconds += time.perf_counter() - t0
-            pred = np.clip(out["rgb"], 0.0, 1.0)
-            target = self.scene.images[i]
-            images.append(pred)
-            m = metrics.image_metrics(pred, target, with_lpips=with_lpips, nets=nets)
-            m["index"] = int(i)
-            per_image.append(m)
-            points += out["points"]
-            kept += out["kept"]
-            if write:
-                iio.imwrite(os.path.join(out_dir, f"{n:03d}_rgb.png"), _to_uint8(pred))
-                iio.imwrite(os.path.join(out_dir, f"{n:03d}_depth.png"),
-                            _to_uint8(self.depth_image(out["depth"])))
-        keys = [k for k in per_image[0] if k != "index"]
-        result = {"split": split, "num_images": len(idx), "step": self.step_value,
-                  **{k: float(np.mean([p[k] for p in per_image])) for k in keys},
-                  "seconds_per_image": seconds / len(idx),
-                  "mlp_points_per_image": points / len(idx),
-                  "kept_fraction": kept / max(points, 1),
-                  "per_image": per_image}
-        if write:
-            with open(os.path.join(out_dir, "metrics.json"), "w") as f:
-                json.dump(result, f, indent=2)
-            with open(os.path.join(self.run_dir, "metrics.json"), "w") as f:
-                json.dump(result, f, indent=2)
-        result["images"] = images
-        return result
-
-
-def _to_uint8(img: np.ndarray) -> np.ndarray:
-    return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-
-
-def _fmt_seconds(s: float) -> str:
-    if not math.isfinite(s):
-        return "?"
-    s = int(s)
-    return f"{s // 3600}h{s // 60 % 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+        """Render and score a split: see views.evaluate."""
+        return views.evaluate(self.render_pose, self.scene, self.run_dir, self.step_value,
+                              split=split, out_dir=out_dir, max_images=max_images,
+                              with_lpips=with_lpips, write=write, indices=indices, nets=nets)
 
 
 class _graceful_interrupt:

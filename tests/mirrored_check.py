@@ -72,7 +72,7 @@ def main(method: str) -> None:
                       "loss_mirrored": m["loss"], "init_diff": init_diff,
                       "weight_diff": weight_diff, "update_size": moved,
                       "train_steps": run.step_value, "train_loss": stats["loss"],
-                      "checkpoint": run.manager.latest_checkpoint,
+                      "checkpoint": run.checkpoints.latest,
                       "grid_refreshes": (None if run.grid is None
                                          else int(run.grid.refreshes.numpy()))}))
 

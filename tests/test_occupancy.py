@@ -239,12 +239,11 @@ def test_cheaper_occ_trains_on_forward_facing_llff_in_ndc(tmp_path):
 def test_refreshes_due_counts_the_refresh_steps(warmup, every):
     """The count a resumed run checks its grid against (a run killed between a step and
     its refresh makes that refresh on resume)."""
-    cfg = Config(render=RenderConfig(method="cheaper_occ", occ_warmup=warmup,
-                                     occ_update_every=every))
-    fake = type("FakeTrainer", (), {"grid": object(), "cfg": cfg})()
-    due = [Trainer.refresh_due(fake, s) for s in range(1, 260)]
+    schedule = occupancy.GridSchedule(None, None, warmup=warmup, every=every, fraction=0.1,
+                                      seed=0)
+    due = [schedule.due(s) for s in range(1, 260)]
     for step in range(260):
-        assert Trainer.refreshes_due(fake, step) == sum(due[:step])
+        assert schedule.due_count(step) == sum(due[:step])
 
 
 def test_a_scene_without_a_box_asks_for_aabb(tiny_embedded, tmp_path):

@@ -282,7 +282,7 @@ def test_nan_steps_are_skipped_counted_and_stop_the_run_without_losing_the_check
     assert bad.bad_steps == 3 and sum("update skipped" in m for m in logs) == 3
     for v, before in zip(bad.trainable_variables, saved):  # no update was applied
         np.testing.assert_array_equal(v.numpy(), before)
-    assert os.path.basename(bad.manager.latest_checkpoint) == "ckpt-2"
+    assert os.path.basename(bad.checkpoints.latest) == "ckpt-2"
     again = Trainer(tiny_config(tiny_embedded, run, max_steps=10, image_every=0),
                     log=lambda s: None)
     assert again.restore() == 2

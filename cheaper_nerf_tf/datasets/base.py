@@ -68,19 +68,71 @@ def require_file(path: str, what: str, fix: str) -> None:
 
 
 def read_image(path: str) -> np.ndarray:
-    """Read an 8-bit PNG/JPG as float32 in [0, 1], [H, W, C]."""
+    """Read an image as float32 in [0, 1], [H, W, 3] (RGB) or [H, W, 4] (RGBA).
+
+    8- and 16-bit integer images are scaled by their range; grayscale becomes RGB (and
+    grayscale + alpha RGBA); anything else (animated files, more channels, float data
+    outside [0, 1]) is a DataError naming the file.
+    """
     import imageio.v3 as iio
 
     try:
-        img = iio.imread(path)
+        img = np.asarray(iio.imread(path))
     except FileNotFoundError:
         raise DataError(f"image not found: {path} (check the frame's file_path)") from None
     except Exception as e:  # imageio raises many types for corrupt files
-        raise DataError(f"cannot read image {path}: {e}") from None
+        raise DataError(f"cannot read image {path}: {first_line(e)}") from None
     if img.ndim == 2:
         img = img[..., None]
-    scale = 65535.0 if img.dtype == np.uint16 else 255.0
-    return img.astype(np.float32) / scale
+    if img.ndim != 3 or img.shape[-1] not in (1, 2, 3, 4) or min(img.shape[:2]) < 1:
+        raise DataError(f"{path} has shape {img.shape}: expected one grayscale, RGB or RGBA "
+                        "image (not an animation or a multi-channel stack)")
+    if img.dtype == np.bool_:
+        img = img.astype(np.float32)
+    elif np.issubdtype(img.dtype, np.integer):
+        img = img.astype(np.float32) / float(np.iinfo(img.dtype).max)
+    elif np.issubdtype(img.dtype, np.floating):
+        img = img.astype(np.float32)
+        if not np.all(np.isfinite(img)) or img.min() < 0 or img.max() > 1:
+            raise DataError(f"{path} holds floating-point values outside [0, 1]: save it as "
+                            "an 8- or 16-bit PNG")
+    else:
+        raise DataError(f"{path} has pixel type {img.dtype}: expected 8- or 16-bit integers")
+    if img.shape[-1] in (1, 2):  # grayscale (+ alpha)
+        img = np.concatenate([np.repeat(img[..., :1], 3, -1), img[..., 1:]], -1)
+    return img
+
+
+def first_line(e: BaseException) -> str:
+    """An exception's first line, for one-line errors."""
+    text = str(e).strip().splitlines()
+    return text[0][:200] if text else type(e).__name__
+
+
+def composite(img: np.ndarray, background: float, path: str) -> np.ndarray:
+    """Straight (non-premultiplied) RGBA [H, W, 4] -> RGB over a grey level in [0, 1];
+    RGB [H, W, 3] passes through."""
+    if img.shape[-1] == 3:
+        return img
+    if img.shape[-1] != 4:
+        raise DataError(f"{path} has {img.shape[-1]} channels; expected RGB or RGBA")
+    rgb, alpha = img[..., :3], img[..., 3:]
+    return rgb * alpha + background * (1.0 - alpha)
+
+
+def finite_matrix(value, shape, what: str) -> np.ndarray:
+    """value as a float64 array of `shape`, or a DataError saying what is wrong."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise DataError(f"{what} is not a {'x'.join(map(str, shape))} matrix of numbers") from None
+    if arr.size != int(np.prod(shape)):
+        raise DataError(f"{what} has {arr.size} numbers; expected a "
+                        f"{'x'.join(map(str, shape))} matrix")
+    arr = arr.reshape(shape)
+    if not np.all(np.isfinite(arr)):
+        raise DataError(f"{what} holds NaN or Inf")
+    return arr
 
 
 def area_downscale(img: np.ndarray, factor: int) -> np.ndarray:

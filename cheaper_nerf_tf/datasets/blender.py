@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 from typing import List, Tuple
 
@@ -12,6 +13,8 @@ from cheaper_nerf_tf import rays
 from cheaper_nerf_tf.datasets.base import (
     Scene,
     area_downscale,
+    composite,
+    finite_matrix,
     read_image,
     require_dir,
     require_file,
@@ -30,18 +33,28 @@ def _read_split(root: str, split: str) -> Tuple[dict, List[dict]]:
                  "a NeRF synthetic scene has transforms_train.json, transforms_val.json "
                  "and transforms_test.json; see data/README.md")
     try:
-        with open(path) as f:
+        with open(path, encoding="utf-8") as f:
             meta = json.load(f)
     except json.JSONDecodeError as e:
         raise DataError(f"{path} is not valid JSON ({e.msg} at line {e.lineno}): "
                         "re-download the scene") from None
+    except (UnicodeDecodeError, RecursionError, OSError) as e:
+        raise DataError(f"cannot read {path} as JSON ({type(e).__name__}): re-download "
+                        "the scene") from None
     frames = meta.get("frames") if isinstance(meta, dict) else None
     if not isinstance(frames, list) or not frames:
         raise DataError(f"{path} has no 'frames' list: it must hold a list of "
                         "{file_path, transform_matrix} entries")
-    if "camera_angle_x" not in meta:
-        raise DataError(f"{path} has no 'camera_angle_x': the horizontal field of view "
-                        "(radians) is needed for the focal length")
+    angle = meta.get("camera_angle_x")
+    if isinstance(angle, bool) or not isinstance(angle, (int, float)) or \
+            not 0 < angle < math.pi:
+        raise DataError(f"{path} needs 'camera_angle_x', the horizontal field of view in "
+                        f"radians, a number in (0, pi); it has {str(angle)[:40]!r}")
+    for i, frame in enumerate(frames):
+        if not isinstance(frame, dict) or not isinstance(frame.get("file_path"), str) \
+                or "transform_matrix" not in frame:
+            raise DataError(f"frame {i} of {path} must be an object with a 'file_path' "
+                            "string and a 'transform_matrix'")
     return meta, frames
 
 
@@ -69,9 +82,6 @@ def load_blender(root: str, *, white_bkgd: bool = True, downscale: int = 1,
         skip = 1 if split == "train" else testskip
         start = count
         for frame in frames[::skip]:
-            if "file_path" not in frame or "transform_matrix" not in frame:
-                raise DataError(f"a frame in transforms_{split}.json lacks file_path or "
-                                "transform_matrix")
             rel = frame["file_path"]
             path = os.path.normpath(os.path.join(root, rel))
             if not os.path.splitext(path)[1]:
@@ -82,8 +92,11 @@ def load_blender(root: str, *, white_bkgd: bool = True, downscale: int = 1,
                 (s0, p0), (s1, p1) = list(sizes.items())[:2]
                 raise DataError(f"{p1} is {s1[0]}x{s1[1]} but {p0} is {s0[0]}x{s0[1]}: all "
                                 "images of a scene must have one size")
-            images.append(_composite(area_downscale(img, downscale), white_bkgd, path))
-            poses.append(np.asarray(frame["transform_matrix"], np.float32).reshape(4, 4))
+            pose = finite_matrix(frame["transform_matrix"], (4, 4),
+                                 f"the transform_matrix of {rel} in transforms_{split}.json")
+            images.append(composite(area_downscale(img, downscale),
+                                    1.0 if white_bkgd else 0.0, path))
+            poses.append(pose.astype(np.float32))
             count += 1
         splits[split] = np.arange(start, count)
     images = np.stack(images).astype(np.float32)
@@ -96,14 +109,3 @@ def load_blender(root: str, *, white_bkgd: bool = True, downscale: int = 1,
                  focal=float(focal), near=BLENDER_NEAR, far=BLENDER_FAR, splits=splits,
                  background=background, name=name or os.path.basename(os.path.normpath(root)),
                  render_poses=render_poses.astype(np.float32), aabb=BLENDER_AABB)
-
-
-def _composite(img: np.ndarray, white_bkgd: bool, path: str) -> np.ndarray:
-    """Straight (non-premultiplied) RGBA -> RGB over the background; RGB passes through."""
-    if img.shape[-1] == 3:
-        return img
-    if img.shape[-1] != 4:
-        raise DataError(f"{path} has {img.shape[-1]} channels; expected RGB or RGBA")
-    rgb, alpha = img[..., :3], img[..., 3:]
-    bg = 1.0 if white_bkgd else 0.0
-    return rgb * alpha + bg * (1.0 - alpha)

@@ -6,7 +6,14 @@ import os
 
 import numpy as np
 
-from cheaper_nerf_tf.datasets.base import Scene, read_image, require_dir, require_file
+from cheaper_nerf_tf.datasets.base import (
+    Scene,
+    composite,
+    first_line,
+    read_image,
+    require_dir,
+    require_file,
+)
 from cheaper_nerf_tf.errors import DataError
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
@@ -104,12 +111,22 @@ def load_llff(root: str, *, factor: int = 8, llffhold: int = 8, do_spherify: boo
     require_file(pb_path, "poses_bounds.npy", "an LLFF scene folder holds poses_bounds.npy "
                  "and images_<factor>/")
     try:
-        arr = np.load(pb_path)
+        # never pickle: an object array in a downloaded file could run code on load
+        arr = np.load(pb_path, allow_pickle=False)
     except Exception as e:
-        raise DataError(f"cannot read {pb_path}: {e}") from None
+        raise DataError(f"cannot read {pb_path} as a numeric .npy array "
+                        f"({first_line(e)}): re-create it (imgs2poses) or re-download") from None
+    if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":
+        raise DataError(f"{pb_path} holds {getattr(arr, 'dtype', type(arr))} values; "
+                        "expected real numbers (float32/float64)")
     if arr.ndim != 2 or arr.shape[1] != 17 or arr.shape[0] < 1:
         raise DataError(f"{pb_path} has shape {arr.shape}; expected [N, 17] (a 3x5 pose "
                         "matrix and 2 depth bounds per image)")
+    arr = arr.astype(np.float64)
+    bad = np.where(~np.all(np.isfinite(arr), axis=1))[0]
+    if len(bad):
+        raise DataError(f"{pb_path} holds NaN or Inf in row(s) {bad[:5].tolist()}: every "
+                        "pose and bound must be finite")
     img_dir = os.path.join(root, f"images_{factor}" if factor > 1 else "images")
     require_dir(img_dir, "image folder", f"this scene needs {os.path.basename(img_dir)}/ "
                 "(set --llff_factor to a folder that exists)")
@@ -119,7 +136,8 @@ def load_llff(root: str, *, factor: int = 8, llffhold: int = 8, do_spherify: boo
                         "poses: they must match one to one")
     images, first = [], None
     for f in files:
-        img = read_image(os.path.join(img_dir, f))[..., :3]
+        # LLFF scenes composite over black; an opaque alpha channel changes nothing
+        img = composite(read_image(os.path.join(img_dir, f)), 0.0, os.path.join(img_dir, f))
         if first is None:
             first = (img.shape, f)
         elif img.shape != first[0]:
@@ -135,8 +153,11 @@ def load_llff(root: str, *, factor: int = 8, llffhold: int = 8, do_spherify: boo
     if not np.all(np.isfinite(bounds)) or bounds.min() <= 0:
         raise DataError(f"{pb_path} has non-positive or non-finite depth bounds "
                         f"(min {bounds.min():.3g}): bounds must be > 0")
-    full_w = poses[0, 1, 4]
-    focal = float(poses[0, 2, 4] * w / full_w)
+    full_w, full_focal = poses[0, 1, 4], poses[0, 2, 4]
+    if not (full_w > 0 and full_focal > 0):
+        raise DataError(f"{pb_path} gives image width {full_w:.4g} and focal {full_focal:.4g} "
+                        "(column 5 of the first pose, rows 2 and 3): both must be > 0")
+    focal = float(full_focal * w / full_w)
     rot = np.concatenate([poses[:, :, 1:2], -poses[:, :, 0:1], poses[:, :, 2:4]], axis=2)
     scale = 1.0 / (bounds.min() * bd_factor)
     rot[:, :, 3] *= scale
@@ -146,6 +167,10 @@ def load_llff(root: str, *, factor: int = 8, llffhold: int = 8, do_spherify: boo
     else:
         poses34 = recenter(rot)
         render_poses = spiral_path(poses34, bounds)
+    if not (np.all(np.isfinite(poses34)) and np.all(np.isfinite(bounds))
+            and np.all(np.isfinite(render_poses))):
+        raise DataError(f"{pb_path} gives degenerate camera poses (zero or parallel axes): "
+                        "the rotations must be proper 3x3 rotations")
     n = len(images)
     if llffhold <= 0:
         raise DataError(f"--llffhold={llffhold} must be >= 1 (every llffhold-th image is "

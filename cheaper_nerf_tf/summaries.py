@@ -1,0 +1,148 @@
+"""What a run reports while it trains: progress lines, TensorBoard scalars, and a watch
+on each stage that says when one stops learning.
+
+StageMonitor is plain Python over per-step numbers (no TensorFlow), so its rules are
+tested directly. Summary writing takes an explicit tf.summary writer.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from typing import Callable, Deque, Dict, List, Optional, Sequence
+
+import numpy as np
+import tensorflow as tf
+
+STAGES = ("coarse", "fine")
+SCALARS = ("loss", "psnr_coarse", "psnr_fine", "kept_fraction", "kept_fraction_coarse",
+           "kept_fraction_fine", "mlp_points", "occupied_fraction")
+
+
+class StageMonitor:
+    """Warns, once per episode, when a stage has stopped learning.
+
+    A stage is *dead* when its density has been 0 on every sample it evaluated for
+    `patience` consecutive steps (a dead ReLU: no gradient reaches its density, so it
+    cannot recover by itself). A stage is *stalled* when, over the last `patience`
+    steps, its PSNR rose less than `still_db` while another stage's rose more than
+    `moving_db` (PSNRs are averaged over `smooth` steps at each end of the window).
+    A warning is given again only after the stage has recovered.
+
+    update() takes per-step {stage: psnr} and {stage: kept fraction} (the fraction of
+    the stage's MLP points with density > 0) and returns the warning lines of this step.
+    """
+
+    def __init__(self, stages: Sequence[str], patience: int = 200, still_db: float = 0.1,
+                 moving_db: float = 1.0, smooth: int = 10):
+        self.stages = list(stages)
+        self.patience = int(patience)
+        self.still_db, self.moving_db = still_db, moving_db
+        self.smooth = max(1, min(int(smooth), max(1, self.patience // 4)))
+        self.history: Dict[str, Deque[float]] = {
+            s: collections.deque(maxlen=self.patience + 1) for s in self.stages}
+        self.zero_run = {s: 0 for s in self.stages}
+        self.warned = {(s, kind): False for s in self.stages for kind in ("dead", "stalled")}
+        self.warnings = 0
+
+    def _gain(self, stage: str) -> Optional[float]:
+        h = self.history[stage]
+        if len(h) <= self.patience:
+            return None
+        first = list(h)[:self.smooth]
+        last = list(h)[-self.smooth:]
+        return float(np.mean(last) - np.mean(first))
+
+    def update(self, step: int, psnr: Dict[str, float],
+               kept: Dict[str, float]) -> List[str]:
+        if self.patience <= 0:
+            return []
+        lines = []
+        for s in self.stages:
+            if s in psnr and math.isfinite(psnr[s]):
+                self.history[s].append(psnr[s])
+            if s in kept:
+                self.zero_run[s] = self.zero_run[s] + 1 if kept[s] == 0 else 0
+        gains = {s: self._gain(s) for s in self.stages}
+        for s in self.stages:
+            dead = self.zero_run[s] >= self.patience
+            if dead and not self.warned[(s, "dead")]:
+                self.warned[(s, "dead")] = True
+                lines.append(
+                    f"step {step}: the {s} stage's density has been 0 on every sample for "
+                    f"{self.zero_run[s]} steps (a dead ReLU: it gets no gradient and cannot "
+                    "recover): restart it with a lower --lrate or "
+                    "--density_activation=softplus" + _size_hint(s))
+            elif not dead:
+                self.warned[(s, "dead")] = False
+            others = [o for o in self.stages if o != s and gains[o] is not None]
+            mover = max(others, key=lambda o: gains[o], default=None)
+            stalled = (gains[s] is not None and gains[s] < self.still_db and mover is not None
+                       and gains[mover] > self.moving_db)
+            if stalled and not self.warned[(s, "stalled")] and not self.warned[(s, "dead")]:
+                self.warned[(s, "stalled")] = True
+                h = self.history[s]
+                lines.append(
+                    f"step {step}: the {s} stage's PSNR has stayed at {h[-1]:.2f} dB for "
+                    f"{self.patience} steps while the {mover} stage's rose "
+                    f"{gains[mover]:.1f} dB: the {s} stage is not learning; try a lower "
+                    "--lrate or --density_activation=softplus" + _size_hint(s))
+            elif gains[s] is not None and gains[s] >= self.still_db:
+                self.warned[(s, "stalled")] = False
+        self.warnings += len(lines)
+        return lines
+
+
+def _size_hint(stage: str) -> str:
+    return (", or a fine network of the coarse one's size (--netwidth_fine=0 "
+            "--netdepth_fine=0 follow --netwidth/--netdepth)" if stage == "fine" else "")
+
+
+def window_means(window: List[Dict[str, float]]) -> Dict[str, float]:
+    """Per-key means over a window of per-step stats (keys of the first step)."""
+    if not window:
+        return {}
+    return {k: float(np.mean([w[k] for w in window if k in w])) for k in window[0]}
+
+
+def write_scalars(writer, step: int, mean: Dict[str, float], extra: Dict[str, float]) -> None:
+    """The train/ scalars of one logging window."""
+    with writer.as_default(step=step):
+        for k in SCALARS:
+            if k in mean:
+                tf.summary.scalar(f"train/{k}", mean[k])
+        for k, v in extra.items():
+            tf.summary.scalar(f"train/{k}", v)
+
+
+def progress_line(step: int, max_steps: int, mean: Dict[str, float], sec_per_step: float,
+                  use_mask: bool, use_grid: bool) -> str:
+    psnr_key = "psnr_fine" if "psnr_fine" in mean else "psnr_coarse"
+    coarse = f" (coarse {mean['psnr_coarse']:.2f})" if psnr_key == "psnr_fine" else ""
+    extra = f" kept {mean['kept_fraction']:.3f}" if use_mask else ""
+    if use_grid:
+        extra += (f" MLP points {mean['mlp_points']:.0f} occupied "
+                  f"{mean.get('occupied_fraction', float('nan')):.3f}")
+    eta = (max_steps - step) * sec_per_step
+    return (f"step {step}/{max_steps} loss {mean['loss']:.5f} psnr {mean[psnr_key]:.2f}"
+            f"{coarse}{extra} {1 / sec_per_step:.2f} it/s ETA {fmt_seconds(eta)}")
+
+
+def write_images(writer, step: int, rendered: Dict[str, np.ndarray], target: np.ndarray,
+                 depth01: np.ndarray, psnr: float) -> None:
+    """A held-out view: rendered and target rgb, depth in [0, 1], opacity, PSNR."""
+    with writer.as_default(step=step):
+        tf.summary.image("heldout/rgb", np.stack([rendered["rgb"], target]), max_outputs=2)
+        tf.summary.image("heldout/depth", depth01[None, ..., None])
+        tf.summary.image("heldout/acc", rendered["acc"][None, ..., None])
+        tf.summary.scalar("heldout/psnr", psnr)
+
+
+def fmt_seconds(s: float) -> str:
+    if not math.isfinite(s):
+        return "?"
+    s = int(s)
+    return f"{s // 3600}h{s // 60 % 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+Logger = Callable[[str], None]
