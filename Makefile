@@ -7,6 +7,10 @@ METHOD ?= vanilla
 DATA_DIR ?=
 ARGS ?=
 STEPS ?=
+# TensorBoard listens on localhost unless HOST is given on the command line (an exported
+# HOST, which some shells set to the machine's name, is ignored on purpose)
+TB_HOST := $(if $(filter command line,$(origin HOST)),$(HOST),localhost)
+TB_PORT ?= 6006
 FLAGFILE := experiments/configs/$(SCENE).flags
 SCENES := $(sort $(basename $(notdir $(wildcard experiments/configs/*.flags))))
 # The GPU build of TensorFlow where an NVIDIA driver answers, the CPU build elsewhere.
@@ -23,7 +27,7 @@ help:  ## list the targets
 	@echo "make eval | make render   (same variables: the run's latest checkpoint)"
 	@echo "make benchmark [SCENE=...] [STEPS=1000]   vanilla vs Cheaper-NeRF, error against time"
 	@echo "make benchmark-quick      the same pipeline in under 2 minutes"
-	@echo "make tensorboard          serve runs/ on port 6006"
+	@echo "make tensorboard [HOST=0.0.0.0]  serve runs/ on localhost:6006 (HOST: share it)"
 	@echo "make test | make lint | make install | make clean"
 	@echo "scenes: $(SCENES)"
 
@@ -56,8 +60,8 @@ benchmark: install  ## Cheaper-NeRF vs vanilla NeRF -> experiments/results/<scen
 benchmark-quick: install  ## the benchmark pipeline at a toy size (under 2 minutes)
 	$(PY) -m experiments.benchmark --quick $(BENCH_ARGS)
 
-tensorboard: install  ## watch runs/ in TensorBoard
-	$(VENV)/bin/tensorboard --logdir runs --bind_all --port 6006
+tensorboard: install  ## watch runs/ in TensorBoard (localhost only unless HOST=...)
+	$(VENV)/bin/tensorboard --logdir runs --host $(TB_HOST) --port $(TB_PORT)
 
 test: install  ## the test suite (CI runs this)
 	$(PY) -m pytest -n 2 -q $(ARGS)

@@ -305,3 +305,15 @@ def test_interrupt_saves_under_the_lock_and_releases_it(tiny_embedded, tmp_path)
     assert checkpoints.step_of(trainer.checkpoints.latest) == 3
     with RunLock(str(run)) as lock:
         assert lock.held
+
+
+def test_tensorboard_serves_localhost_unless_host_is_given():
+    def command(*args, env=None):
+        out = subprocess.run(["make", "-s", "-n", "tensorboard", *args], capture_output=True,
+                             text=True, cwd=ROOT, env=env, timeout=60)
+        return [line for line in out.stdout.splitlines() if "tensorboard --logdir" in line][0]
+
+    assert "--host localhost" in command() and "--bind_all" not in command()
+    assert "--host 0.0.0.0" in command("HOST=0.0.0.0")
+    # an exported HOST (zsh and tcsh set it to the machine's name) does not widen it
+    assert "--host localhost" in command(env={**os.environ, "HOST": "example-host"})
