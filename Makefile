@@ -20,11 +20,14 @@ RUN_ARGS = --flagfile=$(FLAGFILE) --method=$(METHOD) $(if $(DATA_DIR),--data_dir
 # without SCENE on the command line the benchmark picks lego_100 when ../shared has it
 BENCH_ARGS = $(if $(filter command line environment,$(origin SCENE)),--scene=$(SCENE)) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(if $(STEPS),--steps=$(STEPS)) $(ARGS)
 
-.PHONY: help install train eval render benchmark benchmark-quick tensorboard test lint clean check-scene
+POSES_ARGS = --images=$(IMAGES) $(if $(OUT),--out=$(OUT)) $(if $(FACTOR),--factor=$(FACTOR))
+
+.PHONY: help install train eval render mesh poses benchmark benchmark-quick tensorboard test lint clean check-scene
 
 help:  ## list the targets
 	@echo "make train [SCENE=embedded|lego|drums|fern|...] [METHOD=vanilla|cheaper|cheaper_occ] [DATA_DIR=...] [ARGS='--max_steps=2000']"
-	@echo "make eval | make render   (same variables: the run's latest checkpoint)"
+	@echo "make eval | make render | make mesh   (same variables: the run's latest checkpoint)"
+	@echo "make poses IMAGES=photos/ [OUT=data/nerf_llff_data/<name>]   your photos -> an LLFF scene"
 	@echo "make benchmark [SCENE=...] [STEPS=1000]   vanilla vs Cheaper-NeRF, error against time"
 	@echo "make benchmark-quick      the same pipeline in under 2 minutes"
 	@echo "make tensorboard [HOST=0.0.0.0]  serve runs/ on localhost:6006 (HOST: share it)"
@@ -53,6 +56,13 @@ eval: install check-scene  ## score the test split with the latest checkpoint ->
 
 render: install check-scene  ## orbit / spiral video (mp4 + PNG frames), rgb and depth
 	$(PY) -m cheaper_nerf_tf.render_views $(RUN_ARGS)
+
+mesh: install check-scene  ## the trained density's level set -> <run_dir>/mesh.ply
+	$(PY) -m cheaper_nerf_tf.export_mesh $(RUN_ARGS)
+
+poses: install  ## structure from motion on IMAGES -> OUT in the LLFF layout (SCENE=custom)
+	@test -n "$(IMAGES)" || { echo "error: give the photos: make poses IMAGES=path/to/photos [OUT=data/nerf_llff_data/<name>]" >&2; exit 2; }
+	$(PY) -m cheaper_nerf_tf.poses_from_photos $(POSES_ARGS)
 
 benchmark: install  ## Cheaper-NeRF vs vanilla NeRF -> experiments/results/<scene>/
 	$(PY) -m experiments.benchmark $(BENCH_ARGS)

@@ -79,6 +79,13 @@ class RenderConfig:
     occ_warmup: int = 200  # steps before the first refresh (nothing is pruned before it)
     occ_update_every: int = 16  # steps between refreshes
     occ_update_fraction: float = 0.0625  # random cells per refresh (and as many occupied)
+    # cheaper_occ, experimental: samples every render_step world units where the grid is
+    # occupied (packed.py); -1: the box diagonal / 1024 (nerfacc's choice); 0 (default):
+    # n_samples per ray, then pruned
+    render_step: float = 0.0
+    # cheaper_occ (marching): MLP points per ray the pooling keeps a batch within, by
+    # pooling more while the young grid is mostly occupied (0: no bound)
+    points_per_ray: int = 16
     early_stop: float = 1e-4  # stop a ray where transmittance falls below this (0: off)
     march_segments: int = 4  # pieces a ray is marched in, checking transmittance between
 
@@ -96,6 +103,16 @@ class RenderConfig:
     @property
     def use_grid(self) -> bool:
         return self.method == "cheaper_occ"
+
+    def marches(self, aabb) -> bool:
+        """Whether samples follow the grid (packed.march) instead of n_samples per ray."""
+        return self.use_grid and self.render_step != 0 and aabb is not None
+
+    def march_step(self, aabb) -> float:
+        """The marching step in world units: --render_step, or the box diagonal / 1024."""
+        from cheaper_nerf_tf.packed import auto_step
+
+        return self.render_step if self.render_step > 0 else auto_step(aabb)
 
     @property
     def clips_rays(self) -> bool:
@@ -156,6 +173,13 @@ class Config:
                 raise ConfigError(
                     f"{flag}={n} is not divisible by --pool_factor={k} ({stage} stage): "
                     f"choose sample counts that are multiples of {k}")
+        if r.render_step < 0 and r.render_step != -1:
+            raise ConfigError(f"--render_step={r.render_step} must be a step in world units "
+                              "(> 0), 0 (n_samples per ray) or -1 (the box diagonal / 1024)")
+        if r.use_grid and r.render_step != 0 and r.n_importance > 0:
+            raise ConfigError("--method=cheaper_occ samples along the grid (--render_step), "
+                              "which has no fine stage: set --n_importance=0, or "
+                              "--render_step=0 for n_samples per ray with a fine stage")
         if r.aabb and (len(r.aabb) != 6 or not all(math.isfinite(x) for x in r.aabb)
                        or any(lo >= hi for lo, hi in zip(r.aabb[:3], r.aabb[3:]))):
             raise ConfigError(f"--aabb={','.join(str(a) for a in r.aabb)} must be 6 finite "
@@ -212,7 +236,8 @@ RANGES = {
     "pool_factor": "[1, 64]", "mask_threshold": "[0, 1e6]", "occ_resolution": "[1, 512]",
     "occ_threshold": "[0, 1e6]", "occ_decay": "(0, 1]", "occ_warmup": "[0, inf)",
     "occ_update_every": "[1, inf)", "occ_update_fraction": "(0, 1]", "early_stop": "[0, 1)",
-    "march_segments": "[1, 256]",
+    "march_segments": "[1, 256]", "render_step": "[-1, 1000]",
+    "points_per_ray": "[0, 100000]",
     # train
     "seed": "[0, 2147483647]", "batch_size": "[1, 16777216]", "max_steps": "[0, 1e9]",
     "lrate": "(0, 1]", "lrate_decay_steps": "[1, 1e12]", "precrop_iters": "[0, inf)",

@@ -1,6 +1,12 @@
 """User-facing errors: one line that says what is wrong and how to fix it."""
 
 
+def first_line(e: BaseException) -> str:
+    """An exception's first line (at most 200 characters), for one-line errors."""
+    text = str(e).strip().splitlines()
+    return text[0][:200] if text else type(e).__name__
+
+
 class UserError(Exception):
     """A problem with the user's input (data, flags, paths), reported as one line.
 

@@ -74,6 +74,12 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
            "cheaper_occ: opacity (sigma * step) at or below which a cell is empty.")
     define("float", "occ_decay", r.occ_decay, "cheaper_occ: decay of a cell's estimate.")
     define("integer", "occ_warmup", r.occ_warmup, "cheaper_occ: steps before any pruning.")
+    define("float", "render_step", r.render_step,
+           "cheaper_occ (experimental): world units between samples, kept where the grid "
+           "is occupied (-1: the box diagonal / 1024; 0: --n_samples per ray, pruned).")
+    define("integer", "points_per_ray", r.points_per_ray,
+           "cheaper_occ: bound on MLP points per ray in a batch: while the grid is still "
+           "mostly occupied, samples are pooled by more than --pool_factor (0: no bound).")
     define("integer", "occ_update_every", r.occ_update_every,
            "cheaper_occ: steps between grid refreshes.")
     define("float", "occ_update_fraction", r.occ_update_fraction,

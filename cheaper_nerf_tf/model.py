@@ -81,9 +81,10 @@ class NeRFMLP(keras.Model):
 class NeRFField(keras.Model):
     """Embedding + MLP + activations: the learned field, in the contract above.
 
-    The density activation (relu, NeRF's; or softplus) and the sigmoid on rgb run in
-    float32: under mixed precision the MLP's 16-bit logits are cast up first, so a large
-    density logit cannot overflow.
+    The embedding (pooling, positional encoding), the density activation (relu, NeRF's;
+    or softplus) and the sigmoid on rgb run in float32: under mixed precision only the
+    MLP runs in 16 bits, its input features are rounded once (the final cast) and its
+    logits are cast up before the activations, so a large density logit cannot overflow.
     """
 
     def __init__(self, depth: int = 8, width: int = 256, skips: Sequence[int] = (4,),
@@ -95,8 +96,11 @@ class NeRFField(keras.Model):
                              f"{density_activation!r}")
         self.density_activation = density_activation
         self.use_viewdirs = bool(use_viewdirs)
+        # the pooling and the encodings run in float32 whatever the MLP's precision: a
+        # point rounded to bfloat16 (8 bits of mantissa) before sin(2^9 x) gives noise
+        # in the top octaves; the MLP's first layer casts the finished features instead
         self.embedding = PooledPointEmbedding(pool_factor, multires, multires_views,
-                                              dtype=self.dtype_policy, name="embedding")
+                                              dtype="float32", name="embedding")
         self.mlp = NeRFMLP(depth, width, skips, use_viewdirs, dtype=self.dtype_policy,
                            name="mlp")
         self._arch = {"depth": depth, "width": width, "skips": list(skips),

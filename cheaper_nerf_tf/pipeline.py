@@ -15,7 +15,7 @@ from typing import Callable, Dict, Optional, Tuple
 
 import tensorflow as tf
 
-from cheaper_nerf_tf import occupancy, render, sampling
+from cheaper_nerf_tf import occupancy, packed, render, sampling
 from cheaper_nerf_tf.config import RenderConfig
 
 Field = Callable[..., tuple]
@@ -120,6 +120,82 @@ def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions
     return out
 
 
+def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
+                        viewdirs: tf.Tensor, near: tf.Tensor, far: tf.Tensor,
+                        background: tf.Tensor, grid: occupancy.OccupancyGrid, *, step: float,
+                        max_per_ray: int, use_mask: bool, mask_threshold: float = 0.0,
+                        jitter_seed: Optional[tf.Tensor] = None, noise_std: float = 0.0,
+                        noise_seed: Optional[tf.Tensor] = None, early_stop: float = 0.0,
+                        march_segments: int = 1, points_per_ray: int = 0
+                        ) -> Dict[str, tf.Tensor]:
+    """Render rays [R] with samples that follow the grid (packed.march), pooled by the
+    field's pool factor without crossing empty gaps (packed.pool).
+
+    points_per_ray > 0 bounds the MLP's work: when the K kept samples would give more
+    than R * points_per_ray points, every ray is pooled by a larger factor k m, the
+    smallest with K / (k m) <= R * points_per_ray (runs that end a group early add a few
+    more points), as while the young grid is still mostly occupied.
+
+    The field runs on the pooled points only, in march_segments pieces along the rays;
+    with early_stop, a ray whose transmittance fell below early_stop is not evaluated in
+    later pieces (its unevaluated points keep sigma = 0, which composites exactly as if
+    they were absent). Cheaper-NeRF's density mask then drops sigma <= mask_threshold.
+
+    Returns rgb [R, 3], depth, disp, acc [R], kept [] (composited points), points [] (MLP
+    points), live [] (MLP points with sigma > 0), samples [] (kept samples before pooling).
+    """
+    k = getattr(field, "pool_factor", 1)
+    num_rays = tf.shape(origins)[0]
+    samples = packed.march(origins, directions, near, far, grid, step, max_per_ray,
+                           seed=jitter_seed)
+    factor = tf.constant(k, tf.int32)
+    if points_per_ray > 0:
+        budget = tf.maximum(num_rays * points_per_ray, 1)
+        factor = k * tf.maximum(1, -(-samples.size // (k * budget)))  # k * ceil(.)
+    pts = packed.pool(samples, factor)
+    deltas = (pts.t_ends - pts.t_starts) * tf.gather(tf.norm(directions, axis=-1), pts.ray_ids)
+    views = tf.gather(viewdirs, pts.ray_ids)
+    segments = max(1, march_segments if early_stop > 0 else 1)
+    seg = packed.segments_of(pts.order, segments)
+    seeds = ([None] * segments if noise_seed is None else
+             tf.unstack(tf.random.experimental.stateless_split(noise_seed, segments)))
+    tau_max = -math.log(early_stop) if early_stop > 0 else None
+    tau = tf.zeros([num_rays])
+    idxs, rgbs, sigmas = [], [], []
+    for g in range(segments):
+        sel = seg == g
+        if tau_max is not None and g > 0:
+            sel &= tf.gather(tau < tau_max, pts.ray_ids)
+        idx = tf.where(sel)[:, 0]
+        noise = ({} if noise_std <= 0 or seeds[g] is None else
+                 {"noise_std": noise_std, "noise_seed": seeds[g]})
+        rgb_k, sig_k = query_points(field, tf.gather(pts.points, idx), tf.gather(views, idx),
+                                    **noise)
+        idxs.append(idx)
+        rgbs.append(tf.cast(rgb_k, tf.float32))
+        sigmas.append(tf.cast(sig_k, tf.float32))
+        if tau_max is not None:
+            tau += tf.stop_gradient(tf.math.unsorted_segment_sum(
+                render.optical_depth(sigmas[-1], tf.gather(deltas, idx)),
+                tf.gather(pts.ray_ids, idx), num_rays))
+    where = tf.concat(idxs, 0)[:, None]
+    n = tf.shape(pts.ray_ids, out_type=tf.int64)
+    sigma = tf.scatter_nd(where, tf.concat(sigmas, 0), n)
+    rgb = tf.scatter_nd(where, tf.concat(rgbs, 0), tf.concat([n, [3]], 0))
+    keep = sigma > (mask_threshold if use_mask else -1.0)
+    out = render.render_packed(tf.boolean_mask(rgb, keep), tf.boolean_mask(sigma, keep),
+                               tf.boolean_mask(pts.t_points, keep),
+                               tf.boolean_mask(deltas, keep),
+                               tf.boolean_mask(pts.ray_ids, keep), num_rays, background)
+    out.pop("weights")
+    out["kept"] = tf.reduce_sum(tf.cast(keep, tf.int32))
+    out["points"] = tf.shape(where)[0]
+    out["live"] = tf.math.count_nonzero(sigma > 0, dtype=tf.int32)
+    out["samples"] = samples.size
+    out["pool"] = factor
+    return out
+
+
 def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor],
                 near: tf.Tensor, far: tf.Tensor, background: tf.Tensor, cfg: RenderConfig, *,
                 seed: Optional[tf.Tensor] = None, noise_std: float = 0.0,
@@ -149,6 +225,15 @@ def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor]
     seeds = [None] * 4 if seed is None else tf.unstack(
         tf.random.experimental.stateless_split(seed, 4))
     jitter = seeds[0] if cfg.perturb else None
+    if grid is not None and cfg.marches(aabb):
+        step = cfg.march_step(aabb)
+        return {"coarse": render_stage_packed(
+            coarse, o, d, v, near, far, background, grid, step=step,
+            max_per_ray=packed.max_per_ray(aabb, step), use_mask=cfg.use_mask,
+            mask_threshold=cfg.mask_threshold, jitter_seed=jitter,
+            noise_std=noise_std if seed is not None else 0.0, noise_seed=seeds[1],
+            early_stop=cfg.early_stop, march_segments=cfg.march_segments,
+            points_per_ray=cfg.points_per_ray)}
     z = sampling.stratified_samples(near, far, cfg.n_samples, lindisp=cfg.lindisp, seed=jitter)
     common = dict(use_mask=cfg.use_mask, mask_threshold=cfg.mask_threshold,
                   noise_std=noise_std if seed is not None else 0.0, grid=grid,

@@ -116,19 +116,50 @@ def render_dense(rgb: tf.Tensor, sigma: tf.Tensor, z_vals: tf.Tensor, deltas: tf
     return out
 
 
+def render_packed(rgb: tf.Tensor, sigma: tf.Tensor, t: tf.Tensor, deltas: tf.Tensor,
+                  ray_ids: tf.Tensor, num_rays, background: tf.Tensor) -> Dict[str, tf.Tensor]:
+    """Compositing of packed samples: flat [K] arrays, each ray's samples contiguous and
+    in order (ray_ids sorted), as nerfacc keeps them.
+
+    The per-ray exclusive cumsum of tau over the ragged rows is a global cumsum minus
+    each ray's offset; it runs in float64 because the global sum grows with K and a
+    float32 difference of two large sums would lose the transmittance of later rays.
+    Per-ray sums are unsorted_segment_sums; a ray with no sample gets the background,
+    acc = 0, depth = 0.
+
+    Args:
+      rgb: [K, 3]; sigma, t, deltas: [K] (t: where each sample sits, for depth);
+      ray_ids: [K] int; num_rays: R; background: [3].
+    Returns:
+      rgb [R, 3], depth [R], disp [R], acc [R], weights [K].
+    """
+    sigma = _at_least_float32(sigma)
+    dtype = sigma.dtype
+    ray_id = tf.cast(ray_ids, tf.int32)
+    tau = tf.cast(optical_depth(sigma, tf.cast(deltas, dtype)), tf.float64)
+    incl = tf.math.cumsum(tau)
+    ray_total = tf.math.unsorted_segment_sum(tau, ray_id, num_rays)
+    offset = tf.math.cumsum(ray_total, exclusive=True)
+    excl = incl - tau - tf.gather(offset, ray_id)
+    # round-off can leave a tiny negative: transmittance never exceeds 1
+    trans = tf.cast(tf.exp(-tf.maximum(excl, 0.0)), dtype)
+    w = trans * tf.cast(-tf.math.expm1(-tau), dtype)
+    acc = tf.math.unsorted_segment_sum(w, ray_id, num_rays)
+    color = tf.math.unsorted_segment_sum(w[:, None] * tf.cast(rgb, dtype), ray_id, num_rays)
+    depth = tf.math.unsorted_segment_sum(w * tf.cast(t, dtype), ray_id, num_rays)
+    out = _finish(color, depth, acc, tf.cast(background, dtype))
+    out["weights"] = w
+    return out
+
+
 def render_masked(rgb: tf.Tensor, sigma: tf.Tensor, z_vals: tf.Tensor, deltas: tf.Tensor,
                   background: tf.Tensor, threshold: float = 0.0) -> Dict[str, tf.Tensor]:
     """Cheaper-NeRF's density mask: composite only samples with sigma > threshold.
 
     The kept samples are gathered with tf.boolean_mask into flat [K] arrays (row-major,
-    so each ray's samples stay contiguous and in order) and composited with their
-    original deltas, so with threshold 0 the result equals render_dense: a dropped
-    sample has tau = 0 and changes neither T nor the sums. The per-ray exclusive cumsum
-    of tau over the ragged rows is a global cumsum minus each ray's offset; it runs in
-    float64 because the global sum grows with K and a float32 difference of two large
-    sums would lose the transmittance of later rays. Per-ray sums are scattered back with
-    unsorted_segment_sum; a ray with no kept sample gets the background, acc = 0,
-    depth = 0.
+    so each ray's samples stay contiguous and in order) and composited packed
+    (render_packed) with their original deltas, so with threshold 0 the result equals
+    render_dense: a dropped sample has tau = 0 and changes neither T nor the sums.
 
     Args:
       rgb: [R, S, 3]; sigma: [R, S]; z_vals: [R, S]; deltas: [R, S]; background: [3].
@@ -137,31 +168,13 @@ def render_masked(rgb: tf.Tensor, sigma: tf.Tensor, z_vals: tf.Tensor, deltas: t
       kept [] the number of kept samples.
     """
     sigma = _at_least_float32(sigma)
-    dtype = sigma.dtype
     mask = sigma > threshold
-    num_rays = tf.shape(sigma)[0]
     idx = tf.where(mask)  # [K, 2] (ray, sample), row-major
-    ray_id = tf.cast(idx[:, 0], tf.int32)
-    sig_k = tf.boolean_mask(sigma, mask)
-    tau_k = tf.cast(optical_depth(sig_k, tf.boolean_mask(tf.cast(deltas, dtype), mask)),
-                    tf.float64)
-    rgb_k = tf.cast(tf.boolean_mask(rgb, mask), dtype)
-    z_k = tf.cast(tf.boolean_mask(z_vals, mask), dtype)
-
-    incl = tf.math.cumsum(tau_k)
-    ray_total = tf.math.unsorted_segment_sum(tau_k, ray_id, num_rays)
-    offset = tf.math.cumsum(ray_total, exclusive=True)
-    excl = incl - tau_k - tf.gather(offset, ray_id)
-    # round-off can leave a tiny negative: transmittance never exceeds 1
-    trans_k = tf.cast(tf.exp(-tf.maximum(excl, 0.0)), dtype)
-    w_k = trans_k * tf.cast(-tf.math.expm1(-tau_k), dtype)
-
-    acc = tf.math.unsorted_segment_sum(w_k, ray_id, num_rays)
-    color = tf.math.unsorted_segment_sum(w_k[:, None] * rgb_k, ray_id, num_rays)
-    depth = tf.math.unsorted_segment_sum(w_k * z_k, ray_id, num_rays)
-    out = _finish(color, depth, acc, tf.cast(background, dtype))
-    out["weights"] = tf.scatter_nd(idx, w_k, tf.shape(sigma, out_type=tf.int64))
-    out["kept"] = tf.shape(sig_k)[0]
+    out = render_packed(tf.boolean_mask(rgb, mask), tf.boolean_mask(sigma, mask),
+                        tf.boolean_mask(z_vals, mask), tf.boolean_mask(deltas, mask),
+                        idx[:, 0], tf.shape(sigma)[0], background)
+    out["weights"] = tf.scatter_nd(idx, out["weights"], tf.shape(sigma, out_type=tf.int64))
+    out["kept"] = tf.shape(idx)[0]
     return out
 
 

@@ -16,7 +16,7 @@ import tensorflow as tf
 
 STAGES = ("coarse", "fine")
 SCALARS = ("loss", "psnr_coarse", "psnr_fine", "kept_fraction", "kept_fraction_coarse",
-           "kept_fraction_fine", "mlp_points", "occupied_fraction")
+           "kept_fraction_fine", "mlp_points", "occupied_fraction", "pool_factor")
 
 
 class StageMonitor:
@@ -123,6 +123,8 @@ def progress_line(step: int, max_steps: int, mean: Dict[str, float], sec_per_ste
     if use_grid:
         extra += (f" MLP points {mean['mlp_points']:.0f} occupied "
                   f"{mean.get('occupied_fraction', float('nan')):.3f}")
+        if "pool_factor" in mean:
+            extra += f" pool {mean['pool_factor']:.1f}"
     eta = (max_steps - step) * sec_per_step
     return (f"step {step}/{max_steps} loss {mean['loss']:.5f} psnr {mean[psnr_key]:.2f}"
             f"{coarse}{extra} {1 / sec_per_step:.2f} it/s ETA {fmt_seconds(eta)}")

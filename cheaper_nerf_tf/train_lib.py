@@ -63,11 +63,14 @@ def scene_box(cfg: Config, scene: Scene) -> Optional[np.ndarray]:
 def build_grid(cfg: Config, scene: Scene, box: np.ndarray) -> occupancy.OccupancyGrid:
     """The occupancy grid of cheaper_occ over box [2, 3].
 
-    Its threshold is on opacity over the coarse stage's pooled sample spacing,
-    (far - near) k / n_samples: the interval a kept sample stands for.
+    Its threshold is on opacity over the interval an MLP point stands for: k marching
+    steps (--render_step), or with n_samples per ray the coarse stage's pooled spacing
+    (far - near) k / n_samples.
     """
     r = cfg.render
-    step = (scene.far - scene.near) * r.stage_pool_factor("coarse") / r.n_samples
+    k = r.stage_pool_factor("coarse")
+    step = (r.march_step(box) * k if r.marches(box)
+            else (scene.far - scene.near) * k / r.n_samples)
     return occupancy.OccupancyGrid(box, r.occ_resolution, threshold=r.occ_threshold,
                                    decay=r.occ_decay, step_size=step, name="grid")
 

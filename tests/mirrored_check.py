@@ -35,7 +35,8 @@ def main(method: str) -> None:
                               skips=(), multires=4, multires_views=2),
             # deterministic sampling: each replica draws its own jitter, a single device
             # another, so only without jitter can the two steps agree exactly
-            render=RenderConfig(method=method, n_samples=16, n_importance=8, perturb=False,
+            render=RenderConfig(method=method, n_samples=16, perturb=False,
+                                n_importance=0 if method == "cheaper_occ" else 8,
                                 # cheaper_occ: the grid is refreshed after every step
                                 # from step 1 on (the compared step is before any pruning)
                                 occ_resolution=8, occ_warmup=1, occ_update_every=1),

@@ -83,3 +83,34 @@ def test_field_in_bfloat16_returns_float32_and_survives_huge_logits():
     rgb, sigma = field(tf.zeros([2, 4, 3]), tf.ones([2, 3]) / 3 ** 0.5)
     assert sigma.dtype == tf.float32 and np.all(np.isfinite(sigma.numpy()))
     assert sigma.numpy().min() > 9000
+
+
+def _gamma64(x, num_freqs):
+    """float64 positional encoding: per frequency i, [sin(2^i x), cos(2^i x)] [N, 3] each."""
+    return [(np.sin(2.0 ** i * x), np.cos(2.0 ** i * x)) for i in range(num_freqs)]
+
+
+@pytest.mark.parametrize("policy", ["float32", "mixed_bfloat16", "mixed_float16"])
+def test_encoded_features_carry_only_the_final_casts_rounding(policy):
+    """No point is rounded to 16 bits before it is encoded: against float64, every
+    frequency's features are off by the cast of the finished features alone."""
+    field = NeRFField(depth=2, width=16, multires=10, multires_views=4, dtype=policy)
+    field.build_for(4)
+    x = np.random.default_rng(0).uniform(-1.5, 1.5, (1000, 3))
+    _, feats, _ = field.embedding(tf.constant(x[:, None, :], tf.float32))
+    assert feats.dtype == tf.float32
+    seen = tf.cast(feats[:, 0], field.mlp.hidden[0].compute_dtype)  # what the MLP sees
+    seen = tf.cast(seen, tf.float64).numpy()
+    for i, (s, c) in enumerate(_gamma64(x, 10)):
+        got_s, got_c = seen[:, 3 + 6 * i:6 + 6 * i], seen[:, 6 + 6 * i:9 + 6 * i]
+        err = max(np.abs(got_s - s).max(), np.abs(got_c - c).max())
+        assert err < 1e-2, (policy, 2 ** i, err)
+
+
+def test_a_16_bit_encoding_would_be_noise_in_the_top_octaves():
+    """The defect the float32 embedding avoids (so the test above can fail)."""
+    enc = PositionalEncoding(10, dtype="mixed_bfloat16")
+    x = np.random.default_rng(0).uniform(-1.5, 1.5, (1000, 3))
+    out = tf.cast(enc(tf.constant(x, tf.float32)), tf.float64).numpy()
+    s9 = np.sin(2.0 ** 9 * x)
+    assert np.abs(out[:, 3 + 6 * 9:6 + 6 * 9] - s9).max() > 0.3

@@ -76,7 +76,7 @@ def test_pruned_rendering_equals_dense_rendering_where_the_grid_is_exact(pool):
     field = pipeline.PooledField(SCENE.field, pool)
     common = dict(n_samples=128, pool_factor=pool, perturb=False, ray_clip="none")
     dense_cfg = RenderConfig(method="cheaper", **common)  # the mask is exact: dense
-    occ_cfg = RenderConfig(method="cheaper_occ", early_stop=0.0, **common)
+    occ_cfg = RenderConfig(method="cheaper_occ", early_stop=0.0, render_step=0, **common)
     bg = tf.constant([1.0, 1.0, 1.0])
     dense = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, dense_cfg)["coarse"]
     pruned = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, occ_cfg,
@@ -88,7 +88,7 @@ def test_pruned_rendering_equals_dense_rendering_where_the_grid_is_exact(pool):
     assert int(pruned["kept"]) == int(dense["kept"])
 
     # clipping to the box and stopping opaque rays early change the result by < 1e-3
-    stop_cfg = RenderConfig(method="cheaper_occ", early_stop=1e-4, march_segments=4,
+    stop_cfg = RenderConfig(method="cheaper_occ", early_stop=1e-4, march_segments=4, render_step=0,
                             **{**common, "ray_clip": "aabb"})
     clipped_dense_cfg = RenderConfig(method=dense_cfg.method, **{**common, "ray_clip": "aabb"})
     ref = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, clipped_dense_cfg,
@@ -104,7 +104,7 @@ def test_an_all_empty_grid_renders_the_background_with_a_network():
                       pool_factor=4).build_for(16)
     grid = occupancy.OccupancyGrid(procedural.AABB, 8)
     grid.set_occupied(np.zeros(grid.num_cells, bool))
-    cfg = RenderConfig(method="cheaper_occ", n_samples=16, n_importance=8)
+    cfg = RenderConfig(method="cheaper_occ", n_samples=16, n_importance=8, render_step=0)
     batch = view_rays(size=8)
     bg = tf.constant([0.2, 0.4, 0.6])
     with tf.GradientTape() as tape:
@@ -132,7 +132,8 @@ def test_rays_that_miss_the_box_cost_no_field_evaluation():
     d = tf.math.l2_normalize(tf.constant([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0],
                                           [0.0, 0.0, -1.0]]), -1)
     batch = {"origins": o, "directions": d, "viewdirs": d}
-    cfg = RenderConfig(method="cheaper_occ", n_samples=32, perturb=False, early_stop=0.0)
+    cfg = RenderConfig(method="cheaper_occ", n_samples=32, perturb=False, early_stop=0.0,
+                       render_step=0)
     out = pipeline.render_rays(field, None, batch, 2.0, 6.0, tf.ones(3), cfg, grid=grid,
                                aabb=procedural.AABB)["coarse"]
     # only the third ray (down the z axis, through the box) reaches the field, with all

@@ -21,7 +21,9 @@ def tiny_config(data_dir, run_dir, method="vanilla", **train):
     return Config(data=DataConfig(scene="embedded", data_dir=data_dir, procedural_size=16),
                   model=ModelConfig(netdepth=2, netwidth=16, netdepth_fine=2, netwidth_fine=16,
                                     skips=(), multires=4, multires_views=2),
-                  render=RenderConfig(method=method, n_samples=16, n_importance=8, chunk=256),
+                  # cheaper_occ marches along its grid, which has no fine stage
+                  render=RenderConfig(method=method, n_samples=16, chunk=256,
+                                      n_importance=0 if method == "cheaper_occ" else 8),
                   train=TrainConfig(**t))
 
 

@@ -8,7 +8,7 @@ from typing import Dict, Optional
 
 import numpy as np
 
-from cheaper_nerf_tf.errors import DataError
+from cheaper_nerf_tf.errors import DataError, first_line
 
 
 @dataclasses.dataclass
@@ -101,12 +101,6 @@ def read_image(path: str) -> np.ndarray:
     if img.shape[-1] in (1, 2):  # grayscale (+ alpha)
         img = np.concatenate([np.repeat(img[..., :1], 3, -1), img[..., 1:]], -1)
     return img
-
-
-def first_line(e: BaseException) -> str:
-    """An exception's first line, for one-line errors."""
-    text = str(e).strip().splitlines()
-    return text[0][:200] if text else type(e).__name__
 
 
 def composite(img: np.ndarray, background: float, path: str) -> np.ndarray:

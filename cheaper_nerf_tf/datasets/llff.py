@@ -9,12 +9,11 @@ import numpy as np
 from cheaper_nerf_tf.datasets.base import (
     Scene,
     composite,
-    first_line,
     read_image,
     require_dir,
     require_file,
 )
-from cheaper_nerf_tf.errors import DataError
+from cheaper_nerf_tf.errors import DataError, first_line
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 NDC_AABB = np.array([[-1.5, -1.5, -1.0], [1.5, 1.5, 1.0]], np.float32)

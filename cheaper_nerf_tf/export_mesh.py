@@ -1,0 +1,74 @@
+"""Export the trained density as a coloured mesh: <run_dir>/mesh.ply (make mesh).
+
+    python -m cheaper_nerf_tf.export_mesh --flagfile=experiments/configs/lego.flags \
+        --mesh_resolution=256 --mesh_threshold=25
+"""
+
+import os
+import time
+
+from absl import flags
+
+from cheaper_nerf_tf import cli
+from cheaper_nerf_tf.errors import ConfigError, UserError
+from cheaper_nerf_tf.flags import config_from_flags, define_flags
+
+define_flags()
+flags.DEFINE_integer("mesh_resolution", 256, "Grid vertices per axis over the scene box.")
+flags.DEFINE_string("mesh_threshold", "auto",
+                    "Density of the surface (sigma); 'auto': half the 99th percentile of the "
+                    "density in the box.")
+
+
+def parse_threshold(text: str):
+    """A positive number, or None for 'auto'."""
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value > 0 or value == float("inf"):
+        raise ConfigError(f"--mesh_threshold={text} must be a positive number or 'auto'")
+    return value
+
+
+def main(argv):
+    import numpy as np
+
+    from cheaper_nerf_tf import mesh
+    from cheaper_nerf_tf.train_lib import Trainer
+
+    res = flags.FLAGS.mesh_resolution
+    if not 8 <= res <= 1024:
+        raise ConfigError(f"--mesh_resolution={res} is out of range: it must lie in [8, 1024]")
+    threshold = parse_threshold(flags.FLAGS.mesh_threshold)
+    trainer = Trainer(config_from_flags(), log=cli.log)
+    if not trainer.restore():
+        raise UserError(f"no checkpoint in {trainer.run_dir}/checkpoints: train first "
+                        "(make train with the same SCENE and METHOD), or set --run_dir")
+    if trainer.aabb is None:
+        raise ConfigError(f"{trainer.scene.name} has no scene box to mesh: pass "
+                          "--aabb=xmin,ymin,zmin,xmax,ymax,zmax")
+    field = trainer.fine if trainer.fine is not None else trainer.coarse
+    t0 = time.perf_counter()
+    if threshold is None:
+        coarse = mesh.density_volume(mesh.field_density(field), trainer.aabb, 64)
+        threshold = 0.5 * float(np.percentile(coarse, 99))
+        cli.log(f"--mesh_threshold=auto: sigma = {threshold:.4g}")
+    m = mesh.extract_mesh(field, trainer.aabb, resolution=res, threshold=threshold,
+                          chunk=max(trainer.cfg.render.chunk * 16, 4096))
+    path = os.path.join(trainer.run_dir, "mesh.ply")
+    mesh.write_ply(m, path, comment=f"cheaper-nerf-tf step {trainer.step_value} "
+                   f"sigma={threshold:g} res={res}")
+    space = " (NDC coordinates)" if trainer.scene.ndc else ""
+    cli.log(f"{len(m.vertices)} vertices, {len(m.faces)} faces at sigma = {threshold:g} "
+            f"({res}^3 grid, {time.perf_counter() - t0:.0f} s){space} -> {path}")
+
+
+def run():
+    cli.run_main(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -1,0 +1,63 @@
+"""Camera poses for your own photos: structure from motion -> an LLFF scene folder.
+
+    python -m cheaper_nerf_tf.poses_from_photos --images=path/to/photos \
+        --out=data/nerf_llff_data/<name>
+    make train SCENE=custom DATA_DIR=data/nerf_llff_data/<name> ARGS=--llff_factor=<F>
+"""
+
+import os
+
+from absl import flags
+
+from cheaper_nerf_tf import cli
+from cheaper_nerf_tf.errors import ConfigError
+
+flags.DEFINE_string("images", "", "Folder of photos (.png/.jpg) of one scene, one camera.")
+flags.DEFINE_string("out", "", "Scene folder to create (default "
+                    "data/nerf_llff_data/<name of the photo folder>); must not exist yet.")
+flags.DEFINE_integer("factor", 0, "Downscale factor of images_<factor>/ (0: the smallest "
+                     "power of two that brings the width to at most 512 pixels).")
+flags.DEFINE_enum("camera_model", "SIMPLE_RADIAL", ["SIMPLE_PINHOLE", "PINHOLE",
+                                                    "SIMPLE_RADIAL", "RADIAL"],
+                  "COLMAP camera model shared by all photos.")
+
+
+def auto_factor(width: int) -> int:
+    factor = 1
+    while width / factor > 512 and factor < 64:
+        factor *= 2
+    return factor
+
+
+def main(argv):
+    from cheaper_nerf_tf import sfm
+
+    f = flags.FLAGS
+    if not f.images:
+        raise ConfigError("give the photo folder: make poses IMAGES=path/to/photos")
+    if f.factor < 0 or f.factor > 64:
+        raise ConfigError(f"--factor={f.factor} is out of range: it must lie in [0, 64]")
+    name = os.path.basename(os.path.normpath(f.images))
+    out = f.out or os.path.join("data", "nerf_llff_data", name)
+    if os.path.exists(out) and (not os.path.isdir(out) or os.listdir(out)):
+        raise ConfigError(f"{out} exists already: choose another OUT=..., or remove it first")
+    res = sfm.run_sfm(f.images, camera_model=f.camera_model, log=cli.log)
+    factor = f.factor or auto_factor(res.width)
+    sfm.write_llff(res, f.images, out, factor, log=cli.log)
+    cli.log(f"registered {len(res.names)} of {len(res.names) + len(res.unregistered)} photos "
+            f"in {res.seconds:.0f} s ({res.num_points} points, mean reprojection error "
+            f"{res.reprojection_error:.2f} px, focal {res.focal:.1f} px at "
+            f"{res.width}x{res.height})")
+    if res.unregistered:
+        cli.log(f"left out (not registered): {', '.join(res.unregistered)}")
+    flag = "" if factor == 8 else f" ARGS=--llff_factor={factor}"
+    cli.log(f"wrote {out} (poses_bounds.npy, images/, images_{factor}/); train with: "
+            f"make train SCENE=custom DATA_DIR={out}{flag}")
+
+
+def run():
+    cli.run_main(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -1,0 +1,122 @@
+"""Photos to poses (pycolmap): fern's published poses recovered, bad input refused with
+one line and nothing written."""
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from cheaper_nerf_tf import sfm
+from cheaper_nerf_tf.errors import DataError
+from conftest import FERN, ROOT, shared_scene
+
+pytest.importorskip("pycolmap")
+
+
+def noise_photos(folder, n=4, size=(96, 128), seed=0):
+    os.makedirs(folder, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        iio.imwrite(os.path.join(folder, f"{i:02d}.png"),
+                    (rng.random(size + (3,)) * 255).astype(np.uint8))
+    return str(folder)
+
+
+def test_fewer_than_three_photos_is_one_line(tmp_path):
+    folder = noise_photos(tmp_path / "two", n=2)
+    with pytest.raises(DataError, match="has 2 photos .* at least 3") as e:
+        sfm.run_sfm(folder, log=lambda s: None)
+    assert "\n" not in str(e.value)
+
+
+def test_unreadable_and_mixed_size_photos_are_named(tmp_path):
+    folder = noise_photos(tmp_path / "broken")
+    with open(os.path.join(folder, "01.png"), "wb") as f:
+        f.write(b"\x89PNG\r\n\x1a\n not really")
+    with pytest.raises(DataError, match="cannot read photo .*01.png"):
+        sfm.run_sfm(folder, log=lambda s: None)
+    mixed = noise_photos(tmp_path / "mixed")
+    iio.imwrite(os.path.join(mixed, "02.png"), np.zeros((50, 60, 3), np.uint8))
+    with pytest.raises(DataError, match="02.png is 60x50 but 00.png is 128x96"):
+        sfm.run_sfm(mixed, log=lambda s: None)
+
+
+@pytest.mark.slow
+def test_photos_that_share_no_features_fail_with_one_line_and_write_nothing(tmp_path):
+    folder = noise_photos(tmp_path / "noise")
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "cheaper_nerf_tf.poses_from_photos", f"--images={folder}",
+           f"--out={out}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "registered" in errors[0] and "of 4 photos" in errors[0]
+    assert "denser SIFT features" in proc.stdout  # it retried before giving up
+    assert "Traceback" not in proc.stderr
+    assert not out.exists()
+    assert not [p for p in os.listdir(tmp_path) if p.startswith(".out")]  # no temp folder
+
+
+def test_umeyama_recovers_a_similarity():
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(20, 3))
+    angle = 0.7
+    rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0],
+                    [0, 0, 1]])
+    dst = 2.5 * src @ rot.T + np.array([1.0, -2.0, 3.0])
+    s, r, t = sfm.umeyama(src, dst)
+    assert s == pytest.approx(2.5) and np.allclose(r, rot) and np.allclose(t, [1, -2, 3])
+
+
+@pytest.mark.slow
+def test_fern_poses_match_the_published_ones(tmp_path):
+    """20 photos, no poses given: about 30 s of SfM on 2 cores (25.7 s measured)."""
+    fern = shared_scene(FERN)
+    photos = os.path.join(fern, "images_8")
+    t0 = time.perf_counter()
+    res = sfm.run_sfm(photos, log=lambda s: None)
+    seconds = time.perf_counter() - t0
+    assert len(res.names) >= 18 and res.reprojection_error < 1.5
+    names = sorted(os.listdir(photos))
+    published = np.load(os.path.join(fern, "poses_bounds.npy"))[
+        [names.index(n) for n in res.names]]
+    ours = sfm.llff_to_opencv(sfm.llff_poses_bounds(res))
+    ref = sfm.llff_to_opencv(published)
+    s, rot, t = sfm.umeyama(ours[:, :, 3], ref[:, :, 3])
+    centres = s * ours[:, :, 3] @ rot.T + t
+    # the spread: the largest distance of a camera from the cameras' centroid
+    spread = np.max(np.linalg.norm(ref[:, :, 3] - ref[:, :, 3].mean(0), axis=-1))
+    centre_err = np.linalg.norm(centres - ref[:, :, 3], axis=-1) / spread
+    cos = [(np.trace(b[:, :3].T @ rot @ a[:, :3]) - 1) / 2 for a, b in zip(ours, ref)]
+    rot_err = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    print(f"fern SfM: {len(res.names)}/20 registered in {seconds:.1f} s, centre error max "
+          f"{centre_err.max():.4f} mean {centre_err.mean():.4f} of the spread, rotation "
+          f"error max {rot_err.max():.3f} deg, reprojection {res.reprojection_error:.3f} px")
+    assert centre_err.max() < 0.02 and rot_err.max() < 2.0
+    # bounds in the published scale: the nearest bound (it sets the loader's scale)
+    # agrees; the farthest depends on a few far points (and is infinity in NDC anyway)
+    near, far = res.bounds[:, 0].min() * s, res.bounds[:, 1].max() * s
+    print(f"near {near:.2f} (published {published[:, 15].min():.2f}), far {far:.2f} "
+          f"(published {published[:, 16].max():.2f})")
+    assert near == pytest.approx(published[:, 15].min(), rel=0.15)
+    assert far == pytest.approx(published[:, 16].max(), rel=0.5)
+
+    # the written scene loads like fern and trains (make train SCENE=custom)
+    out = tmp_path / "myfern"
+    sfm.write_llff(res, photos, str(out), factor=4, log=lambda s: None)
+    assert sorted(os.listdir(out)) == ["images", "images_4", "poses_bounds.npy"]
+    from cheaper_nerf_tf.flags import config_from_flagfile
+    from cheaper_nerf_tf.train_lib import Trainer
+
+    cfg = config_from_flagfile("experiments/configs/custom.flags", [
+        f"--data_dir={out}", "--llff_factor=4", "--max_steps=2", f"--run_dir={tmp_path / 'run'}",
+        "--netdepth=2", "--netwidth=16", "--multires=4", "--batch_size=64", "--image_every=0"])
+    trainer = Trainer(cfg, log=lambda s: None)
+    assert trainer.scene.width == 126 and trainer.scene.ndc
+    assert np.isfinite(trainer.train()["loss"])
+    shutil.rmtree(out)
