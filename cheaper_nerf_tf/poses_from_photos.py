@@ -51,7 +51,8 @@ def main(argv):
     if res.unregistered:
         cli.log(f"left out (not registered): {', '.join(res.unregistered)}")
     flag = "" if factor == 8 else f" ARGS=--llff_factor={factor}"
-    cli.log(f"wrote {out} (poses_bounds.npy, images/, images_{factor}/); train with: "
+    folders = "images/" + (f", images_{factor}/" if factor > 1 else " (at full size)")
+    cli.log(f"wrote {out} (poses_bounds.npy, {folders}); train with: "
             f"make train SCENE=custom DATA_DIR={out}{flag}")
 
 

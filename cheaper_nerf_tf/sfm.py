@@ -156,12 +156,15 @@ def run_sfm(folder: str, *, camera_model: str = "SIMPLE_RADIAL",
             log: Callable[[str], None] = print, work_dir: Optional[str] = None) -> SfMResult:
     """Structure from motion on the photos in folder (see the module docstring)."""
     try:
-        import pycolmap  # noqa: F401
+        import pycolmap
     except ImportError:
         raise UserError("pycolmap is not installed: run make install (it is in setup.cfg)") \
             from None
     names = list_images(folder)
     height, width = check_images(folder, names)
+    # COLMAP's own progress is hundreds of INFO lines; the summary lines below say what
+    # happened, and its warnings and errors still show
+    pycolmap.logging.minloglevel = int(pycolmap.logging.Level.WARNING)
     t0 = time.perf_counter()
     attempts = []
     own = work_dir is None
