@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import collections
 import math
-from typing import Callable, Deque, Dict, List, Optional, Sequence
+from typing import Deque, Dict, List, Optional, Sequence
 
 import numpy as np
 import tensorflow as tf
@@ -146,5 +146,3 @@ def fmt_seconds(s: float) -> str:
     s = int(s)
     return f"{s // 3600}h{s // 60 % 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
 
-
-Logger = Callable[[str], None]
