@@ -24,6 +24,7 @@ from typing import Callable, Dict, Iterable, List, Optional
 
 import tensorflow as tf
 
+from cheaper_nerf_tf import errors
 from cheaper_nerf_tf.errors import CheckpointError, RunDirError
 
 STATE_FILE = "checkpoint"
@@ -61,8 +62,8 @@ def read_back(path: str) -> None:
 
 
 def first_line(e: BaseException) -> str:
-    text = str(e).strip().splitlines()
-    return f"{type(e).__name__}: {text[0][:200]}" if text else type(e).__name__
+    """'<type>: <first line>': TF's reader errors need their type to make sense."""
+    return f"{type(e).__name__}: {errors.first_line(e)}"
 
 
 def settings_mismatch(saved: Dict, current: Dict) -> List[str]:

@@ -200,8 +200,13 @@ def test_malformed_transforms_json_gives_only_project_errors(content):
         assert_sane(scene)
 
 
+def _filled(rows, cols, fill, dtype):
+    with np.errstate(invalid="ignore", over="ignore"):  # NaN/Inf cast to int on purpose
+        return np.full((rows, cols), fill).astype(dtype)
+
+
 poses_arrays = st.one_of(
-    st.builds(lambda rows, cols, fill, dtype: np.full((rows, cols), fill).astype(dtype),
+    st.builds(_filled,
               st.integers(0, 4), st.sampled_from([15, 16, 17, 18]),
               st.floats(allow_nan=True, allow_infinity=True) | st.integers(-5, 5),
               st.sampled_from(["float32", "float64", "int64", "bool", "complex64"])),
