@@ -19,6 +19,7 @@ from __future__ import annotations
 import glob
 import os
 import re
+import signal
 import time
 from typing import Callable, Dict, Iterable, List, Optional
 
@@ -275,3 +276,34 @@ def _remove(paths: Iterable[str]) -> None:
             os.remove(p)
         except OSError:
             pass
+
+
+class SaveOnInterrupt:
+    """Ctrl-C or SIGTERM inside the block saves a checkpoint before the run stops.
+
+    SIGTERM is turned into KeyboardInterrupt while the block runs (in the main thread);
+    on the way out, save() is called and where it wrote is logged.
+    """
+
+    def __init__(self, save: Callable[[], Optional[str]], step: Callable[[], int],
+                 log: Callable[[str], None]):
+        self.save, self.step, self.log = save, step, log
+        self.previous = None
+
+    def __enter__(self):
+        def on_term(signum, frame):
+            raise KeyboardInterrupt
+        try:
+            self.previous = signal.signal(signal.SIGTERM, on_term)
+        except ValueError:  # not the main thread
+            self.previous = None
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if self.previous is not None:
+            signal.signal(signal.SIGTERM, self.previous)
+        if exc_type is KeyboardInterrupt:
+            path = self.save()
+            self.log(f"interrupted at step {self.step()}; saved {path}; run the same command "
+                     "again to resume")
+        return False

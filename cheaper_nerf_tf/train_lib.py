@@ -8,7 +8,6 @@ The Trainer composes the run's parts: compiled functions (train_step.py), checkp
 from __future__ import annotations
 
 import os
-import signal
 import time
 from typing import Callable, Dict, List, Optional, Sequence
 
@@ -259,7 +258,7 @@ class Trainer:
         t_begin = time.perf_counter()
         train_seconds = 0.0
         batches = iter(dataset)
-        with _graceful_interrupt(self):
+        with checkpoints.SaveOnInterrupt(self.save, lambda: self.step_value, self.log):
             while True:
                 t0 = time.perf_counter()
                 try:
@@ -381,29 +380,3 @@ class Trainer:
         return views.evaluate(self.render_pose, self.scene, self.run_dir, self.step_value,
                               split=split, out_dir=out_dir, max_images=max_images,
                               with_lpips=with_lpips, write=write, indices=indices, nets=nets)
-
-
-class _graceful_interrupt:
-    """Ctrl-C or SIGTERM during training saves a checkpoint before the run stops."""
-
-    def __init__(self, trainer: Trainer):
-        self.trainer = trainer
-        self.previous = None
-
-    def __enter__(self):
-        def on_term(signum, frame):
-            raise KeyboardInterrupt
-        try:
-            self.previous = signal.signal(signal.SIGTERM, on_term)
-        except ValueError:  # not the main thread
-            self.previous = None
-        return self
-
-    def __exit__(self, exc_type, exc, tb):
-        if self.previous is not None:
-            signal.signal(signal.SIGTERM, self.previous)
-        if exc_type is KeyboardInterrupt:
-            path = self.trainer.save()
-            self.trainer.log(f"interrupted at step {self.trainer.step_value}; saved {path}; "
-                             "run the same command again to resume")
-        return False
