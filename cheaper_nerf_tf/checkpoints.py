@@ -182,9 +182,10 @@ class CheckpointStore:
         cannot be written or the written files do not read back.
         """
         final = os.path.join(self.directory, f"{PREFIX}-{step}")
-        if final in self._verified and self.latest == final:
+        recorded = self.recorded()
+        previous = recorded[0] if recorded else None
+        if final in self._verified and previous == final:
             return final  # already saved at this step in this process
-        previous = self.latest
         keep_msg = (f"the previous checkpoint {previous} is kept" if previous
                     else "no checkpoint was kept")
         tmp = os.path.join(self.directory, f".tmp-{PREFIX}-{step}-{os.getpid()}")
@@ -208,7 +209,7 @@ class CheckpointStore:
             # a checkpoint of other weights
             for src in sorted(_files_of(tmp), key=lambda p: p.endswith(".index")):
                 os.replace(src, final + src[len(tmp):])
-            kept = [final] + [p for p in self.recorded() if p != final]
+            kept = [final] + [p for p in recorded if p != final]
             kept = sorted(kept, key=step_of, reverse=True)[:self.keep]
             self._write_state(kept)
         except OSError as e:

@@ -20,29 +20,14 @@ flags.DEFINE_string("mesh_threshold", "auto",
                     "density in the box.")
 
 
-def parse_threshold(text: str):
-    """A positive number, or None for 'auto'."""
-    if text.strip().lower() == "auto":
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not value > 0 or value == float("inf"):
-        raise ConfigError(f"--mesh_threshold={text} must be a positive number or 'auto'")
-    return value
-
-
 def main(argv):
-    import numpy as np
-
     from cheaper_nerf_tf import mesh
     from cheaper_nerf_tf.train_lib import Trainer
 
-    res = flags.FLAGS.mesh_resolution
+    res, threshold_flag = flags.FLAGS.mesh_resolution, flags.FLAGS.mesh_threshold
     if not 8 <= res <= 1024:
         raise ConfigError(f"--mesh_resolution={res} is out of range: it must lie in [8, 1024]")
-    threshold = parse_threshold(flags.FLAGS.mesh_threshold)
+    threshold = mesh.parse_threshold(threshold_flag)
     trainer = Trainer(config_from_flags(), log=cli.log)
     if not trainer.restore():
         raise UserError(f"no checkpoint in {trainer.run_dir}/checkpoints: train first "
@@ -53,8 +38,7 @@ def main(argv):
     field = trainer.fine if trainer.fine is not None else trainer.coarse
     t0 = time.perf_counter()
     if threshold is None:
-        coarse = mesh.density_volume(mesh.field_density(field), trainer.aabb, 64)
-        threshold = 0.5 * float(np.percentile(coarse, 99))
+        threshold = mesh.auto_threshold(field, trainer.aabb)
         cli.log(f"--mesh_threshold=auto: sigma = {threshold:.4g}")
     m = mesh.extract_mesh(field, trainer.aabb, resolution=res, threshold=threshold,
                           chunk=max(trainer.cfg.render.chunk * 16, 4096))

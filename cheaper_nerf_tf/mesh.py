@@ -21,7 +21,7 @@ import numpy as np
 import tensorflow as tf
 
 from cheaper_nerf_tf import pipeline
-from cheaper_nerf_tf.errors import UserError
+from cheaper_nerf_tf.errors import ConfigError, UserError
 
 
 @dataclasses.dataclass
@@ -58,16 +58,34 @@ def density_volume(density_fn: Callable, aabb: np.ndarray, resolution: int,
     fn = tf.function(lambda p: tf.cast(density_fn(p), tf.float32),
                      input_signature=[tf.TensorSpec([None, 3], tf.float32)])
     rows = max(1, chunk // resolution)  # (ix, iy) rows of resolution points per call
-    pairs = [(ix, iy) for ix in range(resolution) for iy in range(resolution)]
-    for start in range(0, len(pairs), rows):
-        part = np.asarray(pairs[start:start + rows])
-        pts = np.empty((len(part), resolution, 3), np.float32)
-        pts[..., 0] = axes[0][part[:, 0]][:, None]
-        pts[..., 1] = axes[1][part[:, 1]][:, None]
+    for start in range(0, resolution * resolution, rows):
+        ixy = np.arange(start, min(start + rows, resolution * resolution))
+        ix, iy = np.divmod(ixy, resolution)
+        pts = np.empty((len(ixy), resolution, 3), np.float32)
+        pts[..., 0] = axes[0][ix][:, None]
+        pts[..., 1] = axes[1][iy][:, None]
         pts[..., 2] = axes[2][None, :]
-        sigma = fn(tf.constant(pts.reshape(-1, 3))).numpy().reshape(len(part), resolution)
-        volume[part[:, 0], part[:, 1]] = sigma
+        sigma = fn(tf.constant(pts.reshape(-1, 3))).numpy().reshape(len(ixy), resolution)
+        volume[ix, iy] = sigma
     return volume
+
+
+def parse_threshold(text: str) -> Optional[float]:
+    """--mesh_threshold: a positive number, or None for 'auto'."""
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0 < value < float("inf"):
+        raise ConfigError(f"--mesh_threshold={text} must be a positive number or 'auto'")
+    return value
+
+
+def auto_threshold(field, aabb: np.ndarray) -> float:
+    """Half the 99th percentile of the density on a 64^3 grid over the box."""
+    return 0.5 * float(np.percentile(density_volume(field_density(field), aabb, 64), 99))
 
 
 def extract_mesh(field, aabb: np.ndarray, resolution: int = 256, threshold: float = 25.0,

@@ -35,7 +35,7 @@ class Packed:
     inside its interval), points [K, 3], order [K] float32 (where along its ray the
     sample lies, as a fraction of the ray's candidate count, in [0, 1): for marching in
     segments), candidate [K] int32 (the sample's position among its ray's candidates: a
-    jump marks an empty gap), members [K] float32 (samples pooled into each; 1 unpooled).
+    jump marks an empty gap).
     """
 
     ray_ids: tf.Tensor
@@ -45,7 +45,6 @@ class Packed:
     points: tf.Tensor
     order: tf.Tensor
     candidate: tf.Tensor
-    members: tf.Tensor
     num_rays: tf.Tensor
 
     @property
@@ -92,8 +91,7 @@ def march(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far: tf.Te
     return Packed(ray_ids=tf.gather(ray_ids, idx), t_starts=tf.gather(t0, idx),
                   t_ends=tf.gather(t1, idx), t_points=tf.gather(tp, idx),
                   points=tf.gather(pts, idx), order=tf.gather(order, idx),
-                  candidate=tf.gather(i, idx), members=tf.ones_like(tf.gather(tp, idx)),
-                  num_rays=num_rays)
+                  candidate=tf.gather(i, idx), num_rays=num_rays)
 
 
 def pool(samples: Packed, k) -> Packed:
@@ -123,9 +121,7 @@ def pool(samples: Packed, k) -> Packed:
                   t_ends=tf.math.segment_max(samples.t_ends, group),
                   t_points=mean(samples.t_points), points=mean(samples.points),
                   order=tf.math.segment_min(samples.order, group),
-                  candidate=tf.math.segment_min(cand, group),
-                  members=tf.math.segment_sum(samples.members, group),
-                  num_rays=samples.num_rays)
+                  candidate=tf.math.segment_min(cand, group), num_rays=samples.num_rays)
 
 
 def segments_of(order: tf.Tensor, num_segments: int) -> tf.Tensor:

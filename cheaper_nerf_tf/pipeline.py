@@ -34,6 +34,50 @@ def query_points(field: Field, points: tf.Tensor, viewdirs: tf.Tensor, **noise
     return rgb[:, 0], sigma[:, 0]
 
 
+def _query_in_segments(field: Field, points: tf.Tensor, views: tf.Tensor, ray_ids: tf.Tensor,
+                       deltas: tf.Tensor, segment: tf.Tensor, num_rays, *, segments: int,
+                       early_stop: float, noise_std: float,
+                       noise_seed: Optional[tf.Tensor]):
+    """The field at flat points, piece by piece along the rays, with early stopping.
+
+    Args:
+      points: [N, 3] points to evaluate; views: [N, 3]; ray_ids: [N] their rays (in
+        [0, num_rays)); deltas: [N] their intervals; segment: [N] int32 in [0, segments):
+        the piece of its ray a point belongs to.
+      early_stop: transmittance below which a ray's points in later pieces are not
+        evaluated (0: off); the transmittance is accumulated without gradient (it only
+        selects points).
+    Returns:
+      rgb [N, 3], sigma [N] (zeros where not evaluated), count [] (field evaluations).
+    """
+    seeds = ([None] * segments if noise_seed is None else
+             tf.unstack(tf.random.experimental.stateless_split(noise_seed, segments)))
+    tau_max = -math.log(early_stop) if early_stop > 0 else None
+    tau = tf.zeros([num_rays])
+    idxs, rgbs, sigmas = [], [], []
+    for g in range(segments):
+        sel = segment == g
+        if tau_max is not None and g > 0:
+            sel &= tf.gather(tau < tau_max, ray_ids)
+        idx = tf.where(sel)[:, 0]
+        noise = ({} if noise_std <= 0 or seeds[g] is None else
+                 {"noise_std": noise_std, "noise_seed": seeds[g]})
+        rgb_k, sig_k = query_points(field, tf.gather(points, idx), tf.gather(views, idx),
+                                    **noise)
+        idxs.append(idx)
+        rgbs.append(tf.cast(rgb_k, tf.float32))
+        sigmas.append(tf.cast(sig_k, tf.float32))
+        if tau_max is not None:
+            tau += tf.stop_gradient(tf.math.unsorted_segment_sum(
+                render.optical_depth(sigmas[-1], tf.gather(deltas, idx)),
+                tf.gather(ray_ids, idx), num_rays))
+    where = tf.concat(idxs, 0)[:, None]
+    n = tf.shape(ray_ids, out_type=tf.int64)
+    sigma = tf.scatter_nd(where, tf.concat(sigmas, 0), n)
+    rgb = tf.scatter_nd(where, tf.concat(rgbs, 0), tf.concat([n, [3]], 0))
+    return rgb, sigma, tf.shape(where)[0]
+
+
 def _pruned_field(field: Field, grid: occupancy.OccupancyGrid, points: tf.Tensor,
                   deltas: tf.Tensor, viewdirs: tf.Tensor, *, early_stop: float,
                   segments: int, noise_std: float, noise_seed: Optional[tf.Tensor]):
@@ -41,40 +85,22 @@ def _pruned_field(field: Field, grid: occupancy.OccupancyGrid, points: tf.Tensor
 
     Args:
       points: [R, P, 3] pooled sample points; deltas: [R, P]; viewdirs: [R, 3].
-      early_stop: transmittance below which a ray's later samples are not evaluated
-        (0: off); segments: the ray is marched in this many pieces, the transmittance
-        being checked between them (without gradient: it only selects samples).
+      early_stop, segments: as _query_in_segments, the pieces being equal column ranges.
     Returns:
       rgb [R, P, 3], sigma [R, P] (zeros where pruned), points [] (field evaluations).
     """
     r, p = tf.shape(points)[0], points.shape[1]
-    live = grid.query(points) & (deltas > 0)
+    idx = tf.where(grid.query(points) & (deltas > 0))  # [K, 2] (ray, sample), row-major
     segments = max(1, min(segments if early_stop > 0 else 1, p))
-    edges = [round(i * p / segments) for i in range(segments + 1)]
-    seeds = ([None] * segments if noise_seed is None else
-             tf.unstack(tf.random.experimental.stateless_split(noise_seed, segments)))
-    tau_max = -math.log(early_stop) if early_stop > 0 else None
-    tau = tf.zeros([r])
-    rgbs, sigmas, count = [], [], 0
-    for g in range(segments):
-        a, b = edges[g], edges[g + 1]
-        keep = live[:, a:b]
-        if tau_max is not None and g > 0:
-            keep &= (tau < tau_max)[:, None]
-        idx = tf.where(keep)  # [K, 2] (ray, sample within the segment)
-        noise = ({} if noise_std <= 0 or seeds[g] is None else
-                 {"noise_std": noise_std, "noise_seed": seeds[g]})
-        rgb_k, sig_k = query_points(field, tf.gather_nd(points[:, a:b], idx),
-                                    tf.gather(viewdirs, idx[:, 0]), **noise)
-        shape = tf.stack([tf.cast(r, tf.int64), b - a])
-        sigma = tf.scatter_nd(idx, tf.cast(sig_k, tf.float32), shape)
-        rgbs.append(tf.scatter_nd(idx, tf.cast(rgb_k, tf.float32), tf.concat([shape, [3]], 0)))
-        sigmas.append(sigma)
-        count += tf.shape(idx)[0]
-        if tau_max is not None:
-            tau += tf.stop_gradient(tf.reduce_sum(render.optical_depth(sigma, deltas[:, a:b]),
-                                                  -1))
-    return tf.concat(rgbs, 1), tf.concat(sigmas, 1), count
+    edges = tf.constant([round(i * p / segments) for i in range(1, segments)], tf.int64)
+    segment = tf.cast(tf.searchsorted(edges, idx[:, 1], side="right"), tf.int32)
+    rgb_k, sig_k, count = _query_in_segments(
+        field, tf.gather_nd(points, idx), tf.gather(viewdirs, idx[:, 0]), idx[:, 0],
+        tf.gather_nd(deltas, idx), segment, r, segments=segments, early_stop=early_stop,
+        noise_std=noise_std, noise_seed=noise_seed)
+    shape = tf.stack([tf.cast(r, tf.int64), p])
+    return (tf.scatter_nd(idx, rgb_k, tf.concat([shape, [3]], 0)),
+            tf.scatter_nd(idx, sig_k, shape), count)
 
 
 def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions: tf.Tensor,
@@ -154,34 +180,11 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
         factor = k * tf.maximum(1, -(-samples.size // (k * budget)))  # k * ceil(.)
     pts = packed.pool(samples, factor)
     deltas = (pts.t_ends - pts.t_starts) * tf.gather(tf.norm(directions, axis=-1), pts.ray_ids)
-    views = tf.gather(viewdirs, pts.ray_ids)
     segments = max(1, march_segments if early_stop > 0 else 1)
-    seg = packed.segments_of(pts.order, segments)
-    seeds = ([None] * segments if noise_seed is None else
-             tf.unstack(tf.random.experimental.stateless_split(noise_seed, segments)))
-    tau_max = -math.log(early_stop) if early_stop > 0 else None
-    tau = tf.zeros([num_rays])
-    idxs, rgbs, sigmas = [], [], []
-    for g in range(segments):
-        sel = seg == g
-        if tau_max is not None and g > 0:
-            sel &= tf.gather(tau < tau_max, pts.ray_ids)
-        idx = tf.where(sel)[:, 0]
-        noise = ({} if noise_std <= 0 or seeds[g] is None else
-                 {"noise_std": noise_std, "noise_seed": seeds[g]})
-        rgb_k, sig_k = query_points(field, tf.gather(pts.points, idx), tf.gather(views, idx),
-                                    **noise)
-        idxs.append(idx)
-        rgbs.append(tf.cast(rgb_k, tf.float32))
-        sigmas.append(tf.cast(sig_k, tf.float32))
-        if tau_max is not None:
-            tau += tf.stop_gradient(tf.math.unsorted_segment_sum(
-                render.optical_depth(sigmas[-1], tf.gather(deltas, idx)),
-                tf.gather(pts.ray_ids, idx), num_rays))
-    where = tf.concat(idxs, 0)[:, None]
-    n = tf.shape(pts.ray_ids, out_type=tf.int64)
-    sigma = tf.scatter_nd(where, tf.concat(sigmas, 0), n)
-    rgb = tf.scatter_nd(where, tf.concat(rgbs, 0), tf.concat([n, [3]], 0))
+    rgb, sigma, count = _query_in_segments(
+        field, pts.points, tf.gather(viewdirs, pts.ray_ids), pts.ray_ids, deltas,
+        packed.segments_of(pts.order, segments), num_rays, segments=segments,
+        early_stop=early_stop, noise_std=noise_std, noise_seed=noise_seed)
     keep = sigma > (mask_threshold if use_mask else -1.0)
     out = render.render_packed(tf.boolean_mask(rgb, keep), tf.boolean_mask(sigma, keep),
                                tf.boolean_mask(pts.t_points, keep),
@@ -189,7 +192,7 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
                                tf.boolean_mask(pts.ray_ids, keep), num_rays, background)
     out.pop("weights")
     out["kept"] = tf.reduce_sum(tf.cast(keep, tf.int32))
-    out["points"] = tf.shape(where)[0]
+    out["points"] = count
     out["live"] = tf.math.count_nonzero(sigma > 0, dtype=tf.int32)
     out["samples"] = samples.size
     out["pool"] = factor

@@ -100,9 +100,10 @@ def test_pooling_starts_a_new_group_after_every_gap():
     t0 = tf.cast(cand, tf.float32) + tf.cast(ray, tf.float32) * 100
     samples = packed.Packed(ray_ids=ray, t_starts=t0, t_ends=t0 + 1, t_points=t0 + 0.5,
                             points=tf.stack([t0, t0, t0], -1), order=t0 / 20,
-                            candidate=cand, members=tf.ones_like(t0), num_rays=2)
+                            candidate=cand, num_rays=2)
     g = packed.pool(samples, 4)
-    np.testing.assert_array_equal(g.members.numpy(), [3, 4, 2, 4])
+    members = (g.t_ends - g.t_starts).numpy()  # unit intervals: the samples in each group
+    np.testing.assert_array_equal(members, [3, 4, 2, 4])
     np.testing.assert_array_equal(g.ray_ids.numpy(), [0, 0, 0, 1])
     np.testing.assert_allclose(g.t_starts.numpy(), [0, 5, 9, 100])
     np.testing.assert_allclose(g.t_ends.numpy(), [3, 9, 11, 104])
