@@ -18,7 +18,7 @@ TF_EXTRA := $(shell nvidia-smi >/dev/null 2>&1 && echo gpu || echo cpu)
 STAMP := $(VENV)/.installed-$(TF_EXTRA)
 RUN_ARGS = --flagfile=$(FLAGFILE) --method=$(METHOD) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(ARGS)
 # without SCENE on the command line the benchmark picks lego_100 when ../shared has it
-BENCH_ARGS = $(if $(filter command line environment,$(origin SCENE)),--scene=$(SCENE)) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(if $(STEPS),--steps=$(STEPS)) $(ARGS)
+BENCH_ARGS = $(if $(filter command line environment,$(origin SCENE)),--scene=$(SCENE)) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(if $(STEPS),--steps=$(STEPS)) $(if $(BUDGET),--budget=$(BUDGET)) $(ARGS)
 
 POSES_ARGS = --images=$(IMAGES) $(if $(OUT),--out=$(OUT)) $(if $(FACTOR),--factor=$(FACTOR))
 
@@ -68,7 +68,7 @@ benchmark: install  ## Cheaper-NeRF vs vanilla NeRF -> experiments/results/<scen
 	$(PY) -m experiments.benchmark $(BENCH_ARGS)
 
 benchmark-quick: install  ## the benchmark pipeline at a toy size (under 2 minutes)
-	$(PY) -m experiments.benchmark --quick $(BENCH_ARGS)
+	$(PY) -m experiments.benchmark --quick --budget=12s $(BENCH_ARGS)
 
 tensorboard: install  ## watch runs/ in TensorBoard (localhost only unless HOST=...)
 	$(VENV)/bin/tensorboard --logdir runs --host $(TB_HOST) --port $(TB_PORT)

@@ -134,6 +134,7 @@ class Trainer:
             self.grid, self.grid_density, warmup=r.occ_warmup, every=r.occ_update_every,
             fraction=r.occ_update_fraction, seed=self.cfg.train.seed))
         self._fresh_done = False
+        self._announced = False
         self._batcher = None
         self._writer = None
         self.step_times: List[float] = []
@@ -213,9 +214,11 @@ class Trainer:
         return 0 if self.grid_schedule is None else self.grid_schedule.points
 
     # --- training ------------------------------------------------------------------------
-    def train(self, until: Optional[int] = None) -> Dict[str, float]:
-        """Train until step `until` (default cfg.train.max_steps), resuming from the newest
-        readable checkpoint; the chief holds the run directory's lock meanwhile.
+    def train(self, until: Optional[int] = None,
+              max_seconds: Optional[float] = None) -> Dict[str, float]:
+        """Train until step `until` (default cfg.train.max_steps), or until this call has
+        spent max_seconds of training time (the step that crosses it is finished), resuming
+        from the newest readable checkpoint; the chief holds the run directory's lock.
 
         Returns the last logged statistics plus steps_run, train_seconds (time in data and
         train steps only: no logging, images or checkpoints), seconds (wall time),
@@ -223,11 +226,11 @@ class Trainer:
         self.step_times.
         """
         if not self.is_chief:
-            return self._train(until)
+            return self._train(until, max_seconds)
         with self.lock:
-            return self._train(until)
+            return self._train(until, max_seconds)
 
-    def _train(self, until: Optional[int]) -> Dict[str, float]:
+    def _train(self, until: Optional[int], max_seconds: Optional[float]) -> Dict[str, float]:
         t = self.cfg.train
         end = t.max_steps if until is None else min(until, t.max_steps)
         if t.fresh and not self._fresh_done:
@@ -241,7 +244,8 @@ class Trainer:
         if start >= end:
             self.log(f"already at step {start} >= {end}: nothing to train")
             return {"steps_run": 0, "seconds": 0.0, "train_seconds": 0.0}
-        if start == 0 or until is None:
+        if not self._announced:
+            self._announced = True
             self.log(f"{self.scene.summary()}; method {self.cfg.render.method}; "
                      f"{devices.describe()}")
         dataset = rays.train_dataset(self._batcher_for, self.strategy,
@@ -281,13 +285,16 @@ class Trainer:
                 bad_run = 0
                 self._watch(step, out)
                 window_stats.append(out)
-                if step % t.log_every == 0 or step == end:
+                time_up = max_seconds is not None and train_seconds >= max_seconds
+                if step % t.log_every == 0 or step == end or time_up:
                     stats = self._log_window(writer, step, window_stats, window_t, window_steps)
                     window_t, window_steps, window_stats = time.perf_counter(), 0, []
                 if t.image_every and step % t.image_every == 0:
                     self._log_images(writer, step)
                 if t.ckpt_every and step % t.ckpt_every == 0:
                     self.save()
+                if time_up:
+                    break
             if bad_run == 0 and (not t.ckpt_every or self.step_value % t.ckpt_every):
                 self.save()
         writer.flush()

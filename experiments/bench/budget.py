@@ -1,0 +1,295 @@
+"""The budget comparison: every run trains for the same number of training seconds.
+
+Runs train in rounds that end at log-spaced training times t_1 < ... < t_n = budget, in
+turn (the order rotates each round, so that a machine's changing load falls on all of
+them alike); after each round each is scored on the same fixed test views (evaluation
+time is not training time). A run whose test PSNR rose less than converge_db over the
+last quarter of its training time has converged and trains no further.
+
+Everything is resumable: each run keeps its checkpoints under run_root/<method>, and
+run_root/progress.json holds each run's training seconds, step and evaluations, written
+after every round and every evaluation (atomically). Started again with the same
+settings, the benchmark restores each run, keeps its evaluations and goes on.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from typing import Callable, Dict, List, Optional
+
+import numpy as np
+
+from cheaper_nerf_tf.errors import UserError
+from experiments.bench.configs import Settings, eval_positions, make_config, run_summary
+
+PROGRESS = "progress.json"
+
+
+def parse_budget(text: str) -> float:
+    """'15m', '900s', '900', '1.5h' -> seconds (> 0)."""
+    t = text.strip().lower()
+    scale = {"s": 1.0, "m": 60.0, "h": 3600.0}.get(t[-1:], None)
+    try:
+        value = float(t[:-1] if scale else t) * (scale or 1.0)
+    except ValueError:
+        value = float("nan")
+    if not np.isfinite(value) or value <= 0:
+        raise UserError(f"--budget={text!r} is not a time: give seconds or minutes, e.g. "
+                        "--budget=15m, --budget=900s or --budget_seconds=900")
+    return value
+
+
+def eval_times(budget: float, n: int) -> List[float]:
+    """n log-spaced training times from the first minute (budget/8 if shorter) to budget."""
+    first = min(60.0, budget / 8.0)
+    return [float(t) for t in np.geomspace(first, budget, max(n, 2))]
+
+
+def has_converged(curve: List[Dict], converge_db: float, min_points: int = 4) -> bool:
+    """True when the PSNR rose less than converge_db over the last quarter of the time."""
+    if converge_db <= 0 or len(curve) < min_points:
+        return False
+    now = curve[-1]
+    earlier = [p for p in curve[:-1] if p["seconds"] <= 0.75 * now["seconds"]]
+    return bool(earlier) and now["psnr"] - earlier[-1]["psnr"] < converge_db
+
+
+def value_at(curve: List[Dict], seconds: float, key: str = "psnr",
+             slack: float = 0.01) -> Optional[float]:
+    """What the run had at a training time: its latest evaluation at or before it (within
+    `slack` of it: a round ends after the step that crosses its time)."""
+    done = [p[key] for p in curve if p["seconds"] <= seconds * (1 + slack)]
+    return done[-1] if done else None
+
+
+def time_to(curve: List[Dict], level: float) -> Optional[float]:
+    """Training seconds of the first evaluation at or above a PSNR level (None: never)."""
+    return next((p["seconds"] for p in curve if p["psnr"] >= level), None)
+
+
+class Progress:
+    """run_root/progress.json: the settings it belongs to and each run's state."""
+
+    def __init__(self, run_root: str, settings: Dict, methods: List[str], log: Callable):
+        self.path = os.path.join(run_root, PROGRESS)
+        self.settings = settings
+        self.runs: Dict[str, Dict] = {}
+        if os.path.isfile(self.path):
+            try:
+                with open(self.path) as f:
+                    saved = json.load(f)
+            except (OSError, ValueError) as e:
+                raise UserError(f"{self.path} cannot be read ({e}): pass --fresh to start "
+                                "the benchmark's runs over") from None
+            if saved.get("settings") != settings:
+                changed = sorted(k for k in set(settings) | set(saved.get("settings", {}))
+                                 if saved.get("settings", {}).get(k) != settings.get(k))
+                raise UserError(f"the runs in {run_root} belong to a benchmark with other "
+                                f"settings ({', '.join(changed)}): run it with its own "
+                                "command again, pass --fresh to start over, or choose "
+                                "another --run_root")
+            self.runs = saved["runs"]
+            log(f"resuming the benchmark in {run_root}: " + ", ".join(
+                f"{m} at {r['train_seconds']:.0f} s" for m, r in self.runs.items()))
+        for m in methods:
+            self.runs.setdefault(m, {"method": m, "step": 0, "train_seconds": 0.0,
+                                     "seconds_estimated": 0.0, "curve": [], "eval_rounds": [],
+                                     "done": [],
+                                     "rounds": [], "stop": None})
+
+    def save(self) -> None:
+        tmp = self.path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump({"settings": self.settings, "runs": self.runs}, f, indent=1)
+        os.replace(tmp, self.path)
+
+
+def reconcile(trainer, run: Dict, log: Callable) -> None:
+    """Restore a run and make its recorded time match the step its checkpoint holds.
+
+    A run stopped between its checkpoint and the progress file (Ctrl-C mid-round saves a
+    checkpoint; kill -9 between the two writes) has a checkpoint at another step than the
+    one recorded: the difference is charged at the run's last seconds per step, and the
+    estimate is reported as seconds_estimated.
+    """
+    step = trainer.restore()
+    if step == run["step"]:
+        return
+    m = run["method"]
+    if step == 0:
+        log(f"[{m}] no checkpoint left: its run starts over")
+        run.update(step=0, train_seconds=0.0, curve=[], eval_rounds=[], done=[], rounds=[],
+                   stop=None)
+        return
+    rounds = run["rounds"]
+    per_step = (rounds[-1]["seconds"] / max(rounds[-1]["steps"], 1) if rounds
+                else run["train_seconds"] / max(run["step"], 1))
+    delta = (step - run["step"]) * per_step
+    log(f"[{m}] checkpoint at step {step}, recorded {run['step']}: {delta:+.1f} s charged "
+        "at the last seconds per step")
+    kept = [i for i, p in enumerate(run["curve"]) if p["step"] <= step]
+    run["curve"] = [run["curve"][i] for i in kept]
+    run["eval_rounds"] = [run["eval_rounds"][i] for i in kept]
+    last = max(run["eval_rounds"], default=-1)
+    run["done"] = [i for i in run["done"] if i <= last]
+    run.update(step=step, train_seconds=run["train_seconds"] + delta,
+               seconds_estimated=run["seconds_estimated"] + abs(delta), stop=None)
+
+
+def train_round(trainer, run: Dict, i: int, t_end: float, log: Callable) -> bool:
+    """Train a run up to training time t_end; record the round. False: no step was made.
+
+    The first step of a process traces the train step. A fresh run pays that once, like a
+    user; a resumed run would pay it again, which an uninterrupted benchmark does not: its
+    first step after a restart is charged at its last round's seconds per step instead.
+    """
+    grid0, step0, calls = trainer.grid_points, trainer.step_value, len(trainer.step_times)
+    stats = trainer.train(max_seconds=t_end - run["train_seconds"])
+    steps = trainer.step_value - step0
+    seconds = stats["train_seconds"]
+    if calls == 0 and step0 > 0 and run["rounds"] and steps > 0:
+        last = run["rounds"][-1]
+        charged = last["seconds"] / max(last["steps"], 1)
+        traced = trainer.step_times[0]
+        seconds += charged - traced
+        run["restart_seconds_excluded"] = run.get("restart_seconds_excluded", 0.0) + (
+            traced - charged)
+        log(f"[{run['method']}] resumed: its first step ({traced:.2f} s, with the tracing) "
+            f"is charged {charged:.3f} s, its last round's seconds per step")
+    run["rounds"].append({"round": i, "steps": steps, "seconds": seconds,
+                          "mlp_points": stats.get("mlp_points", float("nan")),
+                          "kept_fraction": stats.get("kept_fraction", 1.0),
+                          "grid_points": trainer.grid_points - grid0})
+    run["train_seconds"] += seconds
+    run["step"] = trainer.step_value
+    return steps > 0
+
+
+def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
+                   converge_db: float, log: Callable) -> Dict:
+    """Train every method for s.budget_seconds; returns the runs, images and configs."""
+    from cheaper_nerf_tf.train_lib import Trainer
+
+    os.makedirs(run_root, exist_ok=True)
+    times = eval_times(s.budget_seconds, n_evals)
+    settings = {"scene": s.scene, "data_dir": s.data_dir, "budget_seconds": s.budget_seconds,
+                "eval_times": times, "eval_images": s.eval_images, "seed": s.seed,
+                "precision": s.precision, "extra": list(s.extra), "quick": s.quick,
+                "converge_db": converge_db}
+    progress = Progress(run_root, settings, methods, log)
+    trainers = {m: Trainer(make_config(s, run_root, m), log=log) for m in methods}
+    first = trainers[methods[0]].scene
+    n_test = len(first.splits["test"])
+    eval_pos = eval_positions(n_test, s.eval_images)
+    log(f"budget {s.budget_seconds:.0f} s of training per method; evaluations at "
+        + ", ".join(f"{t:.0f}" for t in times) + f" s on test images {eval_pos}")
+    for m in methods:
+        reconcile(trainers[m], progress.runs[m], log)
+    for i, t_end in enumerate(times):
+        order = methods[i % len(methods):] + methods[:i % len(methods)]
+        for m in order:
+            run, trainer = progress.runs[m], trainers[m]
+            if run["stop"] == "converged":
+                continue
+            while run["train_seconds"] < t_end:
+                if not train_round(trainer, run, i, t_end, log):
+                    break
+                progress.save()
+            if i in run["done"]:
+                continue
+            if run["curve"] and run["curve"][-1]["step"] == run["step"]:
+                run["done"].append(i)  # one step overshot this round's time: no new state
+                continue
+            res = trainer.evaluate("test", indices=eval_pos, write=False, nets=("vgg",))
+            np.save(os.path.join(trainer.run_dir, "last_view.npy"), res["images"][0])
+            mlp = run["rounds"][-1]["mlp_points"] if run["rounds"] else float("nan")
+            run["curve"].append({"step": run["step"], "seconds": run["train_seconds"],
+                                 "psnr": res["psnr"], "ssim": res["ssim"],
+                                 "lpips_vgg": res["lpips_vgg"], "mlp_points": mlp})
+            run["eval_rounds"].append(i)
+            run["done"].append(i)
+            log(f"[{m}] {run['train_seconds']:.1f} s training, step {run['step']}: "
+                f"test PSNR {res['psnr']:.2f}, SSIM {res['ssim']:.4f}, "
+                f"LPIPS {res['lpips_vgg']:.4f}")
+            if has_converged(run["curve"], converge_db):
+                run["stop"] = "converged"
+                log(f"[{m}] converged: under {converge_db} dB gained over the last "
+                    "quarter of its training time")
+            progress.save()
+    for run in progress.runs.values():
+        run["stop"] = run["stop"] or "budget"
+    progress.save()
+    images = {m: np.load(os.path.join(trainers[m].run_dir, "last_view.npy")) for m in methods}
+    return {"runs": [summarize(progress.runs[m], trainers[m]) for m in methods],
+            "eval_indices": eval_pos, "eval_times": times, "images": images,
+            "target": first.images[first.splits["test"][eval_pos[0]]],
+            "config": {m: trainers[m].cfg.to_dict() for m in methods}}
+
+
+def summarize(run: Dict, trainer) -> Dict:
+    """A run's entry in benchmark.json (today's schema plus converged and stop)."""
+    rounds = [r for r in run["rounds"] if r["steps"] > 0]
+    steps = max(sum(r["steps"] for r in rounds), 1)
+    # the first round holds the tracing of the step: the median is over the later ones
+    per_step = [r["seconds"] / r["steps"] for r in rounds[1:] or rounds]
+    mlp = [(r["mlp_points"], r["steps"]) for r in rounds if np.isfinite(r["mlp_points"])]
+    out = {"method": run["method"], "curve": run["curve"],
+           "train_seconds": run["train_seconds"], "steps": run["step"],
+           "seconds_per_step": float(np.median(per_step)) if per_step else float("nan"),
+           "mlp_points_per_step": (float(np.average([a for a, _ in mlp],
+                                                    weights=[w for _, w in mlp]))
+                                   if mlp else float("nan")),
+           "kept_fraction": float(np.mean([r["kept_fraction"] for r in rounds] or [1.0])),
+           "final": {k: run["curve"][-1][k] for k in ("psnr", "ssim", "lpips_vgg")},
+           "converged": run["stop"] == "converged", "stop": run["stop"],
+           "seconds_estimated": run["seconds_estimated"],
+           "rounds": run["rounds"]}
+    out.update(run_summary(trainer))
+    out["grid_points_per_step"] = sum(r["grid_points"] for r in rounds) / steps
+    return out
+
+
+def analyse(runs: List[Dict], budget: float, times: List[float], levels: List[float]) -> Dict:
+    """time_to_psnr, the best method at each evaluation time (the lower envelope of error
+    against time) and the paper's comparison restated from the curves."""
+    by = {r["method"]: r for r in runs}
+    time_to_psnr = {m: {f"{lv:g}": time_to(r["curve"], lv) for lv in levels}
+                    for m, r in by.items()}
+    envelope = []
+    for t in times:
+        have = {m: value_at(r["curve"], t) for m, r in by.items()}
+        have = {m: v for m, v in have.items() if v is not None}
+        if not have:
+            continue
+        best = max(have, key=have.get)
+        envelope.append({"seconds": t, "method": best, "psnr": have[best]})
+    paper = {}
+    v = by.get("vanilla")
+    for m, r in by.items():
+        if v is None or m == "vanilla":
+            continue
+        level = min(r["final"]["psnr"], v["final"]["psnr"])
+        t_m, t_v = time_to(r["curve"], level), time_to(v["curve"], level)
+        common = min(r["curve"][-1]["seconds"], v["curve"][-1]["seconds"])
+        a, b = value_at(r["curve"], common), value_at(v["curve"], common)
+        paper[m] = {"equal_psnr_db": level, "seconds": t_m, "vanilla_seconds": t_v,
+                    "time_ratio": (None if t_m is None or not t_v else t_m / t_v),
+                    "equal_seconds": common, "psnr": a, "vanilla_psnr": b,
+                    "psnr_delta_db": None if a is None or b is None else a - b}
+    return {"budget_seconds": budget, "time_to_psnr": time_to_psnr, "envelope": envelope,
+            "paper_comparison": paper}
+
+
+def run_root_default(root: str, out_dir: str) -> str:
+    """Where a budget benchmark keeps its runs: runs/benchmark/<the results folder's name>."""
+    return os.path.join(root, "runs", "benchmark", os.path.basename(os.path.normpath(out_dir)))
+
+
+def move_aside(run_root: str, log: Callable) -> None:
+    """--fresh: the old runs move to <run_root>.replaced-<time> (never deleted)."""
+    if os.path.isdir(run_root):
+        dest = f"{run_root}.replaced-{time.strftime('%Y%m%d-%H%M%S')}"
+        os.replace(run_root, dest)
+        log(f"--fresh: moved the old benchmark runs to {dest}")

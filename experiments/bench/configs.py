@@ -1,0 +1,99 @@
+"""What each benchmark run trains: the scene's flagfile plus the benchmark's overrides."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import List, Tuple
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+SHARED_LEGO = os.path.join(ROOT, "..", "shared", "data", "nerf_synthetic", "lego_100")
+METHODS = ("vanilla", "cheaper", "vanilla_equal_cost", "cheaper_occ")
+# the runs of the budget mode unless --methods says otherwise: the paper's two methods and
+# the empty-space-skipping one (vanilla_equal_cost answers a per-step question)
+BUDGET_METHODS = ("vanilla", "cheaper", "cheaper_occ")
+# the --method each benchmark run trains with
+TRAIN_METHOD = {"vanilla": "vanilla", "vanilla_equal_cost": "vanilla", "cheaper": "cheaper",
+                "cheaper_occ": "cheaper_occ"}
+# a budget run stops on time, not on a step count
+BUDGET_MAX_STEPS = 100_000_000
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """The benchmark's own settings (built from its flags in experiments/benchmark.py)."""
+    scene: str
+    data_dir: str
+    steps: int = 1000
+    eval_every: int = 250
+    eval_images: int = 4
+    quick: bool = False
+    seed: int = 0
+    precision: str = "float32"
+    extra: Tuple[str, ...] = ()
+    budget_seconds: float = 0.0  # > 0: the budget mode
+
+    @property
+    def budget(self) -> bool:
+        return self.budget_seconds > 0
+
+
+def default_scene(scene: str, data_dir: str, quick: bool) -> Tuple[str, str]:
+    """(scene, data_dir): lego on ../shared's lego_100 when present, else embedded."""
+    if scene:
+        return scene, data_dir
+    if os.path.isdir(SHARED_LEGO) and not quick:
+        return "lego", data_dir or SHARED_LEGO
+    return "embedded", data_dir
+
+
+def run_overrides(s: Settings, run_root: str, method: str) -> List[str]:
+    """The flags of one run, applied after the scene's flagfile."""
+    steps = BUDGET_MAX_STEPS if s.budget else s.steps
+    # budget runs log once per round (the round's end forces a log line)
+    log_every = 10 ** 8 if s.budget else max(s.eval_every, 1)
+    base = ["--method=" + TRAIN_METHOD[method],
+            f"--max_steps={steps}", f"--run_dir={os.path.join(run_root, method)}",
+            f"--seed={s.seed}", "--image_every=0", "--ckpt_every=0",
+            f"--log_every={log_every}", f"--precision={s.precision}"]
+    if s.data_dir:
+        base.append(f"--data_dir={s.data_dir}")
+    if s.scene == "embedded":
+        # the paper's scale on the embedded scene: 100x100 images, NeRF's full-width MLP
+        base += ["--procedural_size=100", "--netwidth=256", "--lrate=5e-4"]
+    if s.quick:
+        base += ["--procedural_size=32", "--netdepth=2", "--netwidth=32", "--n_samples=16",
+                 "--batch_size=128", "--multires=4", "--multires_views=2", "--chunk=1024",
+                 "--occ_resolution=16", "--occ_warmup=5", "--occ_update_every=5"]
+    base += [f"--{x.lstrip('-')}" for x in s.extra]
+    return base
+
+
+def make_config(s: Settings, run_root: str, method: str):
+    from cheaper_nerf_tf.flags import config_from_flagfile
+
+    flagfile = os.path.join(ROOT, "experiments", "configs", f"{s.scene}.flags")
+    cfg = config_from_flagfile(flagfile, run_overrides(s, run_root, method))
+    if method == "vanilla_equal_cost":
+        k = cfg.replace(render={"method": "cheaper"}).render.stage_pool_factor("coarse")
+        cfg = cfg.replace(render={"n_samples": cfg.render.n_samples // k,
+                                  "n_importance": cfg.render.n_importance // k})
+    return cfg
+
+
+def eval_positions(n_test: int, eval_images: int) -> List[int]:
+    """Positions in the test split of the scored images, evenly spaced."""
+    import numpy as np
+
+    return sorted({int(p) for p in np.linspace(0, n_test - 1, eval_images).round()})
+
+
+def run_summary(trainer) -> dict:
+    """The run's fixed facts for the report (sampling, grid, mask counters)."""
+    t = trainer
+    return dict(n_samples=t.cfg.render.n_samples,
+                pool_factor=t.cfg.render.stage_pool_factor("coarse"),
+                all_masked_steps=t.all_masked_steps, bad_steps=t.bad_steps,
+                grid_points_per_step=t.grid_points / max(t.step_value, 1),
+                occupied_fraction=(None if t.grid is None
+                                   else float(t.grid.occupied_fraction())))
