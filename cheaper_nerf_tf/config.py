@@ -15,7 +15,7 @@ from cheaper_nerf_tf.errors import ConfigError
 
 METHODS = ("vanilla", "cheaper", "cheaper_occ")
 RAY_CLIPS = ("auto", "aabb", "none")
-PRECISIONS = ("float32", "mixed_bfloat16", "mixed_float16")
+PRECISIONS = ("auto", "float32", "mixed_bfloat16", "mixed_float16")
 DENSITY_ACTIVATIONS = ("relu", "softplus")
 DATASET_TYPES = ("auto", "blender", "llff", "procedural")
 STRATEGIES = ("default", "mirrored", "multi_worker")
@@ -126,19 +126,25 @@ class TrainConfig:
     batch_size: int = 1024  # rays per step (N_rand)
     max_steps: int = 1000
     lrate: float = 5e-4
-    lrate_decay_steps: int = 250_000  # lr = lrate * 0.1 ** (step / lrate_decay_steps)
+    # lr = lrate * 0.1 ** (step / lrate_decay_steps); 0: 2.5 max_steps, NeRF's blender
+    # ratio (500k for 200k steps), so that a longer run decays over its own length
+    lrate_decay_steps: int = 0
     precrop_iters: int = 0
     precrop_frac: float = 0.5
     log_every: int = 50
     image_every: int = 250
     ckpt_every: int = 250
     keep_checkpoints: int = 3
-    precision: str = "float32"
+    precision: str = "auto"  # precision.py: mixed_bfloat16 where it pays, else float32
     max_bad_steps: int = 20  # consecutive NaN/Inf steps before the run stops
     strategy: str = "default"
     eval_max_images: int = 0  # 0: the whole test split
     fresh: bool = False  # start over: move the run's checkpoints aside first
     stall_steps: int = 200  # warn when a stage has not learned for this many steps (0: off)
+
+    @property
+    def decay_steps(self) -> int:
+        return self.lrate_decay_steps or max(round(2.5 * self.max_steps), 1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -240,7 +246,7 @@ RANGES = {
     "points_per_ray": "[0, 100000]",
     # train
     "seed": "[0, 2147483647]", "batch_size": "[1, 16777216]", "max_steps": "[0, 1e9]",
-    "lrate": "(0, 1]", "lrate_decay_steps": "[1, 1e12]", "precrop_iters": "[0, inf)",
+    "lrate": "(0, 1]", "lrate_decay_steps": "[0, 1e12]", "precrop_iters": "[0, inf)",
     "precrop_frac": "(0, 1]", "log_every": "[1, inf)", "image_every": "[0, inf)",
     "ckpt_every": "[0, inf)", "keep_checkpoints": "[1, 1000]", "max_bad_steps": "[1, inf)",
     "eval_max_images": "[0, inf)", "stall_steps": "[0, inf)",

@@ -96,14 +96,15 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
     define("integer", "max_steps", t.max_steps, "Train until this step.")
     define("float", "lrate", t.lrate, "Adam learning rate.")
     define("integer", "lrate_decay_steps", t.lrate_decay_steps,
-           "The learning rate falls 10x every this many steps.")
+           "The learning rate falls 10x every this many steps (0: 2.5 x max_steps).")
     define("integer", "precrop_iters", t.precrop_iters, "Steps trained on centre crops.")
     define("float", "precrop_frac", t.precrop_frac, "Centre-crop fraction.")
     define("integer", "log_every", t.log_every, "Steps between progress lines/summaries.")
     define("integer", "image_every", t.image_every, "Steps between held-out images (0: off).")
     define("integer", "ckpt_every", t.ckpt_every, "Steps between checkpoints.")
     define("integer", "keep_checkpoints", t.keep_checkpoints, "Checkpoints kept.")
-    define("enum", "precision", t.precision, config_lib.PRECISIONS, "MLP precision.")
+    define("enum", "precision", t.precision, config_lib.PRECISIONS,
+           "MLP precision; auto: mixed_bfloat16 where the chip has it and it pays (precision.py).")
     define("integer", "max_bad_steps", t.max_bad_steps,
            "Consecutive NaN/Inf steps that stop the run.")
     define("enum", "strategy", t.strategy, config_lib.STRATEGIES, "tf.distribute strategy.")

@@ -116,7 +116,9 @@ def write_scalars(writer, step: int, mean: Dict[str, float], extra: Dict[str, fl
 
 
 def progress_line(step: int, max_steps: int, mean: Dict[str, float], sec_per_step: float,
-                  use_mask: bool, use_grid: bool) -> str:
+                  use_mask: bool, use_grid: bool, seconds_left: Optional[float] = None) -> str:
+    """One progress line; seconds_left: a time-limited call's remaining training time
+    (shown instead of the ETA to max_steps, and no max_steps)."""
     psnr_key = "psnr_fine" if "psnr_fine" in mean else "psnr_coarse"
     coarse = f" (coarse {mean['psnr_coarse']:.2f})" if psnr_key == "psnr_fine" else ""
     extra = f" kept {mean['kept_fraction']:.3f}" if use_mask else ""
@@ -125,8 +127,9 @@ def progress_line(step: int, max_steps: int, mean: Dict[str, float], sec_per_ste
                   f"{mean.get('occupied_fraction', float('nan')):.3f}")
         if "pool_factor" in mean:
             extra += f" pool {mean['pool_factor']:.1f}"
-    eta = (max_steps - step) * sec_per_step
-    return (f"step {step}/{max_steps} loss {mean['loss']:.5f} psnr {mean[psnr_key]:.2f}"
+    eta = (max_steps - step) * sec_per_step if seconds_left is None else seconds_left
+    total = "" if seconds_left is not None else f"/{max_steps}"
+    return (f"step {step}{total} loss {mean['loss']:.5f} psnr {mean[psnr_key]:.2f}"
             f"{coarse}{extra} {1 / sec_per_step:.2f} it/s ETA {fmt_seconds(eta)}")
 
 

@@ -20,12 +20,14 @@ from cheaper_nerf_tf import (
     devices,
     metrics,
     occupancy,
+    precision,
     rays,
     rundir,
     summaries,
     train_step,
     views,
 )
+from cheaper_nerf_tf.builders import build_field, build_grid, make_optimizer, scene_box
 from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.datasets import Scene, load_scene
 from cheaper_nerf_tf.errors import CheckpointError, ConfigError, TrainingDiverged
@@ -39,51 +41,6 @@ def default_run_dir(cfg: Config) -> str:
     return rundir.default_run_dir(cfg.data.scene, cfg.render.method)
 
 
-def build_field(cfg: Config, stage: str, policy: str) -> NeRFField:
-    m = cfg.model
-    fine = stage == "fine"
-    n = cfg.render.n_samples + (cfg.render.n_importance if fine else 0)
-    field = NeRFField(depth=m.fine_depth if fine else m.netdepth,
-                      width=m.fine_width if fine else m.netwidth, skips=m.skips,
-                      use_viewdirs=m.use_viewdirs, multires=m.multires,
-                      multires_views=m.multires_views,
-                      pool_factor=cfg.render.stage_pool_factor(stage),
-                      density_activation=m.density_activation, dtype=policy, name=stage)
-    return field.build_for(n)
-
-
-def scene_box(cfg: Config, scene: Scene) -> Optional[np.ndarray]:
-    """[2, 3] the box rays are clipped to and the grid covers: --aabb, else the scene's."""
-    if cfg.render.aabb:
-        return np.asarray(cfg.render.aabb, np.float32).reshape(2, 3)
-    return None if scene.aabb is None else np.asarray(scene.aabb, np.float32).reshape(2, 3)
-
-
-def build_grid(cfg: Config, scene: Scene, box: np.ndarray) -> occupancy.OccupancyGrid:
-    """The occupancy grid of cheaper_occ over box [2, 3].
-
-    Its threshold is on opacity over the interval an MLP point stands for: k marching
-    steps (--render_step), or with n_samples per ray the coarse stage's pooled spacing
-    (far - near) k / n_samples.
-    """
-    r = cfg.render
-    k = r.stage_pool_factor("coarse")
-    step = (r.march_step(box) * k if r.marches(box)
-            else (scene.far - scene.near) * k / r.n_samples)
-    return occupancy.OccupancyGrid(box, r.occ_resolution, threshold=r.occ_threshold,
-                                   decay=r.occ_decay, step_size=step, name="grid")
-
-
-def make_optimizer(cfg: Config) -> keras.optimizers.Optimizer:
-    """Adam with the reference's decay: lr = lrate * 0.1 ** (step / lrate_decay_steps)."""
-    t = cfg.train
-    schedule = keras.optimizers.schedules.ExponentialDecay(t.lrate, t.lrate_decay_steps, 0.1)
-    opt = keras.optimizers.Adam(learning_rate=schedule)
-    if t.precision == "mixed_float16":
-        opt = keras.optimizers.LossScaleOptimizer(opt)
-    return opt
-
-
 class Trainer:
     """Owns a run: scene, fields, optimizer, grid, checkpoints and the run directory."""
 
@@ -91,6 +48,12 @@ class Trainer:
                  log: Logger = print):
         self.cfg = config.validate()
         self.log = log
+        self.precision_choice = ""
+        if self.cfg.train.precision == "auto":
+            policy, why = precision.resolve(self.cfg)
+            self.cfg = self.cfg.replace(train={"precision": policy})
+            self.precision_choice = f"--precision=auto: {policy} ({why})"
+            log(self.precision_choice)
         self.run_dir = self.cfg.train.run_dir or default_run_dir(self.cfg)
         self.scene = scene if scene is not None else load_scene(self.cfg.data)
         self.strategy = devices.make_strategy(self.cfg.train.strategy)
@@ -185,6 +148,8 @@ class Trainer:
         """The resolved config (plus device and scene) as <run_dir>/config.json."""
         resolved = self.cfg.to_dict()
         resolved["device"] = devices.describe()
+        if self.precision_choice:
+            resolved["precision_choice"] = self.precision_choice
         resolved["scene_summary"] = self.scene.summary()
         rundir.write_config(self.run_dir, resolved)
 
@@ -287,7 +252,9 @@ class Trainer:
                 window_stats.append(out)
                 time_up = max_seconds is not None and train_seconds >= max_seconds
                 if step % t.log_every == 0 or step == end or time_up:
-                    stats = self._log_window(writer, step, window_stats, window_t, window_steps)
+                    left = None if max_seconds is None else max(max_seconds - train_seconds, 0)
+                    stats = self._log_window(writer, step, window_stats, window_t, window_steps,
+                                             left)
                     window_t, window_steps, window_stats = time.perf_counter(), 0, []
                 if t.image_every and step % t.image_every == 0:
                     self._log_images(writer, step)
@@ -346,7 +313,8 @@ class Trainer:
                 ndc_near=1.0 if s.ndc else None)
         return self._batcher
 
-    def _log_window(self, writer, step, window, t_start, n_steps) -> Dict[str, float]:
+    def _log_window(self, writer, step, window, t_start, n_steps,
+                    seconds_left: Optional[float] = None) -> Dict[str, float]:
         t = self.cfg.train
         sec_per_step = max(time.perf_counter() - t_start, 1e-9) / max(n_steps, 1)
         mean = summaries.window_means(window)
@@ -358,7 +326,8 @@ class Trainer:
             "stage_warnings": self.monitor.warnings})
         if mean:
             self.log(summaries.progress_line(step, t.max_steps, mean, sec_per_step,
-                                             self.cfg.render.use_mask, self.grid is not None))
+                                             self.cfg.render.use_mask, self.grid is not None,
+                                             seconds_left))
         mean.update(seconds_per_step=sec_per_step, lr=lr)
         return mean
 

@@ -40,6 +40,7 @@ from experiments.bench.configs import (  # noqa: E402
     Settings,
     default_scene,
     make_config,
+    parse_variant,
 )
 
 flags.DEFINE_string("scene", "", "Scene (a flagfile in experiments/configs); default lego on "
@@ -68,6 +69,9 @@ flags.DEFINE_bool("render_study", True, "Also run the renderer-only work-precisi
 flags.DEFINE_integer("seed", 0, "Seed shared by all runs.")
 flags.DEFINE_string("precision", "float32", "MLP precision for all runs.")
 flags.DEFINE_list("extra", [], "Extra --flag=value overrides for every run.")
+flags.DEFINE_multi_string("variant", [], "A further run: label:method[:flag=value...], e.g. "
+                          "occ_march:cheaper_occ:render_step=-1 (added to the default "
+                          "--methods; name it there when giving them).")
 flags.DEFINE_integer("memory_probe_steps", 20, "Steps of the per-method memory probe (0: off).")
 flags.DEFINE_string("probe", "", "Internal: run the memory probe of this method and exit.")
 flags.DEFINE_bool("update_memory", False, "Re-measure only the peak memory of the runs in an "
@@ -90,7 +94,8 @@ def settings() -> Settings:
     return Settings(scene=scene, data_dir=data_dir, steps=FLAGS.steps,
                     eval_every=FLAGS.eval_every, eval_images=FLAGS.eval_images,
                     quick=FLAGS.quick, seed=FLAGS.seed, precision=FLAGS.precision,
-                    extra=tuple(FLAGS.extra), budget_seconds=seconds)
+                    extra=tuple(FLAGS.extra), budget_seconds=seconds,
+                    variants=tuple(parse_variant(v) for v in FLAGS.variant))
 
 
 def raise_user(msg: str) -> None:
@@ -226,10 +231,12 @@ def main(argv):
         return
     try:
         s = settings()
-        methods = list(FLAGS.methods) or list(BUDGET_METHODS if s.budget else METHODS)
-        unknown = set(methods) - set(METHODS)
+        labels = [label for label, _, _ in s.variants]
+        methods = list(FLAGS.methods) or list(BUDGET_METHODS if s.budget else METHODS) + labels
+        unknown = set(methods) - set(METHODS) - set(labels)
         if unknown:
-            raise_user(f"unknown --methods {sorted(unknown)}: use {', '.join(METHODS)}")
+            raise_user(f"unknown --methods {sorted(unknown)}: use {', '.join(METHODS)} or a "
+                       "--variant's label")
         suffix = ("" if FLAGS.precision == "float32" else f"-{FLAGS.precision}") + (
             "-budget" if s.budget else "")
         out_dir = FLAGS.out_dir or os.path.join(

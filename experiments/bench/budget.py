@@ -146,6 +146,7 @@ def train_round(trainer, run: Dict, i: int, t_end: float, log: Callable) -> bool
     first step after a restart is charged at its last round's seconds per step instead.
     """
     grid0, step0, calls = trainer.grid_points, trainer.step_value, len(trainer.step_times)
+    masked0, bad0 = trainer.all_masked_steps, trainer.bad_steps
     stats = trainer.train(max_seconds=t_end - run["train_seconds"])
     steps = trainer.step_value - step0
     seconds = stats["train_seconds"]
@@ -161,7 +162,9 @@ def train_round(trainer, run: Dict, i: int, t_end: float, log: Callable) -> bool
     run["rounds"].append({"round": i, "steps": steps, "seconds": seconds,
                           "mlp_points": stats.get("mlp_points", float("nan")),
                           "kept_fraction": stats.get("kept_fraction", 1.0),
-                          "grid_points": trainer.grid_points - grid0})
+                          "grid_points": trainer.grid_points - grid0,
+                          "all_masked_steps": trainer.all_masked_steps - masked0,
+                          "bad_steps": trainer.bad_steps - bad0})
     run["train_seconds"] += seconds
     run["step"] = trainer.step_value
     return steps > 0
@@ -178,6 +181,8 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
                 "eval_times": times, "eval_images": s.eval_images, "seed": s.seed,
                 "precision": s.precision, "extra": list(s.extra), "quick": s.quick,
                 "converge_db": converge_db}
+    if s.variants:
+        settings["variants"] = [[label, base, list(f)] for label, base, f in s.variants]
     progress = Progress(run_root, settings, methods, log)
     trainers = {m: Trainer(make_config(s, run_root, m), log=log) for m in methods}
     first = trainers[methods[0]].scene
@@ -247,7 +252,10 @@ def summarize(run: Dict, trainer) -> Dict:
            "seconds_estimated": run["seconds_estimated"],
            "rounds": run["rounds"]}
     out.update(run_summary(trainer))
+    # counted over every round, not only this process's
     out["grid_points_per_step"] = sum(r["grid_points"] for r in rounds) / steps
+    for k in ("all_masked_steps", "bad_steps"):
+        out[k] = sum(r.get(k, 0) for r in rounds)
     return out
 
 

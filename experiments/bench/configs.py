@@ -32,6 +32,14 @@ class Settings:
     precision: str = "float32"
     extra: Tuple[str, ...] = ()
     budget_seconds: float = 0.0  # > 0: the budget mode
+    # label -> (a method of METHODS, its own --flag=value overrides): --variant
+    variants: Tuple[Tuple[str, str, Tuple[str, ...]], ...] = ()
+
+    def base_method(self, name: str) -> str:
+        return next((base for label, base, _ in self.variants if label == name), name)
+
+    def variant_flags(self, name: str) -> Tuple[str, ...]:
+        return next((f for label, _, f in self.variants if label == name), ())
 
     @property
     def budget(self) -> bool:
@@ -47,12 +55,25 @@ def default_scene(scene: str, data_dir: str, quick: bool) -> Tuple[str, str]:
     return "embedded", data_dir
 
 
+def parse_variant(text: str) -> Tuple[str, str, Tuple[str, ...]]:
+    """'label:method:flag=value:flag=value' -> (label, method, ('--flag=value', ...))."""
+    from cheaper_nerf_tf.errors import UserError
+
+    parts = text.split(":")
+    if len(parts) < 2 or not parts[0] or parts[1] not in METHODS or parts[0] in METHODS or any(
+            "=" not in p for p in parts[2:]):
+        raise UserError(f"--variant={text!r}: write label:method[:flag=value...] with a new "
+                        f"label and a method of {', '.join(METHODS)}, e.g. "
+                        "--variant=occ_march:cheaper_occ:render_step=-1")
+    return parts[0], parts[1], tuple("--" + p.lstrip("-") for p in parts[2:])
+
+
 def run_overrides(s: Settings, run_root: str, method: str) -> List[str]:
-    """The flags of one run, applied after the scene's flagfile."""
+    """The flags of one run (a method or a --variant's label), after the scene's flagfile."""
     steps = BUDGET_MAX_STEPS if s.budget else s.steps
     # budget runs log once per round (the round's end forces a log line)
     log_every = 10 ** 8 if s.budget else max(s.eval_every, 1)
-    base = ["--method=" + TRAIN_METHOD[method],
+    base = ["--method=" + TRAIN_METHOD[s.base_method(method)],
             f"--max_steps={steps}", f"--run_dir={os.path.join(run_root, method)}",
             f"--seed={s.seed}", "--image_every=0", "--ckpt_every=0",
             f"--log_every={log_every}", f"--precision={s.precision}"]
@@ -66,7 +87,7 @@ def run_overrides(s: Settings, run_root: str, method: str) -> List[str]:
                  "--batch_size=128", "--multires=4", "--multires_views=2", "--chunk=1024",
                  "--occ_resolution=16", "--occ_warmup=5", "--occ_update_every=5"]
     base += [f"--{x.lstrip('-')}" for x in s.extra]
-    return base
+    return base + list(s.variant_flags(method))
 
 
 def make_config(s: Settings, run_root: str, method: str):
@@ -74,7 +95,7 @@ def make_config(s: Settings, run_root: str, method: str):
 
     flagfile = os.path.join(ROOT, "experiments", "configs", f"{s.scene}.flags")
     cfg = config_from_flagfile(flagfile, run_overrides(s, run_root, method))
-    if method == "vanilla_equal_cost":
+    if s.base_method(method) == "vanilla_equal_cost":
         k = cfg.replace(render={"method": "cheaper"}).render.stage_pool_factor("coarse")
         cfg = cfg.replace(render={"n_samples": cfg.render.n_samples // k,
                                   "n_importance": cfg.render.n_importance // k})

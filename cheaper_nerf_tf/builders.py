@@ -1,0 +1,62 @@
+"""What a run is built from: its fields, scene box, occupancy grid and optimizer."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import keras
+import numpy as np
+
+from cheaper_nerf_tf import occupancy
+from cheaper_nerf_tf.config import Config
+from cheaper_nerf_tf.datasets import Scene
+from cheaper_nerf_tf.model import NeRFField
+
+
+def build_field(cfg: Config, stage: str, policy: str) -> NeRFField:
+    m = cfg.model
+    fine = stage == "fine"
+    n = cfg.render.n_samples + (cfg.render.n_importance if fine else 0)
+    field = NeRFField(depth=m.fine_depth if fine else m.netdepth,
+                      width=m.fine_width if fine else m.netwidth, skips=m.skips,
+                      use_viewdirs=m.use_viewdirs, multires=m.multires,
+                      multires_views=m.multires_views,
+                      pool_factor=cfg.render.stage_pool_factor(stage),
+                      density_activation=m.density_activation, dtype=policy, name=stage)
+    return field.build_for(n)
+
+
+def scene_box(cfg: Config, scene: Scene) -> Optional[np.ndarray]:
+    """[2, 3] the box rays are clipped to and the grid covers: --aabb, else the scene's."""
+    if cfg.render.aabb:
+        return np.asarray(cfg.render.aabb, np.float32).reshape(2, 3)
+    return None if scene.aabb is None else np.asarray(scene.aabb, np.float32).reshape(2, 3)
+
+
+def build_grid(cfg: Config, scene: Scene, box: np.ndarray) -> occupancy.OccupancyGrid:
+    """The occupancy grid of cheaper_occ over box [2, 3].
+
+    Its threshold is on opacity over the interval an MLP point stands for: k marching
+    steps (--render_step), or with n_samples per ray the coarse stage's pooled spacing
+    (far - near) k / n_samples.
+    """
+    r = cfg.render
+    k = r.stage_pool_factor("coarse")
+    step = (r.march_step(box) * k if r.marches(box)
+            else (scene.far - scene.near) * k / r.n_samples)
+    return occupancy.OccupancyGrid(box, r.occ_resolution, threshold=r.occ_threshold,
+                                   decay=r.occ_decay, step_size=step, name="grid")
+
+
+def lr_schedule(cfg: Config) -> keras.optimizers.schedules.LearningRateSchedule:
+    """The reference's decay: lr = lrate * 0.1 ** (step / decay_steps)."""
+    t = cfg.train
+    return keras.optimizers.schedules.ExponentialDecay(t.lrate, t.decay_steps, 0.1)
+
+
+def make_optimizer(cfg: Config) -> keras.optimizers.Optimizer:
+    """Adam on lr_schedule (loss-scaled under mixed_float16)."""
+    opt = keras.optimizers.Adam(learning_rate=lr_schedule(cfg))
+    if cfg.train.precision == "mixed_float16":
+        opt = keras.optimizers.LossScaleOptimizer(opt)
+    return opt

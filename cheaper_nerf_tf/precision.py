@@ -1,0 +1,73 @@
+"""--precision=auto: mixed_bfloat16 where the chip has bfloat16 units and the MLP's work
+per step is large enough for them to pay, float32 otherwise.
+
+Measured on a 2-core Xeon with AMX (TensorFlow 2.21 CPU), seconds per train step of the
+full 8x256 MLP, float32 against mixed_bfloat16: vanilla lego (65k MLP points per step)
+1.299 / 0.755; the grid-following sampler (14.2k) 0.485 / 0.405; cheaper_occ after its
+grid prunes (3.6k) 0.130 / 0.153; cheaper_occ on the embedded scene at 8x128 (1.7k)
+0.025 / 0.070. Below some thousands of points a step is a chain of small matmuls whose
+casts and launches bfloat16 does not speed up: the crossover lies between 3.6k and 14k,
+and MIN_POINTS sits in that gap. The embedding and compositing stay in float32 under
+either policy (model.py, render.py).
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import tensorflow as tf
+
+# MLP points per train step from which mixed_bfloat16 is chosen (see above)
+MIN_POINTS = 8192
+# the fraction of pooled points an occupancy grid keeps once it prunes: 2200 of 16384 on
+# lego_100 and about as few on the embedded scene (the grid runs prune from step 200 on)
+GRID_KEEP = 0.15
+
+
+def cpu_bf16() -> Optional[str]:
+    """'AMX-BF16' or 'AVX512-BF16' when the CPU (Linux /proc/cpuinfo) has it, else None."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f
+                          if line.startswith("flags")), [])
+    except OSError:
+        return None
+    if "amx_bf16" in flags:
+        return "AMX-BF16"
+    return "AVX512-BF16" if "avx512_bf16" in flags else None
+
+
+def gpu_bf16() -> Optional[str]:
+    """'GPU compute capability X.Y' when every visible GPU has 8.0 or more, else None."""
+    caps = [tf.config.experimental.get_device_details(g).get("compute_capability")
+            for g in tf.config.list_physical_devices("GPU")]
+    if not caps or any(c is None or tuple(c) < (8, 0) for c in caps):
+        return None
+    return "GPU compute capability " + ".".join(map(str, min(tuple(c) for c in caps)))
+
+
+def expected_points(cfg) -> float:
+    """MLP points per train step that the config will evaluate (coarse + fine)."""
+    r, b = cfg.render, cfg.train.batch_size
+    if r.use_grid and r.render_step != 0:
+        coarse = b * r.points_per_ray if r.points_per_ray else b * r.n_samples
+    else:
+        coarse = b * r.n_samples / r.stage_pool_factor("coarse")
+        if r.use_grid:
+            coarse *= GRID_KEEP
+    fine = 0.0
+    if r.n_importance > 0:
+        fine = b * (r.n_samples + r.n_importance) / r.stage_pool_factor("fine")
+    return coarse + fine
+
+
+def resolve(cfg) -> Tuple[str, str]:
+    """(the policy --precision=auto runs, why), for this machine and config."""
+    chip = gpu_bf16() if tf.config.list_physical_devices("GPU") else cpu_bf16()
+    points = expected_points(cfg)
+    if chip is None:
+        return "float32", "no bfloat16 units on this device"
+    if points < MIN_POINTS:
+        return "float32", (f"{chip}, but about {points:.0f} MLP points per step, fewer than "
+                           f"the {MIN_POINTS} where bfloat16 pays")
+    return "mixed_bfloat16", f"{chip} and about {points:.0f} MLP points per step"
