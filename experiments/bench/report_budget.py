@@ -6,6 +6,7 @@ import os
 from typing import Dict, List, Optional
 
 from experiments.bench.budget import value_at
+from experiments.bench.report_steps import plot_quality
 
 
 def _s(x: Optional[float]) -> str:
@@ -30,10 +31,7 @@ def write_plots(out_dir: str, report: Dict) -> None:
 
     fig, axes = plt.subplots(1, 5, figsize=(25, 4.4))
     for run in report["runs"]:
-        secs = [max(p["seconds"], 1e-3) for p in run["curve"]]
-        for ax, key, fn in ((axes[0], "psnr", lambda x: x), (axes[1], "ssim", lambda x: 1 - x),
-                            (axes[2], "lpips_vgg", lambda x: x)):
-            ax.plot(secs, [fn(p[key]) for p in run["curve"]], "o-", label=run["method"])
+        plot_quality(axes[:3], run)
         rates = round_rates(run)
         axes[3].plot([r[0] for r in rates], [r[2] for r in rates], "o-", label=run["method"])
         axes[4].plot([r[0] for r in rates], [r[1] for r in rates], "o-", label=run["method"])

@@ -8,6 +8,14 @@ from typing import Dict
 import numpy as np
 
 
+def plot_quality(axes, run: Dict) -> None:
+    """PSNR, 1 - SSIM and LPIPS of a run's curve against training seconds on three axes."""
+    secs = [max(p["seconds"], 1e-3) for p in run["curve"]]
+    for ax, key, fn in ((axes[0], "psnr", lambda x: x), (axes[1], "ssim", lambda x: 1 - x),
+                        (axes[2], "lpips_vgg", lambda x: x)):
+        ax.plot(secs, [fn(p[key]) for p in run["curve"]], "o-", label=run["method"])
+
+
 def write_plots(out_dir: str, report: Dict, cmp: Dict) -> None:
     import matplotlib
 
@@ -16,10 +24,7 @@ def write_plots(out_dir: str, report: Dict, cmp: Dict) -> None:
 
     fig, axes = plt.subplots(1, 4, figsize=(20, 4.2))
     for run in report["runs"]:
-        secs = [max(p["seconds"], 1e-3) for p in run["curve"]]
-        for ax, key, fn in ((axes[0], "psnr", lambda x: x), (axes[1], "ssim", lambda x: 1 - x),
-                            (axes[2], "lpips_vgg", lambda x: x)):
-            ax.plot(secs, [fn(p[key]) for p in run["curve"]], "o-", label=run["method"])
+        plot_quality(axes[:3], run)
         axes[3].plot([p["step"] for p in run["curve"]],
                      [p.get("mlp_points", float("nan")) for p in run["curve"]], "o-",
                      label=run["method"])
