@@ -259,6 +259,11 @@ def main(argv):
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+    except KeyboardInterrupt:
+        again = (" (the runs and their evaluations are kept: the same command resumes)"
+                 if FLAGS.budget or FLAGS.budget_seconds else "")
+        print(f"interrupted{again}", file=sys.stderr)
+        sys.exit(130)
     report["wall_seconds"] = time.perf_counter() - t0
     with open(os.path.join(out_dir, "benchmark.json"), "w") as f:
         json.dump(report, f, indent=2)

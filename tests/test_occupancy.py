@@ -194,8 +194,8 @@ def test_grid_state_is_checkpointed_and_a_resumed_run_equals_a_straight_one(
     stats = straight.train()
     assert int(straight.grid.refreshes.numpy()) == 4 and stats["grid_points"] > 0
     assert stats["mlp_points"] < 64 * 16  # the grid pruned samples before the MLP
-    first = Trainer(occ_config(tiny_embedded, tmp_path / "b", max_steps=2), log=lambda s: None)
-    first.train()
+    first = Trainer(occ_config(tiny_embedded, tmp_path / "b"), log=lambda s: None)
+    first.train(until=2)  # stopped at step 2 of the same run
     second = Trainer(occ_config(tiny_embedded, tmp_path / "b"), log=lambda s: None)
     assert second.restore() == 2
     np.testing.assert_array_equal(second.grid.occupied.numpy(), first.grid.occupied.numpy())

@@ -162,8 +162,8 @@ def test_marching_trains_resumes_exactly_and_compiles_once(tiny_embedded, tmp_pa
     stats = straight.train()
     assert np.isfinite(stats["loss"]) and stats["mlp_points"] > 0
     assert straight._train_step.experimental_get_tracing_count() == 1
-    first = Trainer(config(tmp_path / "b", max_steps=2), log=lambda s: None)
-    first.train()
+    first = Trainer(config(tmp_path / "b"), log=lambda s: None)
+    first.train(until=2)  # stopped at step 2 of the same run
     second = Trainer(config(tmp_path / "b"), log=lambda s: None)
     second.train()
     for a, b in zip(straight.trainable_variables, second.trainable_variables):

@@ -62,9 +62,10 @@ def test_resumed_run_equals_uninterrupted_run(tiny_embedded, tmp_path):
     straight = Trainer(tiny_config(tiny_embedded, tmp_path / "a", max_steps=4,
                                    image_every=0), log=lambda s: None)
     straight.train()
-    first = Trainer(tiny_config(tiny_embedded, tmp_path / "b", max_steps=2, image_every=0),
+    # stopped at step 2 of the same 4-step run (its learning rate decays over max_steps)
+    first = Trainer(tiny_config(tiny_embedded, tmp_path / "b", max_steps=4, image_every=0),
                     log=lambda s: None)
-    first.train()
+    first.train(until=2)
     second = Trainer(tiny_config(tiny_embedded, tmp_path / "b", max_steps=4, image_every=0),
                      log=lambda s: None)
     second.train()
