@@ -2,7 +2,8 @@
 
 The Trainer composes the run's parts: compiled functions (train_step.py), checkpoints
 (checkpoints.py), the one-writer lock (runlock.py), progress and stage health
-(summaries.py), and whole-image rendering and scoring (views.py).
+(summaries.py), whole-image rendering and scoring (views.py), the fields, grid and
+optimizer (builders.py) and the --precision=auto choice (precision.py).
 """
 
 from __future__ import annotations
