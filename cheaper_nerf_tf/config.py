@@ -166,7 +166,7 @@ class Config:
         for section in (d, m, r, t):
             for f in dataclasses.fields(section):
                 if f.name in RANGES:
-                    _check_range(f.name, getattr(section, f.name))
+                    check_range(f.name, getattr(section, f.name))
         if any(not 0 <= skip <= 64 for skip in m.skips):
             raise ConfigError(f"--skips={','.join(map(str, m.skips))}: each skip must be a "
                               "layer index in [0, 64]")
@@ -253,9 +253,10 @@ RANGES = {
 }
 
 
-def _check_range(name: str, value) -> None:
-    """Raise ConfigError unless value lies in RANGES[name] (NaN never does)."""
-    spec = RANGES[name]
+def check_range(name: str, value, spec: str = "") -> None:
+    """Raise ConfigError unless value lies in spec, default RANGES[name] (NaN never does);
+    entry points check their own flags with it too."""
+    spec = spec or RANGES[name]
     lo_s, hi_s = (x.strip() for x in spec[1:-1].split(","))
     lo, hi = float(lo_s), float(hi_s)
     ok = ((value >= lo if spec[0] == "[" else value > lo) and

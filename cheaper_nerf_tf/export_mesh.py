@@ -10,6 +10,7 @@ import time
 from absl import flags
 
 from cheaper_nerf_tf import cli
+from cheaper_nerf_tf.config import check_range
 from cheaper_nerf_tf.errors import ConfigError, UserError
 from cheaper_nerf_tf.flags import config_from_flags, define_flags
 
@@ -25,8 +26,7 @@ def main(argv):
     from cheaper_nerf_tf.train_lib import Trainer
 
     res, threshold_flag = flags.FLAGS.mesh_resolution, flags.FLAGS.mesh_threshold
-    if not 8 <= res <= 1024:
-        raise ConfigError(f"--mesh_resolution={res} is out of range: it must lie in [8, 1024]")
+    check_range("mesh_resolution", res, "[8, 1024]")
     threshold = mesh.parse_threshold(threshold_flag)
     trainer = Trainer(config_from_flags(), log=cli.log)
     if not trainer.restore():
