@@ -83,11 +83,14 @@ class RenderConfig:
     # occupied (packed.py); -1: the box diagonal / 1024 (nerfacc's choice); 0 (default):
     # n_samples per ray, then pruned
     render_step: float = 0.0
-    # cheaper_occ (marching): MLP points per ray the pooling keeps a batch within, by
-    # pooling more while the young grid is mostly occupied (0: no bound)
-    points_per_ray: int = 16
+    # cheaper_occ: MLP points per ray a training batch is kept within, by pooling more
+    # while the young grid is mostly occupied; -1: 16 when marching, 4 with n_samples
+    # (about twice what a trained grid keeps on lego); 0: no bound
+    points_per_ray: int = -1
     early_stop: float = 1e-4  # stop a ray where transmittance falls below this (0: off)
-    march_segments: int = 4  # pieces a ray is marched in, checking transmittance between
+    # pieces a ray is marched in, checking transmittance between; 0: 4 when marching, 1
+    # with n_samples (its pruned rays keep ~2 points: 4 small MLP calls cost more)
+    march_segments: int = 0
 
     def stage_pool_factor(self, stage: str) -> int:
         """The pool factor of one stage ('coarse' or 'fine'); 1 for vanilla."""
@@ -113,6 +116,14 @@ class RenderConfig:
         from cheaper_nerf_tf.packed import auto_step
 
         return self.render_step if self.render_step > 0 else auto_step(aabb)
+
+    def budget_per_ray(self, marching: bool) -> int:
+        """--points_per_ray, or its default for the sampler (-1)."""
+        return self.points_per_ray if self.points_per_ray >= 0 else (16 if marching else 4)
+
+    def segments(self, marching: bool) -> int:
+        """--march_segments, or its default for the sampler (0)."""
+        return self.march_segments or (4 if marching else 1)
 
     @property
     def clips_rays(self) -> bool:
@@ -242,8 +253,8 @@ RANGES = {
     "pool_factor": "[1, 64]", "mask_threshold": "[0, 1e6]", "occ_resolution": "[1, 512]",
     "occ_threshold": "[0, 1e6]", "occ_decay": "(0, 1]", "occ_warmup": "[0, inf)",
     "occ_update_every": "[1, inf)", "occ_update_fraction": "(0, 1]", "early_stop": "[0, 1)",
-    "march_segments": "[1, 256]", "render_step": "[-1, 1000]",
-    "points_per_ray": "[0, 100000]",
+    "march_segments": "[0, 256]", "render_step": "[-1, 1000]",
+    "points_per_ray": "[-1, 100000]",
     # train
     "seed": "[0, 2147483647]", "batch_size": "[1, 16777216]", "max_steps": "[0, 1e9]",
     "lrate": "(0, 1]", "lrate_decay_steps": "[0, 1e12]", "precrop_iters": "[0, inf)",

@@ -78,8 +78,9 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
            "cheaper_occ (experimental): world units between samples, kept where the grid "
            "is occupied (-1: the box diagonal / 1024; 0: --n_samples per ray, pruned).")
     define("integer", "points_per_ray", r.points_per_ray,
-           "cheaper_occ: bound on MLP points per ray in a batch: while the grid is still "
-           "mostly occupied, samples are pooled by more than --pool_factor (0: no bound).")
+           "cheaper_occ: bound on MLP points per ray in a training batch: while the grid "
+           "is still mostly occupied, samples are pooled by more than --pool_factor "
+           "(-1: 16 when marching, 4 with --n_samples; 0: no bound).")
     define("integer", "occ_update_every", r.occ_update_every,
            "cheaper_occ: steps between grid refreshes.")
     define("float", "occ_update_fraction", r.occ_update_fraction,
@@ -88,7 +89,8 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
     define("float", "early_stop", r.early_stop,
            "cheaper_occ: stop rays whose transmittance is below this (0: off).")
     define("integer", "march_segments", r.march_segments,
-           "cheaper_occ: pieces a ray is marched in for early stopping.")
+           "cheaper_occ: pieces a ray is marched in for early stopping (0: 4 when "
+           "marching with --render_step, 1 with --n_samples).")
     # train
     define("string", "run_dir", t.run_dir, "Run folder; default runs/<scene>-<method>.")
     define("integer", "seed", t.seed, "Seed of every random choice.")

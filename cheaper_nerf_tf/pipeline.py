@@ -79,28 +79,65 @@ def _query_in_segments(field: Field, points: tf.Tensor, views: tf.Tensor, ray_id
 
 
 def _pruned_field(field: Field, grid: occupancy.OccupancyGrid, points: tf.Tensor,
-                  deltas: tf.Tensor, viewdirs: tf.Tensor, *, early_stop: float,
-                  segments: int, noise_std: float, noise_seed: Optional[tf.Tensor]):
+                  z_vals: tf.Tensor, deltas: tf.Tensor, viewdirs: tf.Tensor, *,
+                  early_stop: float, segments: int, noise_std: float,
+                  noise_seed: Optional[tf.Tensor], points_per_ray: int = 0):
     """Run the field only where the grid is occupied (and the ray is not yet opaque).
 
+    points_per_ray > 0 bounds the MLP's work as the marcher's bound does: when the K kept
+    points exceed R * points_per_ray (a young grid, still mostly occupied), each ray's
+    kept points are merged in groups of m consecutive columns, the smallest m with
+    ceil(K / m) <= R * points_per_ray roughly: a group is the mean of its kept points,
+    its z the mean z and its delta the sum of theirs (pruned columns inside a group are
+    left out). A group's result goes to its first column and its z to all of its
+    columns; the others keep sigma = 0, which composites as if absent. With m = 1 (K within the bound) this is the plain
+    pruning, exactly.
+
     Args:
-      points: [R, P, 3] pooled sample points; deltas: [R, P]; viewdirs: [R, 3].
+      points: [R, P, 3] pooled sample points; z_vals, deltas: [R, P]; viewdirs: [R, 3].
       early_stop, segments: as _query_in_segments, the pieces being equal column ranges.
     Returns:
-      rgb [R, P, 3], sigma [R, P] (zeros where pruned), points [] (field evaluations).
+      rgb [R, P, 3], sigma [R, P] (zeros where pruned), z_vals and deltas [R, P] (a
+      group's at its first column), points [] (field evaluations), m [] int32.
     """
     r, p = tf.shape(points)[0], points.shape[1]
     idx = tf.where(grid.query(points) & (deltas > 0))  # [K, 2] (ray, sample), row-major
+    m = tf.constant(1, tf.int64)
+    if points_per_ray > 0:
+        budget = tf.cast(tf.maximum(r * points_per_ray, 1), tf.int64)
+        kept = tf.shape(idx, out_type=tf.int64)[0]
+        m = tf.minimum(tf.maximum(tf.constant(1, tf.int64), -(-kept // budget)), p)
+    groups = -(-p // m)  # per ray
+    first = idx[:, 1] // m * m  # a kept point's group's first column
+    group, slot = tf.unique(idx[:, 0] * groups + idx[:, 1] // m)  # in row-major order
+    n = tf.shape(group)[0]
+    count = tf.math.unsorted_segment_sum(tf.ones_like(slot, tf.float32), slot, n)
+    where = tf.stack([tf.math.unsorted_segment_max(idx[:, 0], slot, n),
+                      tf.math.unsorted_segment_max(first, slot, n)], -1)  # [G, 2]
+    g_points = tf.math.unsorted_segment_sum(tf.gather_nd(points, idx), slot, n) / count[:, None]
+    g_z = tf.math.unsorted_segment_sum(tf.gather_nd(z_vals, idx), slot, n) / count
+    g_deltas = tf.math.unsorted_segment_sum(tf.gather_nd(deltas, idx), slot, n)
     segments = max(1, min(segments if early_stop > 0 else 1, p))
     edges = tf.constant([round(i * p / segments) for i in range(1, segments)], tf.int64)
-    segment = tf.cast(tf.searchsorted(edges, idx[:, 1], side="right"), tf.int32)
-    rgb_k, sig_k, count = _query_in_segments(
-        field, tf.gather_nd(points, idx), tf.gather(viewdirs, idx[:, 0]), idx[:, 0],
-        tf.gather_nd(deltas, idx), segment, r, segments=segments, early_stop=early_stop,
-        noise_std=noise_std, noise_seed=noise_seed)
+    segment = tf.cast(tf.searchsorted(edges, where[:, 1], side="right"), tf.int32)
+    rgb_k, sig_k, evaluated = _query_in_segments(
+        field, g_points, tf.gather(viewdirs, where[:, 0]), where[:, 0], g_deltas, segment, r,
+        segments=segments, early_stop=early_stop, noise_std=noise_std,
+        noise_seed=noise_seed)
     shape = tf.stack([tf.cast(r, tf.int64), p])
-    return (tf.scatter_nd(idx, rgb_k, tf.concat([shape, [3]], 0)),
-            tf.scatter_nd(idx, sig_k, shape), count)
+    heads = tf.scatter_nd(where, tf.ones_like(g_z, tf.bool), shape)  # a group's first column
+    # every column of a kept group takes its mean z, so z stays sorted along the ray
+    by_group = tf.stack([where[:, 0], where[:, 1] // m], -1)
+    g_shape = tf.stack([tf.cast(r, tf.int64), groups])
+    col_group = tf.range(p, dtype=tf.int64) // m
+    in_group = tf.gather(tf.scatter_nd(by_group, tf.ones_like(g_z, tf.bool), g_shape),
+                         col_group, axis=1)
+    z_out = tf.where(in_group, tf.gather(tf.scatter_nd(by_group, g_z, g_shape), col_group,
+                                         axis=1), z_vals)
+    return (tf.scatter_nd(where, rgb_k, tf.concat([shape, [3]], 0)),
+            tf.scatter_nd(where, sig_k, shape), z_out,
+            tf.where(heads, tf.scatter_nd(where, g_deltas, shape), deltas),
+            evaluated, tf.cast(m, tf.int32))
 
 
 def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions: tf.Tensor,
@@ -108,7 +145,7 @@ def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions
                  use_mask: bool, mask_threshold: float = 0.0, noise_std: float = 0.0,
                  noise_seed: Optional[tf.Tensor] = None,
                  grid: Optional[occupancy.OccupancyGrid] = None, early_stop: float = 0.0,
-                 march_segments: int = 1) -> Dict[str, tf.Tensor]:
+                 march_segments: int = 1, points_per_ray: int = 0) -> Dict[str, tf.Tensor]:
     """Render rays [R] at samples z_vals [R, S] with one field.
 
     Deltas are computed on all S samples before pooling or masking; pooling sums them
@@ -126,9 +163,10 @@ def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions
     if grid is not None:
         # p = o + d mean(z) is the mean of the k points: the pooled points, directly
         points = origins[:, None, :] + directions[:, None, :] * z_pooled[..., None]
-        rgb, sigma, count = _pruned_field(field, grid, points, deltas_pooled, viewdirs,
-                                          early_stop=early_stop, segments=march_segments,
-                                          noise_std=noise_std, noise_seed=noise_seed)
+        rgb, sigma, z_pooled, deltas_pooled, count, merged = _pruned_field(
+            field, grid, points, z_pooled, deltas_pooled, viewdirs, early_stop=early_stop,
+            segments=march_segments, noise_std=noise_std, noise_seed=noise_seed,
+            points_per_ray=points_per_ray)
     else:
         points = origins[:, None, :] + directions[:, None, :] * z_vals[..., None]
         if noise_std > 0 and noise_seed is not None:
@@ -140,6 +178,8 @@ def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions
                                 use_mask=use_mask, threshold=mask_threshold)
     out["z_vals"] = z_pooled
     out["points"] = count
+    if grid is not None:
+        out["pool"] = merged * k  # the pool factor the point budget chose
     # evaluated points with density > 0 (pruned ones have sigma 0 and are not counted in
     # `points`): 0 on every sample means a dead stage, whatever the method
     out["live"] = tf.math.count_nonzero(sigma > 0, dtype=tf.int32)
@@ -235,12 +275,13 @@ def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor]
             max_per_ray=packed.max_per_ray(aabb, step), use_mask=cfg.use_mask,
             mask_threshold=cfg.mask_threshold, jitter_seed=jitter,
             noise_std=noise_std if seed is not None else 0.0, noise_seed=seeds[1],
-            early_stop=cfg.early_stop, march_segments=cfg.march_segments,
-            points_per_ray=cfg.points_per_ray)}
+            early_stop=cfg.early_stop, march_segments=cfg.segments(True),
+            points_per_ray=cfg.budget_per_ray(True))}
     z = sampling.stratified_samples(near, far, cfg.n_samples, lindisp=cfg.lindisp, seed=jitter)
     common = dict(use_mask=cfg.use_mask, mask_threshold=cfg.mask_threshold,
                   noise_std=noise_std if seed is not None else 0.0, grid=grid,
-                  early_stop=cfg.early_stop, march_segments=cfg.march_segments)
+                  early_stop=cfg.early_stop, march_segments=cfg.segments(False),
+                  points_per_ray=cfg.budget_per_ray(False) if seed is not None else 0)
     out = {"coarse": render_stage(coarse, z, o, d, v, far, background, noise_seed=seeds[1],
                                   **common)}
     if cfg.n_importance > 0 and fine is not None:

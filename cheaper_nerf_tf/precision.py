@@ -50,7 +50,8 @@ def expected_points(cfg) -> float:
     """MLP points per train step that the config will evaluate (coarse + fine)."""
     r, b = cfg.render, cfg.train.batch_size
     if r.use_grid and r.render_step != 0:
-        coarse = b * r.points_per_ray if r.points_per_ray else b * r.n_samples
+        bound = r.budget_per_ray(True)
+        coarse = b * bound if bound else b * r.n_samples
     else:
         coarse = b * r.n_samples / r.stage_pool_factor("coarse")
         if r.use_grid:

@@ -204,8 +204,12 @@ class Trainer:
         self._fresh_done = True
         start = self.restore() if self.step_value == 0 else self.step_value
         grid = self.grid_schedule
+        t_grid = time.perf_counter()
         if grid is not None:
-            grid.catch_up(start)  # a run stopped between its step and that step's refresh
+            # a run stopped between its step and that step's refresh: the refresh counts as
+            # training time
+            grid.catch_up(start)
+        catch_up_seconds = time.perf_counter() - t_grid
         self.write_config()
         if start >= end:
             self.log(f"already at step {start} >= {end}: nothing to train")
@@ -226,7 +230,7 @@ class Trainer:
         window_t, window_steps, window_stats = time.perf_counter(), 0, []
         bad_run = 0
         t_begin = time.perf_counter()
-        train_seconds = 0.0
+        train_seconds = catch_up_seconds
         batches = iter(dataset)
         with checkpoints.SaveOnInterrupt(self.save, lambda: self.step_value, self.log):
             while True:

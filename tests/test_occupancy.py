@@ -257,3 +257,58 @@ def test_a_scene_without_a_box_asks_for_aabb(tiny_embedded, tmp_path):
         Trainer(cfg, scene=scene, log=lambda s: None)
     boxed = cfg.replace(render={"aabb": (-1.5, -1.5, -1.5, 1.5, 1.5, 1.5)})
     assert Trainer(boxed, scene=scene, log=lambda s: None).grid.resolution == 16
+
+
+class _SmoothField:
+    """A deterministic field for flat points: rgb = sigmoid(x), sigma = relu(x0 + y + 1)."""
+
+    def query(self, points, viewdirs, **noise):
+        return tf.sigmoid(points), tf.nn.relu(points[:, 0] + points[:, 1] + 1.0)
+
+
+@pytest.mark.parametrize("per_ray", [1, 2, 3])
+def test_the_point_budget_merges_kept_points_as_a_naive_loop_does(per_ray):
+    rng = np.random.default_rng(per_ray)
+    r, p = 6, 8
+    z = np.sort(rng.uniform(2, 6, (r, p)), -1).astype(np.float32)
+    deltas = rng.uniform(0.1, 0.5, (r, p)).astype(np.float32)
+    deltas[0, 3] = 0.0  # an empty interval is never evaluated
+    points = rng.uniform(-1.4, 1.4, (r, p, 3)).astype(np.float32)
+    grid = occupancy.OccupancyGrid(procedural.AABB, 4)
+    grid.set_occupied(rng.uniform(size=grid.num_cells) < 0.6)
+    views = tf.math.l2_normalize(tf.constant(rng.normal(size=(r, 3)), tf.float32), -1)
+    args = (_SmoothField(), grid, tf.constant(points), tf.constant(z), tf.constant(deltas),
+            views)
+    kw = dict(early_stop=0.0, segments=1, noise_std=0.0, noise_seed=None)
+    rgb, sigma, z_out, d_out, count, m = _pruned(*args, points_per_ray=per_ray, **kw)
+    keep = grid.query(tf.constant(points)).numpy() & (deltas > 0)
+    m_ref = max(1, min(p, -(-int(keep.sum()) // (r * per_ray))))
+    assert int(m) == m_ref > 1
+    want_sigma, want_z, want_d = np.zeros((r, p)), z.copy(), deltas.copy()
+    groups = 0
+    for i in range(r):
+        for g in range(0, p, m_ref):
+            cols = [c for c in range(g, min(g + m_ref, p)) if keep[i, c]]
+            if not cols:
+                continue
+            groups += 1
+            mean = points[i, cols].mean(0)
+            want_sigma[i, g] = max(mean[0] + mean[1] + 1.0, 0.0)
+            want_z[i, g:g + m_ref] = z[i, cols].mean()
+            want_d[i, g] = deltas[i, cols].sum()
+    np.testing.assert_allclose(sigma.numpy(), want_sigma, atol=1e-5)
+    np.testing.assert_allclose(z_out.numpy(), want_z, atol=1e-5)
+    np.testing.assert_allclose(d_out.numpy(), want_d, atol=1e-5)
+    assert int(count) == groups  # one MLP point per group
+    assert np.all(np.diff(z_out.numpy(), axis=-1) >= 0)  # still sorted for importance sampling
+    # within the budget (m = 1) it is the plain pruning, exactly
+    plain = _pruned(*args, points_per_ray=0, **kw)
+    wide = _pruned(*args, points_per_ray=p, **kw)
+    assert int(wide[5]) == 1 and int(plain[4]) == int(keep.sum())
+    for a, b in zip(plain[:5], wide[:5]):
+        np.testing.assert_array_equal(a.numpy(), b.numpy())
+    np.testing.assert_array_equal(plain[1].numpy() > 0, keep & (plain[1].numpy() > 0))
+
+
+def _pruned(*args, **kw):
+    return pipeline._pruned_field(*args, **kw)
