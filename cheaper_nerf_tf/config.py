@@ -83,9 +83,10 @@ class RenderConfig:
     # occupied (packed.py); -1: the box diagonal / 1024 (nerfacc's choice); 0 (default):
     # n_samples per ray, then pruned
     render_step: float = 0.0
-    # cheaper_occ: MLP points per ray a training batch is kept within, by pooling more
-    # while the young grid is mostly occupied; -1: 16 when marching, 4 with n_samples
-    # (about twice what a trained grid keeps on lego); 0: no bound
+    # cheaper_occ: MLP points per ray a training batch is kept within, by pooling more:
+    # marching, at every step; with n_samples, until the grid's first refresh (the
+    # warm-up, when nothing is pruned); -1: 16 when marching, 4 with n_samples (about
+    # twice what a trained grid keeps on lego); 0: no bound
     points_per_ray: int = -1
     early_stop: float = 1e-4  # stop a ray where transmittance falls below this (0: off)
     # pieces a ray is marched in, checking transmittance between; 0: 4 when marching, 1

@@ -78,9 +78,9 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
            "cheaper_occ (experimental): world units between samples, kept where the grid "
            "is occupied (-1: the box diagonal / 1024; 0: --n_samples per ray, pruned).")
     define("integer", "points_per_ray", r.points_per_ray,
-           "cheaper_occ: bound on MLP points per ray in a training batch: while the grid "
-           "is still mostly occupied, samples are pooled by more than --pool_factor "
-           "(-1: 16 when marching, 4 with --n_samples; 0: no bound).")
+           "cheaper_occ: bound on MLP points per ray in a training batch, kept by pooling "
+           "more than --pool_factor: marching, at every step; with --n_samples, until the "
+           "grid's first refresh (-1: 16 when marching, 4 with --n_samples; 0: no bound).")
     define("integer", "occ_update_every", r.occ_update_every,
            "cheaper_occ: steps between grid refreshes.")
     define("float", "occ_update_fraction", r.occ_update_fraction,

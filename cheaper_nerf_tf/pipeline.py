@@ -84,9 +84,9 @@ def _pruned_field(field: Field, grid: occupancy.OccupancyGrid, points: tf.Tensor
                   noise_seed: Optional[tf.Tensor], points_per_ray: int = 0):
     """Run the field only where the grid is occupied (and the ray is not yet opaque).
 
-    points_per_ray > 0 bounds the MLP's work as the marcher's bound does: when the K kept
-    points exceed R * points_per_ray (a young grid, still mostly occupied), each ray's
-    kept points are merged in groups of m consecutive columns, the smallest m with
+    points_per_ray > 0 bounds the MLP's work in the warm-up, before the grid's first
+    refresh, when nothing is pruned yet: if the K kept points exceed R * points_per_ray,
+    each ray's kept points are merged in groups of m consecutive columns, the smallest m with
     ceil(K / m) <= R * points_per_ray roughly: a group is the mean of its kept points,
     its z the mean z and its delta the sum of theirs (pruned columns inside a group are
     left out). A group's result goes to its first column and its z to all of its
@@ -107,6 +107,9 @@ def _pruned_field(field: Field, grid: occupancy.OccupancyGrid, points: tf.Tensor
         budget = tf.cast(tf.maximum(r * points_per_ray, 1), tf.int64)
         kept = tf.shape(idx, out_type=tf.int64)[0]
         m = tf.minimum(tf.maximum(tf.constant(1, tf.int64), -(-kept // budget)), p)
+        # a refreshed grid prunes: from then on the MLP sees Cheaper-NeRF's own points
+        # (bounding them for good keeps the density smeared and the grid full)
+        m = tf.where(grid.refreshes > 0, tf.constant(1, tf.int64), m)
     groups = -(-p // m)  # per ray
     first = idx[:, 1] // m * m  # a kept point's group's first column
     group, slot = tf.unique(idx[:, 0] * groups + idx[:, 1] // m)  # in row-major order

@@ -308,6 +308,11 @@ def test_the_point_budget_merges_kept_points_as_a_naive_loop_does(per_ray):
     for a, b in zip(plain[:5], wide[:5]):
         np.testing.assert_array_equal(a.numpy(), b.numpy())
     np.testing.assert_array_equal(plain[1].numpy() > 0, keep & (plain[1].numpy() > 0))
+    grid.refreshes.assign(1)  # a refreshed grid prunes: the bound is the warm-up's only
+    after = _pruned(*args, points_per_ray=per_ray, **kw)
+    assert int(after[5]) == 1
+    for a, b in zip(plain[:5], after[:5]):
+        np.testing.assert_array_equal(a.numpy(), b.numpy())
 
 
 def _pruned(*args, **kw):
