@@ -85,8 +85,8 @@ class RenderConfig:
     render_step: float = 0.0
     # cheaper_occ: MLP points per ray a training batch is kept within, by pooling more:
     # marching, at every step; with n_samples, until the grid's first refresh (the
-    # warm-up, when nothing is pruned); -1: 16 when marching, 4 with n_samples (about
-    # twice what a trained grid keeps on lego); 0: no bound
+    # warm-up, when nothing is pruned); -1: 16 when marching, none with n_samples (4 there
+    # leads for the first ~2 minutes on lego_100 and then falls behind); 0: no bound
     points_per_ray: int = -1
     early_stop: float = 1e-4  # stop a ray where transmittance falls below this (0: off)
     # pieces a ray is marched in, checking transmittance between; 0: 4 when marching, 1
@@ -120,7 +120,7 @@ class RenderConfig:
 
     def budget_per_ray(self, marching: bool) -> int:
         """--points_per_ray, or its default for the sampler (-1)."""
-        return self.points_per_ray if self.points_per_ray >= 0 else (16 if marching else 4)
+        return self.points_per_ray if self.points_per_ray >= 0 else (16 if marching else 0)
 
     def segments(self, marching: bool) -> int:
         """--march_segments, or its default for the sampler (0)."""

@@ -80,7 +80,7 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
     define("integer", "points_per_ray", r.points_per_ray,
            "cheaper_occ: bound on MLP points per ray in a training batch, kept by pooling "
            "more than --pool_factor: marching, at every step; with --n_samples, until the "
-           "grid's first refresh (-1: 16 when marching, 4 with --n_samples; 0: no bound).")
+           "grid's first refresh (-1: 16 when marching, none with --n_samples; 0: none).")
     define("integer", "occ_update_every", r.occ_update_every,
            "cheaper_occ: steps between grid refreshes.")
     define("float", "occ_update_fraction", r.occ_update_fraction,

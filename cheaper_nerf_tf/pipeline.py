@@ -10,6 +10,7 @@ drops exactly, so the kept samples are composited with their original deltas.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Callable, Dict, Optional, Tuple
 
@@ -86,12 +87,12 @@ def _pruned_field(field: Field, grid: occupancy.OccupancyGrid, points: tf.Tensor
 
     points_per_ray > 0 bounds the MLP's work in the warm-up, before the grid's first
     refresh, when nothing is pruned yet: if the K kept points exceed R * points_per_ray,
-    each ray's kept points are merged in groups of m consecutive columns, the smallest m with
-    ceil(K / m) <= R * points_per_ray roughly: a group is the mean of its kept points,
-    its z the mean z and its delta the sum of theirs (pruned columns inside a group are
-    left out). A group's result goes to its first column and its z to all of its
-    columns; the others keep sigma = 0, which composites as if absent. With m = 1 (K within the bound) this is the plain
-    pruning, exactly.
+    each ray's kept points are merged in groups of m consecutive columns, m =
+    ceil(K / (R * points_per_ray)): a group is the mean of its kept points, its z the
+    mean z and its delta the sum of theirs (pruned columns inside a group are left out).
+    A group's result goes to its first column and its z to all of its columns; the
+    others keep sigma = 0, which composites as if absent. With m = 1 this is the plain
+    pruning, exactly (points_per_ray = 0 takes the plain path directly).
 
     Args:
       points: [R, P, 3] pooled sample points; z_vals, deltas: [R, P]; viewdirs: [R, 3].
@@ -102,14 +103,26 @@ def _pruned_field(field: Field, grid: occupancy.OccupancyGrid, points: tf.Tensor
     """
     r, p = tf.shape(points)[0], points.shape[1]
     idx = tf.where(grid.query(points) & (deltas > 0))  # [K, 2] (ray, sample), row-major
-    m = tf.constant(1, tf.int64)
-    if points_per_ray > 0:
-        budget = tf.cast(tf.maximum(r * points_per_ray, 1), tf.int64)
-        kept = tf.shape(idx, out_type=tf.int64)[0]
-        m = tf.minimum(tf.maximum(tf.constant(1, tf.int64), -(-kept // budget)), p)
-        # a refreshed grid prunes: from then on the MLP sees Cheaper-NeRF's own points
-        # (bounding them for good keeps the density smeared and the grid full)
-        m = tf.where(grid.refreshes > 0, tf.constant(1, tf.int64), m)
+    segments = max(1, min(segments if early_stop > 0 else 1, p))
+    edges = tf.constant([round(i * p / segments) for i in range(1, segments)], tf.int64)
+    query = functools.partial(_query_in_segments, field, segments=segments,
+                              early_stop=early_stop, noise_std=noise_std,
+                              noise_seed=noise_seed)
+    shape = tf.stack([tf.cast(r, tf.int64), p])
+    if points_per_ray <= 0:
+        segment = tf.cast(tf.searchsorted(edges, idx[:, 1], side="right"), tf.int32)
+        rgb_k, sig_k, evaluated = query(tf.gather_nd(points, idx),
+                                        tf.gather(viewdirs, idx[:, 0]), idx[:, 0],
+                                        tf.gather_nd(deltas, idx), segment, r)
+        return (tf.scatter_nd(idx, rgb_k, tf.concat([shape, [3]], 0)),
+                tf.scatter_nd(idx, sig_k, shape), z_vals, deltas, evaluated,
+                tf.constant(1, tf.int32))
+    budget = tf.cast(tf.maximum(r * points_per_ray, 1), tf.int64)
+    kept = tf.shape(idx, out_type=tf.int64)[0]
+    m = tf.minimum(tf.maximum(tf.constant(1, tf.int64), -(-kept // budget)), p)
+    # a refreshed grid prunes: from then on the MLP sees Cheaper-NeRF's own points
+    # (bounding them for good keeps the density smeared and the grid full)
+    m = tf.where(grid.refreshes > 0, tf.constant(1, tf.int64), m)
     groups = -(-p // m)  # per ray
     first = idx[:, 1] // m * m  # a kept point's group's first column
     group, slot = tf.unique(idx[:, 0] * groups + idx[:, 1] // m)  # in row-major order
@@ -120,14 +133,9 @@ def _pruned_field(field: Field, grid: occupancy.OccupancyGrid, points: tf.Tensor
     g_points = tf.math.unsorted_segment_sum(tf.gather_nd(points, idx), slot, n) / count[:, None]
     g_z = tf.math.unsorted_segment_sum(tf.gather_nd(z_vals, idx), slot, n) / count
     g_deltas = tf.math.unsorted_segment_sum(tf.gather_nd(deltas, idx), slot, n)
-    segments = max(1, min(segments if early_stop > 0 else 1, p))
-    edges = tf.constant([round(i * p / segments) for i in range(1, segments)], tf.int64)
     segment = tf.cast(tf.searchsorted(edges, where[:, 1], side="right"), tf.int32)
-    rgb_k, sig_k, evaluated = _query_in_segments(
-        field, g_points, tf.gather(viewdirs, where[:, 0]), where[:, 0], g_deltas, segment, r,
-        segments=segments, early_stop=early_stop, noise_std=noise_std,
-        noise_seed=noise_seed)
-    shape = tf.stack([tf.cast(r, tf.int64), p])
+    rgb_k, sig_k, evaluated = query(g_points, tf.gather(viewdirs, where[:, 0]), where[:, 0],
+                                    g_deltas, segment, r)
     heads = tf.scatter_nd(where, tf.ones_like(g_z, tf.bool), shape)  # a group's first column
     # every column of a kept group takes its mean z, so z stays sorted along the ray
     by_group = tf.stack([where[:, 0], where[:, 1] // m], -1)
