@@ -124,12 +124,11 @@ def _pruned_field(field: Field, grid: occupancy.OccupancyGrid, points: tf.Tensor
     # (bounding them for good keeps the density smeared and the grid full)
     m = tf.where(grid.refreshes > 0, tf.constant(1, tf.int64), m)
     groups = -(-p // m)  # per ray
-    first = idx[:, 1] // m * m  # a kept point's group's first column
     group, slot = tf.unique(idx[:, 0] * groups + idx[:, 1] // m)  # in row-major order
     n = tf.shape(group)[0]
     count = tf.math.unsorted_segment_sum(tf.ones_like(slot, tf.float32), slot, n)
-    where = tf.stack([tf.math.unsorted_segment_max(idx[:, 0], slot, n),
-                      tf.math.unsorted_segment_max(first, slot, n)], -1)  # [G, 2]
+    by_group = tf.stack([group // groups, group % groups], -1)  # [G, 2] (ray, group)
+    where = by_group * tf.stack([tf.constant(1, tf.int64), m])  # (ray, first column)
     g_points = tf.math.unsorted_segment_sum(tf.gather_nd(points, idx), slot, n) / count[:, None]
     g_z = tf.math.unsorted_segment_sum(tf.gather_nd(z_vals, idx), slot, n) / count
     g_deltas = tf.math.unsorted_segment_sum(tf.gather_nd(deltas, idx), slot, n)
@@ -138,7 +137,6 @@ def _pruned_field(field: Field, grid: occupancy.OccupancyGrid, points: tf.Tensor
                                     g_deltas, segment, r)
     heads = tf.scatter_nd(where, tf.ones_like(g_z, tf.bool), shape)  # a group's first column
     # every column of a kept group takes its mean z, so z stays sorted along the ray
-    by_group = tf.stack([where[:, 0], where[:, 1] // m], -1)
     g_shape = tf.stack([tf.cast(r, tf.int64), groups])
     col_group = tf.range(p, dtype=tf.int64) // m
     in_group = tf.gather(tf.scatter_nd(by_group, tf.ones_like(g_z, tf.bool), g_shape),
