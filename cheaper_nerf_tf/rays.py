@@ -185,6 +185,15 @@ class RayBatcher:
                       ).prefetch(2)
 
 
+def scene_batcher(scene, train_cfg, batch_size: int) -> RayBatcher:
+    """The batcher of a scene's training split (a datasets.Scene and a TrainConfig)."""
+    idx = scene.splits["train"]
+    return RayBatcher(scene.images[idx], scene.poses[idx], scene.focal, batch_size=batch_size,
+                      seed=train_cfg.seed, precrop_iters=train_cfg.precrop_iters,
+                      precrop_frac=train_cfg.precrop_frac,
+                      ndc_near=1.0 if scene.ndc else None)
+
+
 TRAIN_KEYS = ("origins", "directions", "viewdirs", "rgb")
 
 

@@ -1,5 +1,5 @@
 """What a run reports while it trains: progress lines, TensorBoard scalars, and a watch
-on each stage that says when one stops learning.
+on its steps (skipped, all-masked) and on each stage that says when one stops learning.
 
 StageMonitor is plain Python over per-step numbers (no TensorFlow), so its rules are
 tested directly. Summary writing takes an explicit tf.summary writer.
@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import collections
 import math
-from typing import Deque, Dict, List, Optional, Sequence
+from typing import Callable, Deque, Dict, List, Optional, Sequence
 
 import numpy as np
 import tensorflow as tf
+
+from cheaper_nerf_tf.errors import TrainingDiverged
 
 STAGES = ("coarse", "fine")
 SCALARS = ("loss", "psnr_coarse", "psnr_fine", "kept_fraction", "kept_fraction_coarse",
@@ -91,6 +93,60 @@ class StageMonitor:
                 self.warned[(s, "stalled")] = False
         self.warnings += len(lines)
         return lines
+
+
+class StepHealth:
+    """The run's watch over its steps: skipped (non-finite) steps, steps whose density
+    mask dropped every coarse sample, and stages that stopped learning (StageMonitor).
+    Counts run over every train() call of one process.
+
+    Args:
+      stages: the run's stage names; patience: --stall_steps; max_bad: --max_bad_steps;
+      use_mask, has_grid: what the all-masked message says; log: the run's logger.
+    """
+
+    def __init__(self, stages: Sequence[str], *, patience: int, max_bad: int,
+                 use_mask: bool, has_grid: bool, log: Callable[[str], None]):
+        self.monitor = StageMonitor(stages, patience=patience)
+        self.max_bad, self.use_mask, self.has_grid, self.log = max_bad, use_mask, has_grid, log
+        self.bad_steps = 0
+        self.all_masked_steps = 0
+
+    def counters(self) -> Dict[str, float]:
+        return {"all_masked_steps": self.all_masked_steps, "bad_steps": self.bad_steps,
+                "stage_warnings": self.monitor.warnings}
+
+    def bad_step(self, writer, step: int, bad_run: int, run_dir: str) -> int:
+        """Count a skipped step (the bad_run-th in a row); raise TrainingDiverged after
+        max_bad in a row. Returns bad_run."""
+        self.bad_steps += 1
+        self.log(f"step {step}: non-finite loss or gradient, update skipped "
+                 f"({bad_run} in a row, {self.bad_steps} in all)")
+        with writer.as_default(step=step):
+            tf.summary.scalar("train/bad_steps", self.bad_steps)
+        if bad_run >= self.max_bad:
+            raise TrainingDiverged(
+                f"{bad_run} consecutive steps had a NaN/Inf loss or gradient at step {step}; "
+                f"the last good checkpoint is kept in {run_dir}: lower --lrate, or use "
+                "--precision=float32")
+        return bad_run
+
+    def watch(self, step: int, out: Dict[str, float]) -> None:
+        """Say when the mask dropped every coarse sample, or when a stage stopped learning."""
+        if self.use_mask and out["coarse_kept"] == 0:
+            self.all_masked_steps += 1
+            if self.all_masked_steps == 1 or self.all_masked_steps % 100 == 0:
+                why = (" (or the occupancy grid pruned them: see train/occupied_fraction)"
+                       if self.has_grid else "")
+                self.log(f"step {step}: the density mask dropped every coarse sample{why} "
+                         f"({self.all_masked_steps} such steps): sigma is 0 everywhere on "
+                         "this batch, so the loss has no density gradient; if this persists "
+                         "use --density_activation=softplus")
+        stages = self.monitor.stages
+        for line in self.monitor.update(
+                step, {s: out[f"psnr_{s}"] for s in stages if f"psnr_{s}" in out},
+                {s: out[f"kept_fraction_{s}"] for s in stages if f"kept_fraction_{s}" in out}):
+            self.log(f"warning: {line}")
 
 
 def _size_hint(stage: str) -> str:

@@ -1,9 +1,10 @@
 """Trainer: owns a run (scene, fields, optimizer, grid, run directory) and its loop.
 
 The Trainer composes the run's parts: compiled functions (train_step.py), checkpoints
-(checkpoints.py), the one-writer lock (runlock.py), progress and stage health
-(summaries.py), whole-image rendering and scoring (views.py), the fields, grid and
-optimizer (builders.py) and the --precision=auto choice (precision.py).
+(checkpoints.py), the one-writer lock (runlock.py), progress and the health of its steps
+and stages (summaries.py), whole-image rendering, scoring and the held-out image
+(views.py), the training rays (rays.py), the fields, grid and optimizer (builders.py) and
+the --precision=auto choice (precision.py).
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ import tensorflow as tf
 from cheaper_nerf_tf import (
     checkpoints,
     devices,
-    metrics,
     occupancy,
     precision,
     rays,
@@ -31,7 +31,7 @@ from cheaper_nerf_tf import (
 from cheaper_nerf_tf.builders import build_field, build_grid, make_optimizer, scene_box
 from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.datasets import Scene, load_scene
-from cheaper_nerf_tf.errors import CheckpointError, ConfigError, TrainingDiverged
+from cheaper_nerf_tf.errors import CheckpointError, ConfigError
 from cheaper_nerf_tf.model import NeRFField
 from cheaper_nerf_tf.runlock import RunLock
 
@@ -102,11 +102,10 @@ class Trainer:
         self._batcher = None
         self._writer = None
         self.step_times: List[float] = []
-        self.bad_steps = 0
-        self.all_masked_steps = 0
-        self.monitor = summaries.StageMonitor([s for s in ("coarse", "fine")
-                                               if s == "coarse" or self.fine is not None],
-                                              patience=self.cfg.train.stall_steps)
+        self.health = summaries.StepHealth(
+            [s for s in ("coarse", "fine") if s == "coarse" or self.fine is not None],
+            patience=self.cfg.train.stall_steps, max_bad=self.cfg.train.max_bad_steps,
+            use_mask=self.cfg.render.use_mask, has_grid=self.grid is not None, log=log)
 
     # --- state ---------------------------------------------------------------------------
     @property
@@ -250,10 +249,10 @@ class Trainer:
                 self.step_times.append(dt)
                 window_steps += 1
                 if out["finite"] < 1:
-                    bad_run = self._bad_step(writer, step, bad_run + 1)
+                    bad_run = self.health.bad_step(writer, step, bad_run + 1, self.run_dir)
                     continue
                 bad_run = 0
-                self._watch(step, out)
+                self.health.watch(step, out)
                 window_stats.append(out)
                 time_up = max_seconds is not None and train_seconds >= max_seconds
                 if step % t.log_every == 0 or step == end or time_up:
@@ -271,51 +270,14 @@ class Trainer:
                 self.save()
         writer.flush()
         stats.update(steps_run=self.step_value - start, train_seconds=train_seconds,
-                     seconds=time.perf_counter() - t_begin, bad_steps=self.bad_steps,
-                     all_masked_steps=self.all_masked_steps, grid_points=self.grid_points,
-                     stage_warnings=self.monitor.warnings)
+                     seconds=time.perf_counter() - t_begin, grid_points=self.grid_points,
+                     **self.health.counters())
         return stats
-
-    def _bad_step(self, writer, step: int, bad_run: int) -> int:
-        """Count a skipped (non-finite) step; stop the run after max_bad_steps in a row."""
-        self.bad_steps += 1
-        self.log(f"step {step}: non-finite loss or gradient, update skipped "
-                 f"({bad_run} in a row, {self.bad_steps} in all)")
-        with writer.as_default(step=step):
-            tf.summary.scalar("train/bad_steps", self.bad_steps)
-        if bad_run >= self.cfg.train.max_bad_steps:
-            raise TrainingDiverged(
-                f"{bad_run} consecutive steps had a NaN/Inf loss or gradient at step {step}; "
-                f"the last good checkpoint is kept in {self.run_dir}: lower --lrate, or use "
-                "--precision=float32")
-        return bad_run
-
-    def _watch(self, step: int, out: Dict[str, float]) -> None:
-        """Say when the mask dropped every coarse sample, or when a stage stopped learning."""
-        if self.cfg.render.use_mask and out["coarse_kept"] == 0:
-            self.all_masked_steps += 1
-            if self.all_masked_steps == 1 or self.all_masked_steps % 100 == 0:
-                why = (" (or the occupancy grid pruned them: see train/occupied_fraction)"
-                       if self.grid is not None else "")
-                self.log(f"step {step}: the density mask dropped every coarse sample{why} "
-                         f"({self.all_masked_steps} such steps): sigma is 0 everywhere on "
-                         "this batch, so the loss has no density gradient; if this persists "
-                         "use --density_activation=softplus")
-        stages = self.monitor.stages
-        for line in self.monitor.update(
-                step, {s: out[f"psnr_{s}"] for s in stages if f"psnr_{s}" in out},
-                {s: out[f"kept_fraction_{s}"] for s in stages if f"kept_fraction_{s}" in out}):
-            self.log(f"warning: {line}")
 
     def _batcher_for(self, batch_size: int) -> rays.RayBatcher:
         """The training-ray batcher of batch_size rays (cached: it holds the images)."""
         if self._batcher is None or self._batcher.batch_size != batch_size:
-            s, t = self.scene, self.cfg.train
-            train_idx = s.splits["train"]
-            self._batcher = rays.RayBatcher(
-                s.images[train_idx], s.poses[train_idx], s.focal, batch_size=batch_size,
-                seed=t.seed, precrop_iters=t.precrop_iters, precrop_frac=t.precrop_frac,
-                ndc_near=1.0 if s.ndc else None)
+            self._batcher = rays.scene_batcher(self.scene, self.cfg.train, batch_size)
         return self._batcher
 
     def _log_window(self, writer, step, window, t_start, n_steps,
@@ -326,9 +288,7 @@ class Trainer:
         lr = float(self.optimizer.learning_rate)
         summaries.write_scalars(writer, step, mean, {
             "lr": lr, "seconds_per_step": sec_per_step,
-            "rays_per_second": t.batch_size / sec_per_step,
-            "all_masked_steps": self.all_masked_steps, "bad_steps": self.bad_steps,
-            "stage_warnings": self.monitor.warnings})
+            "rays_per_second": t.batch_size / sec_per_step, **self.health.counters()})
         if mean:
             self.log(summaries.progress_line(step, t.max_steps, mean, sec_per_step,
                                              self.cfg.render.use_mask, self.grid is not None,
@@ -337,12 +297,7 @@ class Trainer:
         return mean
 
     def _log_images(self, writer, step) -> None:
-        split = "val" if len(self.scene.splits.get("val", [])) else "test"
-        idx = self.scene.splits[split][0]
-        out = self.render_pose(self.scene.poses[idx])
-        target = self.scene.images[idx]
-        summaries.write_images(writer, step, out, target, self.depth_image(out["depth"]),
-                               metrics.psnr(np.clip(out["rgb"], 0, 1), target))
+        views.log_heldout_view(writer, step, self.render_pose, self.scene, self.depth_image)
 
     # --- rendering and evaluation --------------------------------------------------------
     def render_pose(self, c2w: np.ndarray) -> Dict[str, np.ndarray]:

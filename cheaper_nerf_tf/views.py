@@ -15,7 +15,7 @@ from typing import Callable, Dict, Optional, Sequence
 import numpy as np
 import tensorflow as tf
 
-from cheaper_nerf_tf import metrics, rays
+from cheaper_nerf_tf import metrics, rays, summaries
 from cheaper_nerf_tf.datasets import Scene
 from cheaper_nerf_tf.errors import UserError
 
@@ -54,6 +54,18 @@ def render_pose(render_fn: RenderFn, scene: Scene, chunk: int,
     out["points"] = int(sum(parts["points"]))
     out["kept"] = int(sum(parts["kept"]))
     return out
+
+
+def log_heldout_view(writer, step: int, render: Callable[[np.ndarray], Dict], scene: Scene,
+                     depth01: Callable[[np.ndarray], np.ndarray]) -> None:
+    """TensorBoard's held-out image: the first val view (test where there is none),
+    rendered by render(c2w), beside its target, with depth01(depth) and the PSNR."""
+    split = "val" if len(scene.splits.get("val", [])) else "test"
+    idx = scene.splits[split][0]
+    out = render(scene.poses[idx])
+    target = scene.images[idx]
+    summaries.write_images(writer, step, out, target, depth01(out["depth"]),
+                           metrics.psnr(np.clip(out["rgb"], 0, 1), target))
 
 
 def evaluate(render: Callable[[np.ndarray], Dict], scene: Scene, run_dir: str, step: int,

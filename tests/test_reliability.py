@@ -288,7 +288,7 @@ def test_interrupt_saves_under_the_lock_and_releases_it(tiny_embedded, tmp_path)
     """Ctrl-C mid-run: a checkpoint is written and the lock is free for the next run."""
     run = tmp_path / "run"
     trainer = quiet_trainer(tiny_embedded, run, max_steps=50, ckpt_every=0)
-    original = trainer._watch
+    original = trainer.health.watch
     calls = []
 
     def interrupt_at_3(step, out):
@@ -297,7 +297,7 @@ def test_interrupt_saves_under_the_lock_and_releases_it(tiny_embedded, tmp_path)
             raise KeyboardInterrupt
         return original(step, out)
 
-    trainer._watch = interrupt_at_3
+    trainer.health.watch = interrupt_at_3
     t0 = time.time()
     with pytest.raises(KeyboardInterrupt):
         trainer.train()

@@ -279,7 +279,7 @@ def test_nan_steps_are_skipped_counted_and_stop_the_run_without_losing_the_check
     bad.scene.images[:] = np.nan  # every target is NaN: every loss is NaN
     with pytest.raises(TrainingDiverged, match="3 consecutive steps"):
         bad.train()
-    assert bad.bad_steps == 3 and sum("update skipped" in m for m in logs) == 3
+    assert bad.health.bad_steps == 3 and sum("update skipped" in m for m in logs) == 3
     for v, before in zip(bad.trainable_variables, saved):  # no update was applied
         np.testing.assert_array_equal(v.numpy(), before)
     assert os.path.basename(bad.checkpoints.latest) == "ckpt-2"
@@ -301,6 +301,6 @@ def test_mixed_precision_trains(tiny_embedded, tmp_path, precision, method):
     cfg = cfg.replace(render={"occ_warmup": 1, "occ_update_every": 1, "occ_resolution": 8})
     trainer = Trainer(cfg, log=lambda s: None)
     stats = trainer.train()
-    assert np.isfinite(stats["loss"]) and trainer.bad_steps == 0
+    assert np.isfinite(stats["loss"]) and trainer.health.bad_steps == 0
     assert trainer.coarse.mlp.hidden[0].compute_dtype == precision.split("_")[1]
     assert all(v.dtype == "float32" for v in trainer.trainable_variables)

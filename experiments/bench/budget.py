@@ -146,7 +146,7 @@ def train_round(trainer, run: Dict, i: int, t_end: float, log: Callable) -> bool
     first step after a restart is charged at its last round's seconds per step instead.
     """
     grid0, step0, calls = trainer.grid_points, trainer.step_value, len(trainer.step_times)
-    masked0, bad0 = trainer.all_masked_steps, trainer.bad_steps
+    masked0, bad0 = trainer.health.all_masked_steps, trainer.health.bad_steps
     stats = trainer.train(max_seconds=t_end - run["train_seconds"])
     steps = trainer.step_value - step0
     seconds = stats["train_seconds"]
@@ -163,8 +163,8 @@ def train_round(trainer, run: Dict, i: int, t_end: float, log: Callable) -> bool
                           "mlp_points": stats.get("mlp_points", float("nan")),
                           "kept_fraction": stats.get("kept_fraction", 1.0),
                           "grid_points": trainer.grid_points - grid0,
-                          "all_masked_steps": trainer.all_masked_steps - masked0,
-                          "bad_steps": trainer.bad_steps - bad0})
+                          "all_masked_steps": trainer.health.all_masked_steps - masked0,
+                          "bad_steps": trainer.health.bad_steps - bad0})
     run["train_seconds"] += seconds
     run["step"] = trainer.step_value
     return steps > 0

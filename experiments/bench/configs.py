@@ -114,7 +114,7 @@ def run_summary(trainer) -> dict:
     t = trainer
     return dict(n_samples=t.cfg.render.n_samples,
                 pool_factor=t.cfg.render.stage_pool_factor("coarse"),
-                all_masked_steps=t.all_masked_steps, bad_steps=t.bad_steps,
+                all_masked_steps=t.health.all_masked_steps, bad_steps=t.health.bad_steps,
                 grid_points_per_step=t.grid_points / max(t.step_value, 1),
                 occupied_fraction=(None if t.grid is None
                                    else float(t.grid.occupied_fraction())))
