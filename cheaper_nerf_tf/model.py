@@ -112,6 +112,13 @@ class NeRFField(keras.Model):
     def pool_factor(self) -> int:
         return self.embedding.pool_factor
 
+    def set_mlp_policy(self, policy: str) -> None:
+        """Run the MLP under another dtype policy (its variables are float32 under every
+        policy, so weights and optimizer state carry over): functions traced afterwards
+        compute in it, functions traced before keep theirs."""
+        for layer in [self.mlp, *self.mlp.layers]:
+            layer.dtype_policy = policy
+
     def build_for(self, num_samples: int) -> "NeRFField":
         """Create the weights by one call on a dummy batch (before checkpoint restore)."""
         self(tf.zeros([1, num_samples, 3]), tf.ones([1, 3]) / 3 ** 0.5)

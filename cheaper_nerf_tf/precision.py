@@ -72,3 +72,20 @@ def resolve(cfg) -> Tuple[str, str]:
         return "float32", (f"{chip}, but about {points:.0f} MLP points per step, fewer than "
                            f"the {MIN_POINTS} where bfloat16 pays")
     return "mixed_bfloat16", f"{chip} and about {points:.0f} MLP points per step"
+
+
+def warmup_policy(cfg, policy: str) -> Optional[str]:
+    """'mixed_bfloat16' when a cheaper_occ run that auto put in float32 should run its
+    warm-up in it (the chip has bfloat16 units and the unpruned warm-up steps evaluate
+    at least MIN_POINTS MLP points: 16384 for a 1024-ray lego batch, 1.85x faster in
+    bfloat16 here, against about 2k once the grid prunes); else None."""
+    r = cfg.render
+    if policy != "float32" or not r.use_grid or r.render_step != 0 or r.occ_warmup <= 0:
+        return None
+    chip = gpu_bf16() if tf.config.list_physical_devices("GPU") else cpu_bf16()
+    per_ray = r.n_samples // r.stage_pool_factor("coarse")
+    if r.points_per_ray > 0:
+        per_ray = min(per_ray, r.points_per_ray)
+    if chip is None or cfg.train.batch_size * per_ray < MIN_POINTS:
+        return None
+    return "mixed_bfloat16"

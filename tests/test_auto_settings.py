@@ -44,6 +44,57 @@ def test_auto_precision_needs_the_chip_and_enough_work(monkeypatch, chip, method
         assert str(precision.MIN_POINTS) in why
 
 
+def test_cheaper_occ_warm_up_is_bfloat16_where_it_evaluates_enough(monkeypatch):
+    """The unpruned warm-up (16384 points for 1024 rays) pays in bfloat16; a bounded
+    one, the marcher, a method without a grid or a run already in bfloat16 do not ask."""
+    monkeypatch.setattr(precision, "cpu_bf16", lambda: "AMX-BF16")
+    monkeypatch.setattr(precision.tf.config, "list_physical_devices", lambda kind=None: [])
+    assert precision.warmup_policy(cfg_of("cheaper_occ"), "float32") == "mixed_bfloat16"
+    assert precision.warmup_policy(cfg_of("cheaper_occ", points_per_ray=4), "float32") is None
+    assert precision.warmup_policy(cfg_of("cheaper_occ", render_step=-1), "float32") is None
+    assert precision.warmup_policy(cfg_of("cheaper_occ", occ_warmup=0), "float32") is None
+    assert precision.warmup_policy(cfg_of("cheaper"), "float32") is None
+    assert precision.warmup_policy(cfg_of("cheaper_occ"), "mixed_bfloat16") is None
+    monkeypatch.setattr(precision, "cpu_bf16", lambda: None)
+    assert precision.warmup_policy(cfg_of("cheaper_occ"), "float32") is None
+
+
+def test_warm_up_steps_run_in_bfloat16_and_the_rest_in_float32(tiny_embedded, tmp_path,
+                                                               monkeypatch):
+    """Steps 1..occ_warmup train in bfloat16, later ones in float32; outside training
+    (and for rendering, even mid-warm-up) the MLP is in the run's policy."""
+    monkeypatch.setattr(precision, "cpu_bf16", lambda: "AMX-BF16")
+    cfg = tiny_config(tiny_embedded, tmp_path / "run", "cheaper_occ", precision="auto",
+                      batch_size=2048, max_steps=5, image_every=0, ckpt_every=0,
+                      log_every=100).replace(render={"occ_warmup": 3})
+    trainer = Trainer(cfg, log=lambda s: None)
+    assert trainer.cfg.train.precision == "float32"
+    assert trainer.warmup_precision == "mixed_bfloat16"
+    seen = []
+    make = trainer.make_train_step
+
+    def recording():
+        fn = make()
+
+        def step(batch):
+            seen.append(trainer.coarse.mlp.hidden[0].compute_dtype)
+            return fn(batch)
+        return step
+
+    trainer.make_train_step = recording
+    trainer.train(until=2)
+    assert seen == ["bfloat16"] * 2
+    assert trainer.coarse.mlp.hidden[0].compute_dtype == "float32"
+    pose = trainer.scene.poses[0]
+    rgb = trainer.render_pose(pose)["rgb"]
+    reference = Trainer(cfg.replace(train={"precision": "float32"}), log=lambda s: None)
+    assert reference.restore() == 2 and reference.warmup_precision is None
+    np.testing.assert_array_equal(reference.render_pose(pose)["rgb"], rgb)
+    trainer.train()
+    assert seen == ["bfloat16"] * 3 + ["float32"] * 2
+    assert int(trainer.grid.refreshes.numpy()) == 1
+
+
 def test_cpu_flags_are_read_from_cpuinfo():
     with open("/proc/cpuinfo") as f:
         flags = next((ln.split(":", 1)[1].split() for ln in f if ln.startswith("flags")), [])
