@@ -13,7 +13,8 @@ either policy (model.py, render.py).
 
 from __future__ import annotations
 
-from typing import Optional, Tuple
+import contextlib
+from typing import Optional, Sequence, Tuple
 
 import tensorflow as tf
 
@@ -89,3 +90,35 @@ def warmup_policy(cfg, policy: str) -> Optional[str]:
     if chip is None or cfg.train.batch_size * per_ray < MIN_POINTS:
         return None
     return "mixed_bfloat16"
+
+
+class PolicySwitch:
+    """Which policy the fields' MLPs run in: the warm-up's (warmup_policy) or the run's.
+
+    A switch changes the compute dtype of the functions traced after it; those traced
+    before keep theirs (the trainer traces its step again at the switch).
+    """
+
+    def __init__(self, fields: Sequence, warm_policy: Optional[str], run_policy: str):
+        self.fields, self.warm_policy, self.run_policy = list(fields), warm_policy, run_policy
+        self.warm = False
+
+    def set(self, warm: bool) -> bool:
+        """Put the MLPs in the warm-up's policy (warm, if there is one) or the run's;
+        returns whether they are in the warm-up's."""
+        warm = warm and self.warm_policy is not None
+        if warm != self.warm:
+            for field in self.fields:
+                field.set_mlp_policy(self.warm_policy if warm else self.run_policy)
+        self.warm = warm
+        return warm
+
+    @contextlib.contextmanager
+    def using(self, warm: bool):
+        """The policy set(warm) gives inside the block, the previous one after it."""
+        before = self.warm
+        self.set(warm)
+        try:
+            yield
+        finally:
+            self.set(before)

@@ -9,7 +9,6 @@ the --precision=auto choice (precision.py).
 
 from __future__ import annotations
 
-import contextlib
 import os
 import time
 from typing import Callable, Dict, List, Optional, Sequence
@@ -98,8 +97,9 @@ class Trainer:
             tf.train.Checkpoint(**objects), ckpt_dir, self.cfg.train.keep_checkpoints, log)
         self.lock = RunLock(self.run_dir, log)
         self._train_step = None
-        self._step_warm = False  # the policy _train_step was made for
-        self._warm_now = False  # the fields' MLPs are in warmup_precision
+        self._step_warm = False  # _train_step was made for the warm-up's policy
+        self.policy = precision.PolicySwitch(self.fields, self.warmup_precision,
+                                             self.cfg.train.precision)
         self._render_fn = None
         r = self.cfg.render
         self.grid_schedule = (None if self.grid is None else occupancy.GridSchedule(
@@ -174,24 +174,6 @@ class Trainer:
     def make_render_fn(self) -> Callable:
         return train_step.make_render_fn(self)
 
-    def _set_warm(self, warm: bool) -> bool:
-        """Put the MLPs in warmup_precision (warm) or the run's policy; returns warm."""
-        if self.warmup_precision and warm != self._warm_now:
-            for f in self.fields:
-                f.set_mlp_policy(self.warmup_precision if warm else self.cfg.train.precision)
-        self._warm_now = warm and bool(self.warmup_precision)
-        return warm
-
-    @contextlib.contextmanager
-    def _mlp_policy(self, warm: bool):
-        """The MLPs' policy inside the block (warm or the run's), the previous one after."""
-        before = self._warm_now
-        self._set_warm(warm)
-        try:
-            yield
-        finally:
-            self._set_warm(before)
-
     # --- occupancy grid ------------------------------------------------------------------
     def grid_density(self, points: tf.Tensor) -> tf.Tensor:
         """sigma [N] at points [N, 3]: the largest over the fields (each stage is pruned
@@ -246,7 +228,7 @@ class Trainer:
         dataset = rays.train_dataset(self._batcher_for, self.strategy,
                                      t.batch_size, start, end)
         # under auto, cheaper_occ's unpruned warm-up steps may run in bfloat16 (precision.py)
-        warm = self.warmup_precision is not None and start < self.cfg.render.occ_warmup
+        warm = self.policy.warm_policy is not None and start < self.cfg.render.occ_warmup
         if self._train_step is None or self._step_warm != warm:
             self._train_step, self._step_warm = self.make_train_step(), warm
         if self._writer is None:
@@ -260,7 +242,7 @@ class Trainer:
         train_seconds = catch_up_seconds
         batches = iter(dataset)
         with checkpoints.SaveOnInterrupt(self.save, lambda: self.step_value,
-                                         self.log), self._mlp_policy(warm):
+                                         self.log), self.policy.using(warm):
             while True:
                 t0 = time.perf_counter()
                 try:
@@ -270,7 +252,7 @@ class Trainer:
                 out = {k: float(v) for k, v in self._train_step(batch).items()}
                 step = self.step_value
                 if warm and step >= self.cfg.render.occ_warmup:  # the grid prunes from here
-                    warm = self._set_warm(False)
+                    warm = self.policy.set(False)
                     self._train_step, self._step_warm = self.make_train_step(), False
                 if grid is not None:
                     if grid.due(step):  # part of the step's cost
@@ -336,7 +318,7 @@ class Trainer:
         """One whole image from pose c2w [4, 4]: see views.render_pose."""
         if self._render_fn is None:
             self._render_fn = self.make_render_fn()
-        with self._mlp_policy(False):  # traced (once) in the run's policy
+        with self.policy.using(False):  # traced (once) in the run's policy
             return views.render_pose(self._render_fn, self.scene, self.cfg.render.chunk, c2w)
 
     def depth_image(self, depth: np.ndarray) -> np.ndarray:
