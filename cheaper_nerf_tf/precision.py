@@ -47,6 +47,11 @@ def gpu_bf16() -> Optional[str]:
     return "GPU compute capability " + ".".join(map(str, min(tuple(c) for c in caps)))
 
 
+def chip_bf16() -> Optional[str]:
+    """The bfloat16 units of the device the run trains on (the GPUs where there are any)."""
+    return gpu_bf16() if tf.config.list_physical_devices("GPU") else cpu_bf16()
+
+
 def expected_points(cfg) -> float:
     """MLP points per train step that the config will evaluate (coarse + fine)."""
     r, b = cfg.render, cfg.train.batch_size
@@ -65,7 +70,7 @@ def expected_points(cfg) -> float:
 
 def resolve(cfg) -> Tuple[str, str]:
     """(the policy --precision=auto runs, why), for this machine and config."""
-    chip = gpu_bf16() if tf.config.list_physical_devices("GPU") else cpu_bf16()
+    chip = chip_bf16()
     points = expected_points(cfg)
     if chip is None:
         return "float32", "no bfloat16 units on this device"
@@ -83,11 +88,11 @@ def warmup_policy(cfg, policy: str) -> Optional[str]:
     r = cfg.render
     if policy != "float32" or not r.use_grid or r.render_step != 0 or r.occ_warmup <= 0:
         return None
-    chip = gpu_bf16() if tf.config.list_physical_devices("GPU") else cpu_bf16()
     per_ray = r.n_samples // r.stage_pool_factor("coarse")
-    if r.points_per_ray > 0:
-        per_ray = min(per_ray, r.points_per_ray)
-    if chip is None or cfg.train.batch_size * per_ray < MIN_POINTS:
+    bound = r.budget_per_ray(marching=False)
+    if bound > 0:
+        per_ray = min(per_ray, bound)
+    if chip_bf16() is None or cfg.train.batch_size * per_ray < MIN_POINTS:
         return None
     return "mixed_bfloat16"
 

@@ -50,15 +50,15 @@ class Trainer:
         self.cfg = config.validate()
         self.log = log
         self.precision_choice = ""
-        self.warmup_precision: Optional[str] = None  # the MLP's policy until the first refresh
+        warm_policy = None  # the MLPs' policy until the grid's first refresh, if another
         if self.cfg.train.precision == "auto":
             policy, why = precision.resolve(self.cfg)
-            self.warmup_precision = precision.warmup_policy(self.cfg, policy)
+            warm_policy = precision.warmup_policy(self.cfg, policy)
             self.cfg = self.cfg.replace(train={"precision": policy})
             self.precision_choice = f"--precision=auto: {policy} ({why})"
-            if self.warmup_precision:
+            if warm_policy:
                 self.precision_choice += (f"; its {self.cfg.render.occ_warmup} warm-up steps "
-                                          f"(nothing pruned yet) in {self.warmup_precision}")
+                                          f"(nothing pruned yet) in {warm_policy}")
             log(self.precision_choice)
         self.run_dir = self.cfg.train.run_dir or default_run_dir(self.cfg)
         self.scene = scene if scene is not None else load_scene(self.cfg.data)
@@ -98,7 +98,7 @@ class Trainer:
         self.lock = RunLock(self.run_dir, log)
         self._train_step = None
         self._step_warm = False  # _train_step was made for the warm-up's policy
-        self.policy = precision.PolicySwitch(self.fields, self.warmup_precision,
+        self.policy = precision.PolicySwitch(self.fields, warm_policy,
                                              self.cfg.train.precision)
         self._render_fn = None
         r = self.cfg.render

@@ -69,7 +69,7 @@ def test_warm_up_steps_run_in_bfloat16_and_the_rest_in_float32(tiny_embedded, tm
                       log_every=100).replace(render={"occ_warmup": 3})
     trainer = Trainer(cfg, log=lambda s: None)
     assert trainer.cfg.train.precision == "float32"
-    assert trainer.warmup_precision == "mixed_bfloat16"
+    assert trainer.policy.warm_policy == "mixed_bfloat16"
     seen = []
     make = trainer.make_train_step
 
@@ -88,7 +88,7 @@ def test_warm_up_steps_run_in_bfloat16_and_the_rest_in_float32(tiny_embedded, tm
     pose = trainer.scene.poses[0]
     rgb = trainer.render_pose(pose)["rgb"]
     reference = Trainer(cfg.replace(train={"precision": "float32"}), log=lambda s: None)
-    assert reference.restore() == 2 and reference.warmup_precision is None
+    assert reference.restore() == 2 and reference.policy.warm_policy is None
     np.testing.assert_array_equal(reference.render_pose(pose)["rgb"], rgb)
     trainer.train()
     assert seen == ["bfloat16"] * 3 + ["float32"] * 2
