@@ -18,7 +18,7 @@ TF_EXTRA := $(shell nvidia-smi >/dev/null 2>&1 && echo gpu || echo cpu)
 STAMP := $(VENV)/.installed-$(TF_EXTRA)
 RUN_ARGS = --flagfile=$(FLAGFILE) --method=$(METHOD) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(ARGS)
 # without SCENE on the command line the benchmark picks lego_100 when ../shared has it
-BENCH_ARGS = $(if $(filter command line environment,$(origin SCENE)),--scene=$(SCENE)) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(if $(STEPS),--steps=$(STEPS)) $(if $(BUDGET),--budget=$(BUDGET)) $(ARGS)
+BENCH_ARGS = $(if $(filter command line environment,$(origin SCENE)),--scene=$(SCENE)) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(if $(STEPS),--steps=$(STEPS)) $(if $(BUDGET),--budget=$(BUDGET)) $(if $(CONVERGE),--converge) $(if $(RUN_ROOT),--run_root=$(RUN_ROOT)) $(ARGS)
 
 POSES_ARGS = --images=$(IMAGES) $(if $(OUT),--out=$(OUT)) $(if $(FACTOR),--factor=$(FACTOR))
 
@@ -29,6 +29,7 @@ help:  ## list the targets
 	@echo "make eval | make render | make mesh   (same variables: the run's latest checkpoint)"
 	@echo "make poses IMAGES=photos/ [OUT=data/nerf_llff_data/<name>]   your photos -> an LLFF scene"
 	@echo "make benchmark [SCENE=...] [STEPS=1000]   vanilla vs Cheaper-NeRF, error against time"
+	@echo "make benchmark SCENE=lego CONVERGE=1 [BUDGET=90m] [RUN_ROOT=...]   pool 1 vs 4 trained to convergence (hours; resumable)"
 	@echo "make benchmark-quick      the same pipeline in under 2 minutes"
 	@echo "make tensorboard [HOST=0.0.0.0]  serve runs/ on localhost:6006 (HOST: share it)"
 	@echo "make test | make lint | make install | make clean"

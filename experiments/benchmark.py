@@ -35,6 +35,7 @@ from experiments.bench import budget as budget_mode  # noqa: E402
 from experiments.bench import report_budget, report_steps, steps  # noqa: E402
 from experiments.bench.configs import (  # noqa: E402
     BUDGET_METHODS,
+    CONVERGE_METHODS,
     METHODS,
     ROOT,
     Settings,
@@ -59,6 +60,13 @@ flags.DEFINE_string("run_root", "", "Budget mode: where the runs and their check
                     "(default runs/benchmark/<results folder name>).")
 flags.DEFINE_bool("fresh", False, "Budget mode: move the old runs aside and start over.")
 flags.DEFINE_integer("eval_images", 4, "Test images scored, evenly spaced over the split.")
+flags.DEFINE_integer("eval_stride", 0, "Score every Nth test image instead (all of them where "
+                     "that leaves fewer than 25); 0: --eval_images.")
+flags.DEFINE_bool("converge", False, "The convergence study: pool 1 (vanilla_occ) against pool "
+                  "4 (cheaper_occ) on the paper's network, trained side by side until both "
+                  "converge or --budget (default 90m) runs out; every 8th test view; "
+                  "evaluations at 0 s and 60 s x 2^(k/4), so a larger --budget later resumes "
+                  "and extends the same study. Writes experiments/results/<scene>-converge.")
 flags.DEFINE_list("methods", [], "Runs to compare (default: all four in steps mode; "
                   + ", ".join(BUDGET_METHODS) + " in budget mode).")
 flags.DEFINE_string("out_dir", "", "Output folder; default experiments/results/<scene>"
@@ -77,6 +85,8 @@ flags.DEFINE_string("probe", "", "Internal: run the memory probe of this method 
 flags.DEFINE_bool("update_memory", False, "Re-measure only the peak memory of the runs in an "
                   "existing benchmark.json (same flags as the run) and rewrite its tables.")
 FLAGS = flags.FLAGS
+CONVERGE_BUDGET = "90m"
+CONVERGE_RATIO = 2 ** 0.25  # four evaluations per doubling of the training time
 
 
 def log(msg: str) -> None:
@@ -89,13 +99,17 @@ def settings() -> Settings:
         raise_user("give the budget once: --budget or --budget_seconds")
     seconds = (budget_mode.parse_budget(FLAGS.budget) if FLAGS.budget
                else FLAGS.budget_seconds)
+    if FLAGS.converge and not seconds:
+        seconds = budget_mode.parse_budget(CONVERGE_BUDGET)
     if seconds < 0 or not np.isfinite(seconds):
         raise_user(f"--budget_seconds={seconds} must be a positive number of seconds")
     return Settings(scene=scene, data_dir=data_dir, steps=FLAGS.steps,
                     eval_every=FLAGS.eval_every, eval_images=FLAGS.eval_images,
                     quick=FLAGS.quick, seed=FLAGS.seed, precision=FLAGS.precision,
                     extra=tuple(FLAGS.extra), budget_seconds=seconds,
-                    variants=tuple(parse_variant(v) for v in FLAGS.variant))
+                    variants=tuple(parse_variant(v) for v in FLAGS.variant),
+                    eval_ratio=CONVERGE_RATIO if FLAGS.converge else 0.0,
+                    eval_stride=FLAGS.eval_stride or (8 if FLAGS.converge else 0))
 
 
 def raise_user(msg: str) -> None:
@@ -215,8 +229,13 @@ def run_budget(s: Settings, methods, out_dir: str, command: str) -> dict:
                   ratios_by_method={m: q for m in methods if m != "vanilla"
                                     for q in [steps.ratios(cmp["runs"], m)] if q})
     levels = [float(x) for x in FLAGS.psnr_levels]
-    report.update(budget_mode.analyse(cmp["runs"], s.budget_seconds, cmp["eval_times"],
-                                      levels))
+    # an open-ended schedule trains to its first evaluation at or past the budget
+    budget = cmp["eval_times"][-1] if s.eval_ratio > 0 else s.budget_seconds
+    report.update(budget_mode.analyse(cmp["runs"], budget, cmp["eval_times"], levels))
+    if FLAGS.converge:
+        from experiments.bench import converge
+
+        report["converge"] = converge.analyse(cmp["runs"])
     return report, cmp
 
 
@@ -232,13 +251,15 @@ def main(argv):
     try:
         s = settings()
         labels = [label for label, _, _ in s.variants]
-        methods = list(FLAGS.methods) or list(BUDGET_METHODS if s.budget else METHODS) + labels
+        default = CONVERGE_METHODS if FLAGS.converge else (
+            BUDGET_METHODS if s.budget else METHODS)
+        methods = list(FLAGS.methods) or list(default) + labels
         unknown = set(methods) - set(METHODS) - set(labels)
         if unknown:
             raise_user(f"unknown --methods {sorted(unknown)}: use {', '.join(METHODS)} or a "
                        "--variant's label")
         suffix = ("" if FLAGS.precision == "float32" else f"-{FLAGS.precision}") + (
-            "-budget" if s.budget else "")
+            "-converge" if FLAGS.converge else "-budget" if s.budget else "")
         out_dir = FLAGS.out_dir or os.path.join(
             ROOT, "runs" if s.quick else "experiments",
             f"benchmark-quick{suffix}" if s.quick else os.path.join("results", s.scene + suffix))

@@ -47,6 +47,22 @@ def eval_times(budget: float, n: int) -> List[float]:
     return [float(t) for t in np.geomspace(first, budget, max(n, 2))]
 
 
+SERIES_FIRST = 60.0
+
+
+def series_times(budget: float, ratio: float) -> List[float]:
+    """0 s (the untrained field, the start of every PSNR gain), then 60 s * ratio ** k for
+    k = 0, 1, ... up to the first at or past the budget. The times do not depend on the
+    budget, so a larger budget later extends the same schedule (the study resumes)."""
+    times, k = [0.0], 0
+    while True:
+        t = float(SERIES_FIRST * ratio ** k)
+        times.append(round(t, 3))
+        if t >= budget:
+            return times
+        k += 1
+
+
 def has_converged(curve: List[Dict], converge_db: float, min_points: int = 4) -> bool:
     """True when the PSNR rose less than converge_db over the last quarter of the time."""
     if converge_db <= 0 or len(curve) < min_points:
@@ -176,18 +192,25 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
     from cheaper_nerf_tf.train_lib import Trainer
 
     os.makedirs(run_root, exist_ok=True)
-    times = eval_times(s.budget_seconds, n_evals)
-    settings = {"scene": s.scene, "data_dir": s.data_dir, "budget_seconds": s.budget_seconds,
-                "eval_times": times, "eval_images": s.eval_images, "seed": s.seed,
-                "precision": s.precision, "extra": list(s.extra), "quick": s.quick,
-                "converge_db": converge_db}
+    settings = {"scene": s.scene, "data_dir": s.data_dir, "eval_images": s.eval_images,
+                "seed": s.seed, "precision": s.precision, "extra": list(s.extra),
+                "quick": s.quick, "converge_db": converge_db}
+    if s.eval_ratio > 0:  # an open-ended schedule: the budget may grow between runs
+        times = series_times(s.budget_seconds, s.eval_ratio)
+        settings.update(eval_series=[0.0, SERIES_FIRST, s.eval_ratio],
+                        eval_stride=s.eval_stride)
+    else:
+        times = eval_times(s.budget_seconds, n_evals)
+        settings.update(budget_seconds=s.budget_seconds, eval_times=times)
+        if s.eval_stride:
+            settings["eval_stride"] = s.eval_stride
     if s.variants:
         settings["variants"] = [[label, base, list(f)] for label, base, f in s.variants]
     progress = Progress(run_root, settings, methods, log)
     trainers = {m: Trainer(make_config(s, run_root, m), log=log) for m in methods}
     first = trainers[methods[0]].scene
     n_test = len(first.splits["test"])
-    eval_pos = eval_positions(n_test, s.eval_images)
+    eval_pos = eval_positions(n_test, s.eval_images, s.eval_stride)
     log(f"budget {s.budget_seconds:.0f} s of training per method; evaluations at "
         + ", ".join(f"{t:.0f}" for t in times) + f" s on test images {eval_pos}")
     for m in methods:
@@ -208,6 +231,7 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
                 run["done"].append(i)  # one step overshot this round's time: no new state
                 continue
             res = trainer.evaluate("test", indices=eval_pos, write=False, nets=("vgg",))
+            os.makedirs(trainer.run_dir, exist_ok=True)  # the 0-s evaluation comes first
             np.save(os.path.join(trainer.run_dir, "last_view.npy"), res["images"][0])
             mlp = run["rounds"][-1]["mlp_points"] if run["rounds"] else float("nan")
             run["curve"].append({"step": run["step"], "seconds": run["train_seconds"],

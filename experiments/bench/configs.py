@@ -8,13 +8,19 @@ from typing import List, Tuple
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SHARED_LEGO = os.path.join(ROOT, "..", "shared", "data", "nerf_synthetic", "lego_100")
-METHODS = ("vanilla", "cheaper", "vanilla_equal_cost", "cheaper_occ")
+METHODS = ("vanilla", "cheaper", "vanilla_equal_cost", "cheaper_occ", "vanilla_occ")
 # the runs of the budget mode unless --methods says otherwise: the paper's two methods and
 # the empty-space-skipping one (vanilla_equal_cost answers a per-step question)
 BUDGET_METHODS = ("vanilla", "cheaper", "cheaper_occ")
 # the --method each benchmark run trains with
 TRAIN_METHOD = {"vanilla": "vanilla", "vanilla_equal_cost": "vanilla", "cheaper": "cheaper",
-                "cheaper_occ": "cheaper_occ"}
+                "cheaper_occ": "cheaper_occ", "vanilla_occ": "cheaper_occ"}
+# vanilla_occ: NeRF (pool 1) with cheaper_occ's grid; the density mask it keeps drops only
+# sigma == 0 samples, which composites exactly as dense NeRF does (render.render_masked)
+METHOD_FLAGS = {"vanilla_occ": ("--pool_factor=1",)}
+# the convergence study (--converge): the paper's network, pool 1 against pool 4, both on
+# the grid so that training to convergence is affordable on a CPU
+CONVERGE_METHODS = ("vanilla_occ", "cheaper_occ")
 # a budget run stops on time, not on a step count
 BUDGET_MAX_STEPS = 100_000_000
 
@@ -32,6 +38,13 @@ class Settings:
     precision: str = "float32"
     extra: Tuple[str, ...] = ()
     budget_seconds: float = 0.0  # > 0: the budget mode
+    # > 0: evaluations at 0 s and at 60 s * eval_ratio ** k up to the budget (an open-ended
+    # series, so that a larger budget later continues the same schedule); 0: budget_evals
+    # log-spaced times from the first minute to the budget
+    eval_ratio: float = 0.0
+    # > 0: score every eval_stride-th test view (all of them where that leaves fewer than
+    # 25); 0: eval_images views evenly spaced over the split
+    eval_stride: int = 0
     # label -> (a method of METHODS, its own --flag=value overrides): --variant
     variants: Tuple[Tuple[str, str, Tuple[str, ...]], ...] = ()
 
@@ -86,6 +99,7 @@ def run_overrides(s: Settings, run_root: str, method: str) -> List[str]:
         base += ["--procedural_size=32", "--netdepth=2", "--netwidth=32", "--n_samples=16",
                  "--batch_size=128", "--multires=4", "--multires_views=2", "--chunk=1024",
                  "--occ_resolution=16", "--occ_warmup=5", "--occ_update_every=5"]
+    base += list(METHOD_FLAGS.get(s.base_method(method), ()))
     base += [f"--{x.lstrip('-')}" for x in s.extra]
     return base + list(s.variant_flags(method))
 
@@ -102,10 +116,18 @@ def make_config(s: Settings, run_root: str, method: str):
     return cfg
 
 
-def eval_positions(n_test: int, eval_images: int) -> List[int]:
-    """Positions in the test split of the scored images, evenly spaced."""
+# the fewest views a final figure is quoted on (every 8th of lego's 200 test views)
+MIN_QUOTED_VIEWS = 25
+
+
+def eval_positions(n_test: int, eval_images: int, stride: int = 0) -> List[int]:
+    """Positions in the test split of the scored images: every stride-th (all of them when
+    that leaves fewer than MIN_QUOTED_VIEWS), else eval_images evenly spaced."""
     import numpy as np
 
+    if stride > 0:
+        every = list(range(0, n_test, stride))
+        return every if len(every) >= MIN_QUOTED_VIEWS else list(range(n_test))
     return sorted({int(p) for p in np.linspace(0, n_test - 1, eval_images).round()})
 
 

@@ -64,6 +64,10 @@ def write_markdown(out_dir: str, report: Dict) -> None:
              + ", ".join(f"{t:.3g}" for t in cfg["eval_times"]) + " s.", "",
              "Command:", "", f"    {report['command']}", "",
              "![error against time](error_vs_time.png)", ""]
+    if "converge" in report:
+        from experiments.bench import converge
+
+        lines += converge.markdown(report["converge"])
     paper = report["paper_comparison"]
     if paper:
         lines += ["## The paper's comparison, restated from these curves", ""]

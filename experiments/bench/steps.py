@@ -27,7 +27,7 @@ def compare(s: Settings, run_root: str, methods: List[str], log: Callable) -> Di
     trainers = {m: Trainer(make_config(s, run_root, m), log=log) for m in methods}
     first = trainers[methods[0]].scene
     n_test = len(first.splits["test"])
-    eval_pos = eval_positions(n_test, s.eval_images)
+    eval_pos = eval_positions(n_test, s.eval_images, s.eval_stride)
     log(f"scoring test images {eval_pos} (positions in the test split of {n_test})")
     runs = {m: {"method": m, "curve": [], "train_seconds": 0.0} for m in methods}
     last_images = {}
