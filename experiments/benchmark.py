@@ -65,8 +65,8 @@ flags.DEFINE_integer("eval_stride", 0, "Score every Nth test image instead (all 
 flags.DEFINE_bool("converge", False, "The convergence study: pool 1 (vanilla_occ) against pool "
                   "4 (cheaper_occ) on the paper's network, trained side by side until both "
                   "converge or --budget (default 90m) runs out; every 8th test view; "
-                  "evaluations at 0 s and 60 s x 2^(k/4), so a larger --budget later resumes "
-                  "and extends the same study. Writes experiments/results/<scene>-converge.")
+                  "evaluations at 60 s x 2^(k/3) once a run's grid prunes, so a larger "
+                  "--budget later resumes and extends the same study. Writes experiments/results/<scene>-converge.")
 flags.DEFINE_list("methods", [], "Runs to compare (default: all four in steps mode; "
                   + ", ".join(BUDGET_METHODS) + " in budget mode).")
 flags.DEFINE_string("out_dir", "", "Output folder; default experiments/results/<scene>"
@@ -86,7 +86,9 @@ flags.DEFINE_bool("update_memory", False, "Re-measure only the peak memory of th
                   "existing benchmark.json (same flags as the run) and rewrite its tables.")
 FLAGS = flags.FLAGS
 CONVERGE_BUDGET = "90m"
-CONVERGE_RATIO = 2 ** 0.25  # four evaluations per doubling of the training time
+# three evaluations per doubling of the training time (25 views each: a pool-1 evaluation
+# costs about 100 s on one core of this CPU)
+CONVERGE_RATIO = 2 ** (1 / 3)
 
 
 def log(msg: str) -> None:
@@ -235,7 +237,7 @@ def run_budget(s: Settings, methods, out_dir: str, command: str) -> dict:
     if FLAGS.converge:
         from experiments.bench import converge
 
-        report["converge"] = converge.analyse(cmp["runs"])
+        report["converge"] = converge.analyse(cmp["runs"], cmp["empty_psnr"])
     return report, cmp
 
 

@@ -51,16 +51,22 @@ SERIES_FIRST = 60.0
 
 
 def series_times(budget: float, ratio: float) -> List[float]:
-    """0 s (the untrained field, the start of every PSNR gain), then 60 s * ratio ** k for
-    k = 0, 1, ... up to the first at or past the budget. The times do not depend on the
-    budget, so a larger budget later extends the same schedule (the study resumes)."""
-    times, k = [0.0], 0
+    """60 s * ratio ** k for k = 0, 1, ... up to the first at or past the budget. The
+    times do not depend on the budget, so a larger budget later extends the same
+    schedule (the study resumes where it stopped)."""
+    times, k = [], 0
     while True:
         t = float(SERIES_FIRST * ratio ** k)
         times.append(round(t, 3))
         if t >= budget:
             return times
         k += 1
+
+
+def in_warmup(trainer) -> bool:
+    """A grid run before its first refresh: nothing is pruned yet, so an evaluation would
+    cost a whole unpruned render (minutes for 25 views of the 8x256 field on a CPU)."""
+    return trainer.grid is not None and int(trainer.grid.refreshes.numpy()) == 0
 
 
 def has_converged(curve: List[Dict], converge_db: float, min_points: int = 4) -> bool:
@@ -197,8 +203,7 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
                 "quick": s.quick, "converge_db": converge_db}
     if s.eval_ratio > 0:  # an open-ended schedule: the budget may grow between runs
         times = series_times(s.budget_seconds, s.eval_ratio)
-        settings.update(eval_series=[0.0, SERIES_FIRST, s.eval_ratio],
-                        eval_stride=s.eval_stride)
+        settings.update(eval_series=[SERIES_FIRST, s.eval_ratio], eval_stride=s.eval_stride)
     else:
         times = eval_times(s.budget_seconds, n_evals)
         settings.update(budget_seconds=s.budget_seconds, eval_times=times)
@@ -230,8 +235,10 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
             if run["curve"] and run["curve"][-1]["step"] == run["step"]:
                 run["done"].append(i)  # one step overshot this round's time: no new state
                 continue
+            if s.eval_ratio > 0 and in_warmup(trainer):
+                run["done"].append(i)  # the open-ended study's curves start once pruned
+                continue
             res = trainer.evaluate("test", indices=eval_pos, write=False, nets=("vgg",))
-            os.makedirs(trainer.run_dir, exist_ok=True)  # the 0-s evaluation comes first
             np.save(os.path.join(trainer.run_dir, "last_view.npy"), res["images"][0])
             mlp = run["rounds"][-1]["mlp_points"] if run["rounds"] else float("nan")
             run["curve"].append({"step": run["step"], "seconds": run["train_seconds"],
@@ -252,9 +259,20 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
     progress.save()
     images = {m: np.load(os.path.join(trainers[m].run_dir, "last_view.npy")) for m in methods}
     return {"runs": [summarize(progress.runs[m], trainers[m]) for m in methods],
-            "eval_indices": eval_pos, "eval_times": times, "images": images,
+            "empty_psnr": empty_psnr(first, eval_pos), "eval_indices": eval_pos,
+            "eval_times": times, "images": images,
             "target": first.images[first.splits["test"][eval_pos[0]]],
             "config": {m: trainers[m].cfg.to_dict() for m in methods}}
+
+
+def empty_psnr(scene, positions) -> float:
+    """The mean test PSNR of an empty scene (the background alone) on the scored views:
+    where every PSNR gain starts, the same for every method."""
+    from cheaper_nerf_tf import metrics
+
+    views = scene.splits["test"][positions]
+    return float(np.mean([metrics.psnr(np.broadcast_to(scene.background, scene.images[i].shape),
+                                       scene.images[i]) for i in views]))
 
 
 def summarize(run: Dict, trainer) -> Dict:

@@ -8,8 +8,9 @@ empty for the network, so that convergence is affordable on a CPU) and reads fro
 curve:
 
     gain(f)  = the first training time (and step) at which the test PSNR reaches
-               psnr_0 + f (psnr_final - psnr_0), psnr_0 the untrained field's (0 s),
-               linearly interpolated between evaluations, for f = 0.95 and 0.99
+               psnr_0 + f (psnr_final - psnr_0), linearly interpolated between
+               evaluations, for f = 0.95 and 0.99; psnr_0 is the empty scene's (the
+               background alone on the same views), where both methods start
     saved    = 1 - t_99(pool 4) / t_99(pool 1)          the paper: about 0.4
     lost     = psnr_final(pool 1) - psnr_final(pool 4)  the paper: about 2 dB
 """
@@ -23,16 +24,18 @@ REFERENCE, POOLED = "vanilla_occ", "cheaper_occ"
 PAPER = {"time_saved": 0.40, "psnr_lost_db": 2.0}
 
 
-def gain_time(curve: List[Dict], fraction: float) -> Optional[Dict[str, float]]:
+def gain_time(curve: List[Dict], fraction: float, p0: float) -> Optional[Dict[str, float]]:
     """{'seconds', 'step', 'psnr'} where the curve first reaches `fraction` of its final
-    PSNR gain over its first point (linear between evaluations); None without a gain."""
-    if len(curve) < 2:
+    PSNR gain over p0, the PSNR at step 0 and time 0 (linear between evaluations); None
+    without a gain."""
+    if not curve:
         return None
-    p0, final = curve[0]["psnr"], curve[-1]["psnr"]
+    final = curve[-1]["psnr"]
     if final <= p0:
         return None
     target = p0 + fraction * (final - p0)
-    for a, b in zip(curve, curve[1:]):
+    start = {"seconds": 0.0, "step": 0, "psnr": p0}
+    for a, b in zip([start] + curve, curve):
         if b["psnr"] >= target:
             u = 0.0 if b["psnr"] == a["psnr"] else (target - a["psnr"]) / (b["psnr"] - a["psnr"])
             u = min(max(u, 0.0), 1.0)
@@ -41,15 +44,16 @@ def gain_time(curve: List[Dict], fraction: float) -> Optional[Dict[str, float]]:
     return None
 
 
-def analyse(runs: List[Dict]) -> Dict:
-    """Per run: its final scores and gain times; and the paper's two figures restated
-    (when both the pool-1 and the pool-4 run are there)."""
-    out: Dict = {"runs": {}}
+def analyse(runs: List[Dict], empty_psnr: float) -> Dict:
+    """Per run: its final scores and gain times over empty_psnr; and the paper's two
+    figures restated (when both the pool-1 and the pool-4 run are there)."""
+    out: Dict = {"empty_psnr": empty_psnr, "runs": {}}
     for r in runs:
         out["runs"][r["method"]] = {
             "final": r["final"], "steps": r["steps"], "train_seconds": r["train_seconds"],
-            "converged": r["converged"], "psnr_start": r["curve"][0]["psnr"],
-            **{f"gain_{round(f * 100)}": gain_time(r["curve"], f) for f in FRACTIONS}}
+            "converged": r["converged"],
+            **{f"gain_{round(f * 100)}": gain_time(r["curve"], f, empty_psnr)
+               for f in FRACTIONS}}
     ref, pooled = out["runs"].get(REFERENCE), out["runs"].get(POOLED)
     if ref and pooled:
         paper = {"psnr_lost_db": ref["final"]["psnr"] - pooled["final"]["psnr"],
@@ -66,6 +70,8 @@ def analyse(runs: List[Dict]) -> Dict:
 def markdown(study: Dict) -> List[str]:
     """The study's section of benchmark.md."""
     lines = ["## At convergence: what pooling by 4 costs and saves", "",
+             f"Gains are counted from the empty scene's {study['empty_psnr']:.2f} dB (the "
+             "background alone on the same views).", "",
              "| method | stopped | steps | training s | PSNR | SSIM | LPIPS (VGG) | "
              "95% of the gain: s (step) | 99%: s (step) |", "|---|---|---|---|---|---|---|---|---|"]
 
