@@ -50,20 +50,20 @@ check-scene:
 	@test -f $(FLAGFILE) || { echo "error: unknown SCENE=$(SCENE): there is no $(FLAGFILE); use one of: $(SCENES)" >&2; exit 2; }
 
 train: install check-scene  ## train SCENE with METHOD (resumes from the last checkpoint)
-	$(PY) -m cheaper_nerf_tf.train $(RUN_ARGS)
+	$(PY) -m cheaper_nerf_tf.cli.train $(RUN_ARGS)
 
 eval: install check-scene  ## score the test split with the latest checkpoint -> metrics.json
-	$(PY) -m cheaper_nerf_tf.evaluate $(RUN_ARGS)
+	$(PY) -m cheaper_nerf_tf.cli.evaluate $(RUN_ARGS)
 
 render: install check-scene  ## orbit / spiral video (mp4 + PNG frames), rgb and depth
-	$(PY) -m cheaper_nerf_tf.render_views $(RUN_ARGS)
+	$(PY) -m cheaper_nerf_tf.cli.video $(RUN_ARGS)
 
 mesh: install check-scene  ## the trained density's level set -> <run_dir>/mesh.ply
-	$(PY) -m cheaper_nerf_tf.export_mesh $(RUN_ARGS)
+	$(PY) -m cheaper_nerf_tf.cli.mesh $(RUN_ARGS)
 
 poses: install  ## structure from motion on IMAGES -> OUT in the LLFF layout (SCENE=custom)
 	@test -n "$(IMAGES)" || { echo "error: give the photos: make poses IMAGES=path/to/photos [OUT=data/nerf_llff_data/<name>]" >&2; exit 2; }
-	$(PY) -m cheaper_nerf_tf.poses_from_photos $(POSES_ARGS)
+	$(PY) -m cheaper_nerf_tf.cli.poses $(POSES_ARGS)
 
 benchmark: install  ## Cheaper-NeRF vs vanilla NeRF -> experiments/results/<scene>/
 	$(PY) -m experiments.benchmark $(BENCH_ARGS)

@@ -112,12 +112,6 @@ class RenderConfig:
         """Whether samples follow the grid (packed.march) instead of n_samples per ray."""
         return self.use_grid and self.render_step != 0 and aabb is not None
 
-    def march_step(self, aabb) -> float:
-        """The marching step in world units: --render_step, or the box diagonal / 1024."""
-        from cheaper_nerf_tf.packed import auto_step
-
-        return self.render_step if self.render_step > 0 else auto_step(aabb)
-
     def budget_per_ray(self, marching: bool) -> int:
         """--points_per_ray, or its default for the sampler (-1)."""
         return self.points_per_ray if self.points_per_ray >= 0 else (16 if marching else 0)

@@ -38,6 +38,7 @@ from experiments.bench.configs import (  # noqa: E402
     CONVERGE_METHODS,
     METHODS,
     ROOT,
+    STEP_METHODS,
     Settings,
     default_scene,
     make_config,
@@ -67,7 +68,8 @@ flags.DEFINE_bool("converge", False, "The convergence study: pool 1 (vanilla_occ
                   "converge or --budget (default 90m) runs out; every 8th test view; "
                   "evaluations at 60 s x 2^(k/3) once a run's grid prunes, so a larger "
                   "--budget later resumes and extends the same study. Writes experiments/results/<scene>-converge.")
-flags.DEFINE_list("methods", [], "Runs to compare (default: all four in steps mode; "
+flags.DEFINE_list("methods", [], "Runs to compare (default: " + ", ".join(STEP_METHODS) +
+                  " in steps mode; "
                   + ", ".join(BUDGET_METHODS) + " in budget mode).")
 flags.DEFINE_string("out_dir", "", "Output folder; default experiments/results/<scene>"
                     "[-budget].")
@@ -142,7 +144,7 @@ def peak_memory_mb() -> float:
 
 def probe_memory(method: str) -> None:
     """In a fresh process: a few train steps and one image render; print the peak."""
-    from cheaper_nerf_tf.train_lib import Trainer
+    from cheaper_nerf_tf.training.trainer import Trainer
 
     s = settings()
     with tempfile.TemporaryDirectory() as tmp:
@@ -186,7 +188,7 @@ def update_memory(out_dir: str) -> None:
 def report_head(s: Settings, cmp, command: str) -> dict:
     import tensorflow as tf
 
-    from cheaper_nerf_tf import devices
+    from cheaper_nerf_tf.training import devices
 
     first_cfg = next(iter(cmp["config"].values()))
     return {"scene": s.scene, "device": devices.describe(), "tensorflow": tf.__version__,
@@ -254,7 +256,7 @@ def main(argv):
         s = settings()
         labels = [label for label, _, _ in s.variants]
         default = CONVERGE_METHODS if FLAGS.converge else (
-            BUDGET_METHODS if s.budget else METHODS)
+            BUDGET_METHODS if s.budget else STEP_METHODS)
         methods = list(FLAGS.methods) or list(default) + labels
         unknown = set(methods) - set(METHODS) - set(labels)
         if unknown:

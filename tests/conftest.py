@@ -26,7 +26,7 @@ def write_blender_scene(root, size=8, frames=2, splits=("train", "val", "test"),
     """A tiny Blender-layout scene: random RGBA PNGs and poses on a circle."""
     import imageio.v3 as iio
 
-    from cheaper_nerf_tf import rays
+    from cheaper_nerf_tf.rendering import rays
 
     rng = np.random.default_rng(0)
     for split in splits:
@@ -50,7 +50,7 @@ def blender_dir(tmp_path):
 @pytest.fixture(scope="session")
 def tiny_embedded(tmp_path_factory):
     """The embedded analytic scene at 16x16 with few views, written once per session."""
-    from cheaper_nerf_tf.datasets import procedural
+    from cheaper_nerf_tf.data import procedural
 
     root = str(tmp_path_factory.mktemp("embedded16"))
     procedural.write_scene(root, size=16, n_train=6, n_val=2, n_test=2)

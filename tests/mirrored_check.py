@@ -18,8 +18,8 @@ tf.config.set_logical_device_configuration(cpu, [tf.config.LogicalDeviceConfigur
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from cheaper_nerf_tf.config import Config, DataConfig, ModelConfig, RenderConfig, TrainConfig  # noqa: E402
-from cheaper_nerf_tf.datasets import procedural  # noqa: E402
-from cheaper_nerf_tf.train_lib import Trainer  # noqa: E402
+from cheaper_nerf_tf.data import procedural  # noqa: E402
+from cheaper_nerf_tf.training.trainer import Trainer  # noqa: E402
 
 
 def main(method: str) -> None:
@@ -79,11 +79,11 @@ def main(method: str) -> None:
 
 
 def trainer_batch(trainer):
-    from cheaper_nerf_tf import rays
+    from cheaper_nerf_tf.data import batching
 
     s = trainer.scene
     idx = s.splits["train"]
-    return rays.RayBatcher(s.images[idx], s.poses[idx], s.focal, batch_size=64,
+    return batching.RayBatcher(s.images[idx], s.poses[idx], s.focal, batch_size=64,
                            seed=0).batch(tf.constant(0))
 
 

@@ -6,10 +6,10 @@ import json
 import numpy as np
 import pytest
 
-from cheaper_nerf_tf import precision
-from cheaper_nerf_tf.builders import lr_schedule
 from cheaper_nerf_tf.config import Config, RenderConfig, TrainConfig
-from cheaper_nerf_tf.train_lib import Trainer
+from cheaper_nerf_tf.training import precision
+from cheaper_nerf_tf.training.builders import lr_schedule
+from cheaper_nerf_tf.training.trainer import Trainer
 from test_train import tiny_config
 
 

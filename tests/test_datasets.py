@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from cheaper_nerf_tf import rays
 from cheaper_nerf_tf.config import DataConfig
-from cheaper_nerf_tf.datasets import load_blender, load_llff, load_scene, procedural
+from cheaper_nerf_tf.data import batching, load_blender, load_llff, load_scene, procedural
 from cheaper_nerf_tf.errors import DataError
+from cheaper_nerf_tf.rendering import rays
 from conftest import FERN, LEGO_100, ROOT, shared_scene, write_blender_scene
 
 
@@ -197,7 +197,7 @@ def test_messages_are_one_line(blender_dir):
 
 @pytest.mark.slow
 def test_command_line_errors_exit_2_without_traceback(tmp_path):
-    cmd = [sys.executable, "-m", "cheaper_nerf_tf.train", "--scene=lego",
+    cmd = [sys.executable, "-m", "cheaper_nerf_tf.cli.train", "--scene=lego",
            f"--data_dir={tmp_path / 'missing'}", f"--run_dir={tmp_path / 'run'}"]
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert proc.returncode == 2
@@ -217,7 +217,7 @@ def test_makefile_rejects_unknown_scene():
 
 def test_ray_batches_are_a_function_of_seed_and_step(tiny_embedded):
     scene = load_blender(tiny_embedded)
-    b = rays.RayBatcher(scene.images, scene.poses, scene.focal, batch_size=64, seed=3)
+    b = batching.RayBatcher(scene.images, scene.poses, scene.focal, batch_size=64, seed=3)
     x, y = b.batch(tf.constant(7)), b.batch(tf.constant(7))
     z = b.batch(tf.constant(8))
     np.testing.assert_array_equal(x["rgb"].numpy(), y["rgb"].numpy())
@@ -231,7 +231,7 @@ def test_ray_batches_are_a_function_of_seed_and_step(tiny_embedded):
 def test_ray_batch_colours_match_their_pixels(tiny_embedded):
     """Each batch ray's colour is the pixel that the ray passes through."""
     scene = load_blender(tiny_embedded)
-    b = rays.RayBatcher(scene.images, scene.poses, scene.focal, batch_size=32, seed=0)
+    b = batching.RayBatcher(scene.images, scene.poses, scene.focal, batch_size=32, seed=0)
     batch = b.batch(tf.constant(0))
     h = w = 16
     all_o, all_d, all_rgb = [], [], []
@@ -248,7 +248,7 @@ def test_ray_batch_colours_match_their_pixels(tiny_embedded):
 
 def test_precrop_keeps_rays_in_the_centre(tiny_embedded):
     scene = load_blender(tiny_embedded)
-    b = rays.RayBatcher(scene.images, scene.poses, scene.focal, batch_size=512, seed=0,
+    b = batching.RayBatcher(scene.images, scene.poses, scene.focal, batch_size=512, seed=0,
                         precrop_iters=5, precrop_frac=0.5)
     crop = b.batch(tf.constant(4))["pixels"].numpy()
     assert crop[:, 1:].min() >= 4 and crop[:, 1:].max() < 12  # the central 8x8 of 16x16

@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cheaper_nerf_tf import config as config_lib
-from cheaper_nerf_tf.datasets import Scene, load_blender, load_llff
+from cheaper_nerf_tf.data import Scene, load_blender, load_llff
 from cheaper_nerf_tf.errors import ConfigError, DataError, UserError
 from conftest import write_blender_scene
 

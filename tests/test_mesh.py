@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from plyfile import PlyData
 
-from cheaper_nerf_tf import mesh as mesh_lib
-from cheaper_nerf_tf.datasets.procedural import AABB, DEFAULT_PRIMITIVES, AnalyticScene
+from cheaper_nerf_tf.data.procedural import AABB, DEFAULT_PRIMITIVES, AnalyticScene
 from cheaper_nerf_tf.errors import UserError
+from cheaper_nerf_tf.export import mesh as mesh_lib
 from conftest import ROOT
 
 SPHERE = DEFAULT_PRIMITIVES[0]  # dense: sigma 300, radius 0.55
@@ -84,13 +84,13 @@ def test_chunked_density_equals_one_pass():
 
 @pytest.mark.slow
 def test_make_mesh_entry_point_writes_the_runs_mesh(tiny_embedded, tmp_path):
-    from cheaper_nerf_tf.train_lib import Trainer
+    from cheaper_nerf_tf.training.trainer import Trainer
     from test_train import tiny_config
 
     run = tmp_path / "run"
     Trainer(tiny_config(tiny_embedded, run, max_steps=2, image_every=0),
             log=lambda s: None).train()
-    cmd = [sys.executable, "-m", "cheaper_nerf_tf.export_mesh",
+    cmd = [sys.executable, "-m", "cheaper_nerf_tf.cli.mesh",
            "--flagfile=experiments/configs/embedded.flags", f"--data_dir={tiny_embedded}",
            "--procedural_size=16", "--netwidth=16", "--netdepth=2", "--skips=",
            "--multires=4", "--multires_views=2", "--n_samples=16", "--n_importance=8",

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from skimage.metrics import structural_similarity
 
-from cheaper_nerf_tf import metrics
+from cheaper_nerf_tf.evaluation import metrics
 
 
 def test_psnr():

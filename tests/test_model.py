@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from cheaper_nerf_tf.encoding import PooledPointEmbedding, PositionalEncoding
 from cheaper_nerf_tf.errors import ConfigError
-from cheaper_nerf_tf.model import NeRFField, NeRFMLP
+from cheaper_nerf_tf.fields.encoding import PooledPointEmbedding, PositionalEncoding
+from cheaper_nerf_tf.fields.nerf import NeRFField, NeRFMLP
 
 
 def test_positional_encoding_values_shape_and_config():

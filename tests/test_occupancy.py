@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from cheaper_nerf_tf import occupancy, pipeline, rays
+from cheaper_nerf_tf.cli.flags import config_from_flagfile
 from cheaper_nerf_tf.config import Config, DataConfig, ModelConfig, RenderConfig, TrainConfig
-from cheaper_nerf_tf.datasets import procedural
+from cheaper_nerf_tf.data import procedural
 from cheaper_nerf_tf.errors import ConfigError
-from cheaper_nerf_tf.flags import config_from_flagfile
-from cheaper_nerf_tf.model import NeRFField
-from cheaper_nerf_tf.train_lib import Trainer
+from cheaper_nerf_tf.fields.nerf import NeRFField
+from cheaper_nerf_tf.rendering import occupancy, pipeline, rays
+from cheaper_nerf_tf.training.trainer import Trainer
 from conftest import FERN, shared_scene
 
 SCENE = procedural.AnalyticScene()
@@ -248,7 +248,7 @@ def test_refreshes_due_counts_the_refresh_steps(warmup, every):
 
 
 def test_a_scene_without_a_box_asks_for_aabb(tiny_embedded, tmp_path):
-    from cheaper_nerf_tf.datasets import load_scene
+    from cheaper_nerf_tf.data import load_scene
 
     cfg = occ_config(tiny_embedded, tmp_path / "run")
     scene = load_scene(cfg.data)

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from cheaper_nerf_tf import occupancy, packed, pipeline, render
-from cheaper_nerf_tf.datasets.procedural import AABB, AnalyticScene
+from cheaper_nerf_tf.data.procedural import AABB, AnalyticScene
+from cheaper_nerf_tf.rendering import compositing, marching, occupancy, pipeline
 
 
 def rays_through_box(n, seed=0):
@@ -52,7 +52,7 @@ def dense_reference(field, o, d, v, near, far, step, k, background):
             t[r, j], delta[r, j] = tm, dl
     pts = o[:, None] + d[:, None] * t[..., None]
     rgb, sigma = field(tf.constant(pts, tf.float32), tf.constant(v, tf.float32))
-    return render.render_dense(rgb, sigma, tf.constant(t, tf.float32),
+    return compositing.render_dense(rgb, sigma, tf.constant(t, tf.float32),
                                tf.constant(delta, tf.float32), background)
 
 
@@ -66,7 +66,7 @@ def test_packed_rendering_equals_the_dense_reference(k):
     bg = tf.ones(3)
     step = 0.05
     out = pipeline.render_stage_packed(field, o, d, v, near, far, bg, full_grid(), step=step,
-                                       max_per_ray=packed.max_per_ray(AABB, step),
+                                       max_per_ray=marching.max_per_ray(AABB, step),
                                        use_mask=True)
     ref = dense_reference(scene.field, o, d, v, near, far, step, k, bg)
     for key in ("rgb", "acc", "depth"):
@@ -80,7 +80,7 @@ def test_an_exact_grid_prunes_without_changing_the_picture():
     o, d, v, near, far = rays_through_box(64, seed=1)
     bg = tf.ones(3)
     step = 0.02
-    common = dict(step=step, max_per_ray=packed.max_per_ray(AABB, step), use_mask=True)
+    common = dict(step=step, max_per_ray=marching.max_per_ray(AABB, step), use_mask=True)
     pruned = pipeline.render_stage_packed(scene.field, o, d, v, near, far, bg,
                                           exact_grid(scene), **common)
     dense = pipeline.render_stage_packed(scene.field, o, d, v, near, far, bg, full_grid(),
@@ -98,10 +98,10 @@ def test_pooling_starts_a_new_group_after_every_gap():
     cand = tf.constant([0, 1, 2, 5, 6, 7, 8, 9, 10, 0, 1, 2, 3], tf.int32)
     ray = tf.constant([0] * 9 + [1] * 4, tf.int32)
     t0 = tf.cast(cand, tf.float32) + tf.cast(ray, tf.float32) * 100
-    samples = packed.Packed(ray_ids=ray, t_starts=t0, t_ends=t0 + 1, t_points=t0 + 0.5,
+    samples = marching.Packed(ray_ids=ray, t_starts=t0, t_ends=t0 + 1, t_points=t0 + 0.5,
                             points=tf.stack([t0, t0, t0], -1), order=t0 / 20,
                             candidate=cand, num_rays=2)
-    g = packed.pool(samples, 4)
+    g = marching.pool(samples, 4)
     members = (g.t_ends - g.t_starts).numpy()  # unit intervals: the samples in each group
     np.testing.assert_array_equal(members, [3, 4, 2, 4])
     np.testing.assert_array_equal(g.ray_ids.numpy(), [0, 0, 0, 1])
@@ -116,7 +116,7 @@ def test_early_stopping_skips_points_behind_opaque_matter():
     o, d, v, near, far = rays_through_box(64, seed=2)
     bg = tf.ones(3)
     step = 0.02
-    common = dict(step=step, max_per_ray=packed.max_per_ray(AABB, step), use_mask=True,
+    common = dict(step=step, max_per_ray=marching.max_per_ray(AABB, step), use_mask=True,
                   march_segments=4)
     full = pipeline.render_stage_packed(scene.field, o, d, v, near, far, bg,
                                         exact_grid(scene), **common)
@@ -152,7 +152,7 @@ def test_rays_that_miss_the_box_or_cross_only_empty_cells_cost_nothing():
 def test_marching_trains_resumes_exactly_and_compiles_once(tiny_embedded, tmp_path):
     from test_occupancy import occ_config
 
-    from cheaper_nerf_tf.train_lib import Trainer
+    from cheaper_nerf_tf.training.trainer import Trainer
 
     def config(run, **train):
         cfg = occ_config(tiny_embedded, run, **train)

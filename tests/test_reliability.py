@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from cheaper_nerf_tf import checkpoints
 from cheaper_nerf_tf.errors import CheckpointError, ConfigError, RunDirError, RunLocked
-from cheaper_nerf_tf.runlock import RunLock
-from cheaper_nerf_tf.train_lib import Trainer
+from cheaper_nerf_tf.training import checkpoints
+from cheaper_nerf_tf.training.runlock import RunLock
+from cheaper_nerf_tf.training.trainer import Trainer
 from conftest import ROOT
 from test_train import tiny_config
 
@@ -202,7 +202,7 @@ def test_settings_mismatch_resolves_fine_sizes_that_follow_the_coarse_ones():
 # --- one writer per run directory --------------------------------------------------------
 
 HOLD = ("import sys, time; sys.path.insert(0, {root!r}); "
-        "from cheaper_nerf_tf.runlock import RunLock; RunLock({run!r}).acquire(); "
+        "from cheaper_nerf_tf.training.runlock import RunLock; RunLock({run!r}).acquire(); "
         "print('held', flush=True); time.sleep(60)")
 
 
@@ -247,7 +247,7 @@ def test_a_second_trainer_exits_2_and_evaluation_needs_no_lock(tiny_embedded, tm
     quiet_trainer(tiny_embedded, run, max_steps=1).train()
     proc = hold_lock(run)
     try:
-        cmd = [sys.executable, "-m", "cheaper_nerf_tf.train",
+        cmd = [sys.executable, "-m", "cheaper_nerf_tf.cli.train",
                "--flagfile=experiments/configs/embedded.flags", f"--data_dir={tiny_embedded}",
                "--procedural_size=16", "--netwidth=16", "--netdepth=2", "--skips=",
                "--multires=4", "--multires_views=2", "--n_samples=16", "--n_importance=8",

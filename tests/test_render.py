@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from cheaper_nerf_tf import pipeline, render, sampling
 from cheaper_nerf_tf.config import RenderConfig
-from cheaper_nerf_tf.datasets.procedural import AnalyticScene
+from cheaper_nerf_tf.data.procedural import AnalyticScene
+from cheaper_nerf_tf.rendering import compositing, pipeline, sampling
 
 
 def naive_composite(rgb, sigma, z, deltas, bg):
@@ -39,15 +39,15 @@ def random_case(seed, r=7, s=12, zero_frac=0.5):
 def test_deltas_scale_with_direction_norm_and_end_at_far():
     z = tf.constant([[2.0, 3.0, 5.0]])
     d = tf.constant([[0.0, 0.0, -2.0]])
-    np.testing.assert_allclose(render.compute_deltas(z, d, 6.0).numpy(), [[2.0, 4.0, 2.0]])
+    np.testing.assert_allclose(compositing.compute_deltas(z, d, 6.0).numpy(), [[2.0, 4.0, 2.0]])
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_dense_compositing_matches_float64_reference(seed):
     z, d, far, sigma, rgb = random_case(seed)
-    deltas = render.compute_deltas(tf.constant(z), tf.constant(d), tf.constant(far)).numpy()
+    deltas = compositing.compute_deltas(tf.constant(z), tf.constant(d), tf.constant(far)).numpy()
     bg = np.array([1.0, 0.5, 0.0])
-    out = render.render_dense(tf.constant(rgb, tf.float32), tf.constant(sigma, tf.float32),
+    out = compositing.render_dense(tf.constant(rgb, tf.float32), tf.constant(sigma, tf.float32),
                               tf.constant(z, tf.float32), tf.constant(deltas, tf.float32),
                               tf.constant(bg, tf.float32))
     ref_rgb, ref_depth, ref_acc, ref_w = naive_composite(rgb, sigma, z, deltas, bg)
@@ -65,11 +65,11 @@ def test_masked_compositing_equals_dense(case):
     z, d, far, sigma, rgb = random_case(11, zero_frac=CASES.get(case, 1.0))
     if case == "single_kept":
         sigma[3, 5] = 4.0
-    deltas = render.compute_deltas(tf.constant(z), tf.constant(d), tf.constant(far))
+    deltas = compositing.compute_deltas(tf.constant(z), tf.constant(d), tf.constant(far))
     args = [tf.constant(x, tf.float32) for x in (rgb, sigma, z, deltas.numpy())]
     bg = tf.constant([1.0, 1.0, 1.0])
-    dense = render.render_dense(*args, bg)
-    masked = render.render_masked(*args, bg)
+    dense = compositing.render_dense(*args, bg)
+    masked = compositing.render_masked(*args, bg)
     for k in ("rgb", "depth", "acc", "disp", "weights"):
         np.testing.assert_allclose(masked[k].numpy(), dense[k].numpy(), rtol=2e-6, atol=2e-6,
                                    err_msg=k)
@@ -90,8 +90,8 @@ def test_masked_compositing_keeps_precision_over_many_rays():
     z = np.cumsum(deltas, 1)
     rgb = rng.random((r, s, 3)).astype(np.float32)
     bg = tf.zeros(3)
-    dense = render.render_dense(rgb, sigma, z, deltas, bg)
-    masked = render.render_masked(rgb, sigma, z, deltas, bg)
+    dense = compositing.render_dense(rgb, sigma, z, deltas, bg)
+    masked = compositing.render_masked(rgb, sigma, z, deltas, bg)
     np.testing.assert_allclose(masked["weights"].numpy(), dense["weights"].numpy(), atol=1e-6)
 
 

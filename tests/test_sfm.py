@@ -11,7 +11,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from cheaper_nerf_tf import sfm
+from cheaper_nerf_tf.capture import sfm
 from cheaper_nerf_tf.errors import DataError
 from conftest import FERN, ROOT, shared_scene
 
@@ -50,7 +50,7 @@ def test_unreadable_and_mixed_size_photos_are_named(tmp_path):
 def test_photos_that_share_no_features_fail_with_one_line_and_write_nothing(tmp_path):
     folder = noise_photos(tmp_path / "noise")
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "cheaper_nerf_tf.poses_from_photos", f"--images={folder}",
+    cmd = [sys.executable, "-m", "cheaper_nerf_tf.cli.poses", f"--images={folder}",
            f"--out={out}"]
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert proc.returncode == 2, proc.stderr[-2000:]
@@ -110,8 +110,8 @@ def test_fern_poses_match_the_published_ones(tmp_path):
     out = tmp_path / "myfern"
     sfm.write_llff(res, photos, str(out), factor=4, log=lambda s: None)
     assert sorted(os.listdir(out)) == ["images", "images_4", "poses_bounds.npy"]
-    from cheaper_nerf_tf.flags import config_from_flagfile
-    from cheaper_nerf_tf.train_lib import Trainer
+    from cheaper_nerf_tf.cli.flags import config_from_flagfile
+    from cheaper_nerf_tf.training.trainer import Trainer
 
     cfg = config_from_flagfile("experiments/configs/custom.flags", [
         f"--data_dir={out}", "--llff_factor=4", "--max_steps=2", f"--run_dir={tmp_path / 'run'}",

@@ -9,8 +9,8 @@ import tensorflow as tf
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cheaper_nerf_tf import pipeline, rays, render, sampling
 from cheaper_nerf_tf.config import RenderConfig
+from cheaper_nerf_tf.rendering import compositing, pipeline, rays, sampling
 
 SIGMAS = [0.0, 1e-10, 1e-6, 1.0, 1e3, 1e6, 1e10, np.inf]
 DELTAS = [0.0, 1e-10, 1e-6, 1e-2, 1.0, 1e3, 1e10]
@@ -28,7 +28,7 @@ def closed_form_weights(sigma, deltas):
 
 
 def run_path(path, rgb, sigma, z, deltas, bg):
-    fn = render.render_dense if path == "dense" else render.render_masked
+    fn = compositing.render_dense if path == "dense" else compositing.render_masked
     return fn(rgb, sigma, z, deltas, bg)
 
 
@@ -62,7 +62,7 @@ def test_compositing_over_the_sigma_delta_grid(path):
     np.testing.assert_allclose(w[big], ref[big], rtol=1e-5)
     np.testing.assert_allclose(w[~big], 0.0, atol=1e-30)
     if path == "dense":
-        _, trans, _ = render.compute_weights(sigma_np, deltas_np)
+        _, trans, _ = compositing.compute_weights(sigma_np, deltas_np)
         assert np.all(np.diff(trans.numpy(), axis=1) <= 0)
 
 
@@ -76,7 +76,7 @@ def test_a_huge_density_gives_one_hot_weights_and_that_depth(path, huge):
         sigma[i, j] = huge
         sigma[i, j + 1:] = 5.0  # matter behind the wall must get no weight
     z = np.tile(np.linspace(2.0, 6.0, s, dtype=np.float32), (3, 1))
-    deltas = render.compute_deltas(z, np.tile([[0, 0, -1.0]], (3, 1)).astype(np.float32), 6.25)
+    deltas = compositing.compute_deltas(z, np.tile([[0, 0, -1.0]], (3, 1)).astype(np.float32), 6.25)
     out = run_path(path, tf.fill([3, s, 3], 0.3), sigma, z, deltas, tf.zeros(3))
     w = out["weights"].numpy()
     for i, j in enumerate(hit):
@@ -123,7 +123,7 @@ def test_empty_rays_give_background_and_finite_everything(use_mask, n_samples, n
 @pytest.mark.parametrize("n_samples,near,far", [(1, 2.0, 6.0), (8, 3.0, 3.0), (16, 2.0, 1e10)])
 def test_degenerate_bounds_with_a_real_field_have_finite_gradients(use_mask, n_samples, near,
                                                                    far):
-    from cheaper_nerf_tf.model import NeRFField
+    from cheaper_nerf_tf.fields.nerf import NeRFField
 
     field = NeRFField(depth=2, width=16, multires=4, multires_views=2).build_for(n_samples)
     cfg = RenderConfig(method="cheaper" if use_mask else "vanilla", n_samples=n_samples,
@@ -166,7 +166,7 @@ def test_ndc_with_origins_on_the_camera_plane_and_parallel_directions():
 def test_llff_bounds_at_their_extremes(tmp_path):
     import imageio.v3 as iio
 
-    from cheaper_nerf_tf.datasets import load_llff
+    from cheaper_nerf_tf.data import load_llff
     from cheaper_nerf_tf.errors import DataError
 
     root = tmp_path / "llff"
@@ -201,10 +201,10 @@ def test_weight_gradients_match_finite_differences():
     z = tf.constant(np.cumsum(deltas.numpy(), 1), tf.float64)
 
     def weights_of(s):
-        return render.compute_weights(s, deltas)[0]
+        return compositing.compute_weights(s, deltas)[0]
 
     def colour_of(s):
-        return render.render_masked(rgb, s, z, deltas, tf.ones(3, tf.float64))["rgb"]
+        return compositing.render_masked(rgb, s, z, deltas, tf.ones(3, tf.float64))["rgb"]
 
     for fn in (weights_of, colour_of):
         analytic, numeric = tf.test.compute_gradient(fn, [sigma])
@@ -225,8 +225,8 @@ def test_property_weights_bounded_and_paths_agree(r, s, data):
                   np.float32).reshape(r, s)
     z = np.cumsum(dl, 1).astype(np.float32)
     rgb = np.full((r, s, 3), 0.25, np.float32)
-    dense = render.render_dense(rgb, sig, z, dl, tf.ones(3))
-    masked = render.render_masked(rgb, sig, z, dl, tf.ones(3))
+    dense = compositing.render_dense(rgb, sig, z, dl, tf.ones(3))
+    masked = compositing.render_masked(rgb, sig, z, dl, tf.ones(3))
     for out in (dense, masked):
         w = out["weights"].numpy()
         assert np.all(np.isfinite(w)) and w.min() >= 0 and w.sum(1).max() <= 1 + 1e-6
@@ -265,7 +265,7 @@ def test_property_stratified_samples_sorted_and_inside(r, s, lindisp, near, span
 def test_nan_steps_are_skipped_counted_and_stop_the_run_without_losing_the_checkpoint(
         tiny_embedded, tmp_path):
     from cheaper_nerf_tf.errors import TrainingDiverged
-    from cheaper_nerf_tf.train_lib import Trainer
+    from cheaper_nerf_tf.training.trainer import Trainer
     from test_train import tiny_config
 
     run = tmp_path / "run"
@@ -293,7 +293,7 @@ def test_nan_steps_are_skipped_counted_and_stop_the_run_without_losing_the_check
                                               ("mixed_float16", "cheaper"),
                                               ("mixed_bfloat16", "cheaper_occ")])
 def test_mixed_precision_trains(tiny_embedded, tmp_path, precision, method):
-    from cheaper_nerf_tf.train_lib import Trainer
+    from cheaper_nerf_tf.training.trainer import Trainer
     from test_train import tiny_config
 
     cfg = tiny_config(tiny_embedded, tmp_path / precision, method, max_steps=3,

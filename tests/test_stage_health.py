@@ -4,10 +4,10 @@ a real run, and the default fine network's size."""
 import numpy as np
 import pytest
 
-from cheaper_nerf_tf.builders import build_field
-from cheaper_nerf_tf.flags import config_from_flagfile
-from cheaper_nerf_tf.summaries import StageMonitor
-from cheaper_nerf_tf.train_lib import Trainer
+from cheaper_nerf_tf.cli.flags import config_from_flagfile
+from cheaper_nerf_tf.training.builders import build_field
+from cheaper_nerf_tf.training.summaries import StageMonitor
+from cheaper_nerf_tf.training.trainer import Trainer
 from test_train import tiny_config
 
 

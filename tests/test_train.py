@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from cheaper_nerf_tf import pipeline
 from cheaper_nerf_tf.config import Config, DataConfig, ModelConfig, RenderConfig, TrainConfig
-from cheaper_nerf_tf.model import NeRFField
-from cheaper_nerf_tf.train_lib import Trainer
+from cheaper_nerf_tf.fields.nerf import NeRFField
+from cheaper_nerf_tf.rendering import pipeline
+from cheaper_nerf_tf.training.trainer import Trainer
 
 
 def tiny_config(data_dir, run_dir, method="vanilla", **train):
@@ -149,7 +149,7 @@ def test_cheaper_config_rejects_indivisible_sample_counts():
 
 
 def test_all_flagfiles_parse_into_valid_configs():
-    from cheaper_nerf_tf.flags import config_from_flagfile
+    from cheaper_nerf_tf.cli.flags import config_from_flagfile
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     files = sorted(glob.glob(os.path.join(root, "experiments", "configs", "*.flags")))
@@ -169,7 +169,7 @@ def test_train_entry_point_trains_resumes_and_reports(tmp_path):
     import sys
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    cmd = [sys.executable, "-m", "cheaper_nerf_tf.train",
+    cmd = [sys.executable, "-m", "cheaper_nerf_tf.cli.train",
            "--flagfile=experiments/configs/embedded.flags", "--method=cheaper",
            f"--data_dir={tmp_path / 'scene'}", "--procedural_size=16", "--netwidth=16",
            "--netdepth=2", "--batch_size=64", "--max_steps=2", "--log_every=1",

@@ -195,7 +195,7 @@ def train_round(trainer, run: Dict, i: int, t_end: float, log: Callable) -> bool
 def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
                    converge_db: float, log: Callable) -> Dict:
     """Train every method for s.budget_seconds; returns the runs, images and configs."""
-    from cheaper_nerf_tf.train_lib import Trainer
+    from cheaper_nerf_tf.training.trainer import Trainer
 
     os.makedirs(run_root, exist_ok=True)
     settings = {"scene": s.scene, "data_dir": s.data_dir, "eval_images": s.eval_images,
@@ -268,7 +268,7 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
 def empty_psnr(scene, positions) -> float:
     """The mean test PSNR of an empty scene (the background alone) on the scored views:
     where every PSNR gain starts, the same for every method."""
-    from cheaper_nerf_tf import metrics
+    from cheaper_nerf_tf.evaluation import metrics
 
     views = scene.splits["test"][positions]
     return float(np.mean([metrics.psnr(np.broadcast_to(scene.background, scene.images[i].shape),

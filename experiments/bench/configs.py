@@ -9,6 +9,8 @@ from typing import List, Tuple
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SHARED_LEGO = os.path.join(ROOT, "..", "shared", "data", "nerf_synthetic", "lego_100")
 METHODS = ("vanilla", "cheaper", "vanilla_equal_cost", "cheaper_occ", "vanilla_occ")
+# the runs of the steps mode unless --methods says otherwise (the paper's table)
+STEP_METHODS = ("vanilla", "cheaper", "vanilla_equal_cost", "cheaper_occ")
 # the runs of the budget mode unless --methods says otherwise: the paper's two methods and
 # the empty-space-skipping one (vanilla_equal_cost answers a per-step question)
 BUDGET_METHODS = ("vanilla", "cheaper", "cheaper_occ")
@@ -105,7 +107,7 @@ def run_overrides(s: Settings, run_root: str, method: str) -> List[str]:
 
 
 def make_config(s: Settings, run_root: str, method: str):
-    from cheaper_nerf_tf.flags import config_from_flagfile
+    from cheaper_nerf_tf.cli.flags import config_from_flagfile
 
     flagfile = os.path.join(ROOT, "experiments", "configs", f"{s.scene}.flags")
     cfg = config_from_flagfile(flagfile, run_overrides(s, run_root, method))

@@ -13,9 +13,9 @@ def render_study(quick: bool, log: Callable = print) -> Dict:
     """Quadrature error against exact colour and depth on the analytic scene, vs time."""
     import tensorflow as tf
 
-    from cheaper_nerf_tf import pipeline, rays
     from cheaper_nerf_tf.config import RenderConfig
-    from cheaper_nerf_tf.datasets import procedural
+    from cheaper_nerf_tf.data import procedural
+    from cheaper_nerf_tf.rendering import pipeline, rays
 
     scene = procedural.AnalyticScene()
     size = 16 if quick else 64

@@ -22,7 +22,7 @@ def milestones(steps: int, every: int) -> List[int]:
 
 
 def compare(s: Settings, run_root: str, methods: List[str], log: Callable) -> Dict:
-    from cheaper_nerf_tf.train_lib import Trainer
+    from cheaper_nerf_tf.training.trainer import Trainer
 
     trainers = {m: Trainer(make_config(s, run_root, m), log=log) for m in methods}
     first = trainers[methods[0]].scene

@@ -7,10 +7,10 @@ from typing import Optional
 import keras
 import numpy as np
 
-from cheaper_nerf_tf import occupancy
 from cheaper_nerf_tf.config import Config
-from cheaper_nerf_tf.datasets import Scene
-from cheaper_nerf_tf.model import NeRFField
+from cheaper_nerf_tf.data import Scene
+from cheaper_nerf_tf.fields.nerf import NeRFField
+from cheaper_nerf_tf.rendering import marching, occupancy
 
 
 def build_field(cfg: Config, stage: str, policy: str) -> NeRFField:
@@ -42,7 +42,7 @@ def build_grid(cfg: Config, scene: Scene, box: np.ndarray) -> occupancy.Occupanc
     """
     r = cfg.render
     k = r.stage_pool_factor("coarse")
-    step = (r.march_step(box) * k if r.marches(box)
+    step = (marching.step_for(r, box) * k if r.marches(box)
             else (scene.far - scene.near) * k / r.n_samples)
     return occupancy.OccupancyGrid(box, r.occ_resolution, threshold=r.occ_threshold,
                                    decay=r.occ_decay, step_size=step, name="grid")

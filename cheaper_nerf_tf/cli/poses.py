@@ -1,6 +1,6 @@
 """Camera poses for your own photos: structure from motion -> an LLFF scene folder.
 
-    python -m cheaper_nerf_tf.poses_from_photos --images=path/to/photos \
+    python -m cheaper_nerf_tf.cli.poses --images=path/to/photos \
         --out=data/nerf_llff_data/<name>
     make train SCENE=custom DATA_DIR=data/nerf_llff_data/<name> ARGS=--llff_factor=<F>
 """
@@ -30,7 +30,7 @@ def auto_factor(width: int) -> int:
 
 
 def main(argv):
-    from cheaper_nerf_tf import sfm
+    from cheaper_nerf_tf.capture import sfm
 
     f = flags.FLAGS
     if not f.images:

@@ -16,8 +16,8 @@ from typing import Callable, Dict, Optional, Tuple
 
 import tensorflow as tf
 
-from cheaper_nerf_tf import occupancy, packed, render, sampling
 from cheaper_nerf_tf.config import RenderConfig
+from cheaper_nerf_tf.rendering import compositing, marching, occupancy, sampling
 
 Field = Callable[..., tuple]
 
@@ -70,7 +70,7 @@ def _query_in_segments(field: Field, points: tf.Tensor, views: tf.Tensor, ray_id
         sigmas.append(tf.cast(sig_k, tf.float32))
         if tau_max is not None:
             tau += tf.stop_gradient(tf.math.unsorted_segment_sum(
-                render.optical_depth(sigmas[-1], tf.gather(deltas, idx)),
+                compositing.optical_depth(sigmas[-1], tf.gather(deltas, idx)),
                 tf.gather(ray_ids, idx), num_rays))
     where = tf.concat(idxs, 0)[:, None]
     n = tf.shape(ray_ids, out_type=tf.int64)
@@ -167,7 +167,7 @@ def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions
       live [] (MLP points with sigma > 0).
     """
     k = getattr(field, "pool_factor", 1)
-    deltas = render.compute_deltas(z_vals, directions, far)
+    deltas = compositing.compute_deltas(z_vals, directions, far)
     z_pooled, deltas_pooled = sampling.pool_samples(z_vals, deltas, k)
     if grid is not None:
         # p = o + d mean(z) is the mean of the k points: the pooled points, directly
@@ -183,7 +183,7 @@ def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions
         else:
             rgb, sigma = field(points, viewdirs)
         count = tf.size(sigma)
-    out = render.render_samples(rgb, sigma, z_pooled, deltas_pooled, background,
+    out = compositing.render_samples(rgb, sigma, z_pooled, deltas_pooled, background,
                                 use_mask=use_mask, threshold=mask_threshold)
     out["z_vals"] = z_pooled
     out["points"] = count
@@ -203,8 +203,8 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
                         noise_seed: Optional[tf.Tensor] = None, early_stop: float = 0.0,
                         march_segments: int = 1, points_per_ray: int = 0
                         ) -> Dict[str, tf.Tensor]:
-    """Render rays [R] with samples that follow the grid (packed.march), pooled by the
-    field's pool factor without crossing empty gaps (packed.pool).
+    """Render rays [R] with samples that follow the grid (marching.march), pooled by the
+    field's pool factor without crossing empty gaps (marching.pool).
 
     points_per_ray > 0 bounds the MLP's work: when the K kept samples would give more
     than R * points_per_ray points, every ray is pooled by a larger factor k m, the
@@ -221,21 +221,21 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
     """
     k = getattr(field, "pool_factor", 1)
     num_rays = tf.shape(origins)[0]
-    samples = packed.march(origins, directions, near, far, grid, step, max_per_ray,
+    samples = marching.march(origins, directions, near, far, grid, step, max_per_ray,
                            seed=jitter_seed)
     factor = tf.constant(k, tf.int32)
     if points_per_ray > 0:
         budget = tf.maximum(num_rays * points_per_ray, 1)
         factor = k * tf.maximum(1, -(-samples.size // (k * budget)))  # k * ceil(.)
-    pts = packed.pool(samples, factor)
+    pts = marching.pool(samples, factor)
     deltas = (pts.t_ends - pts.t_starts) * tf.gather(tf.norm(directions, axis=-1), pts.ray_ids)
     segments = max(1, march_segments if early_stop > 0 else 1)
     rgb, sigma, count = _query_in_segments(
         field, pts.points, tf.gather(viewdirs, pts.ray_ids), pts.ray_ids, deltas,
-        packed.segments_of(pts.order, segments), num_rays, segments=segments,
+        marching.segments_of(pts.order, segments), num_rays, segments=segments,
         early_stop=early_stop, noise_std=noise_std, noise_seed=noise_seed)
     keep = sigma > (mask_threshold if use_mask else -1.0)
-    out = render.render_packed(tf.boolean_mask(rgb, keep), tf.boolean_mask(sigma, keep),
+    out = compositing.render_packed(tf.boolean_mask(rgb, keep), tf.boolean_mask(sigma, keep),
                                tf.boolean_mask(pts.t_points, keep),
                                tf.boolean_mask(deltas, keep),
                                tf.boolean_mask(pts.ray_ids, keep), num_rays, background)
@@ -278,10 +278,10 @@ def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor]
         tf.random.experimental.stateless_split(seed, 4))
     jitter = seeds[0] if cfg.perturb else None
     if grid is not None and cfg.marches(aabb):
-        step = cfg.march_step(aabb)
+        step = marching.step_for(cfg, aabb)
         return {"coarse": render_stage_packed(
             coarse, o, d, v, near, far, background, grid, step=step,
-            max_per_ray=packed.max_per_ray(aabb, step), use_mask=cfg.use_mask,
+            max_per_ray=marching.max_per_ray(aabb, step), use_mask=cfg.use_mask,
             mask_threshold=cfg.mask_threshold, jitter_seed=jitter,
             noise_std=noise_std if seed is not None else 0.0, noise_seed=seeds[1],
             early_stop=cfg.early_stop, march_segments=cfg.segments(True),

@@ -3,25 +3,21 @@
 from absl import flags
 
 from cheaper_nerf_tf import cli
-from cheaper_nerf_tf.errors import UserError
-from cheaper_nerf_tf.flags import config_from_flags, define_flags
+from cheaper_nerf_tf.cli.flags import config_from_flags, define_flags
 
 define_flags()
 flags.DEFINE_string("split", "test", "Split to evaluate.")
 
 
 def main(argv):
-    from cheaper_nerf_tf.train_lib import Trainer
+    from cheaper_nerf_tf.training.run import load_run
 
-    trainer = Trainer(config_from_flags(), log=cli.log)
-    if not trainer.restore():
-        raise UserError(f"no checkpoint in {trainer.run_dir}/checkpoints: train first "
-                        "(make train with the same SCENE and METHOD), or set --run_dir")
-    result = trainer.evaluate(flags.FLAGS.split, max_images=trainer.cfg.train.eval_max_images)
+    run = load_run(config_from_flags(), log=cli.log)
+    result = run.evaluate(flags.FLAGS.split, max_images=run.cfg.train.eval_max_images)
     cli.log(f"{result['split']}: {result['num_images']} images, PSNR {result['psnr']:.2f}, "
             f"SSIM {result['ssim']:.4f}, LPIPS vgg {result['lpips_vgg']:.4f} alex "
             f"{result['lpips_alex']:.4f}, {result['seconds_per_image']:.2f} s/image -> "
-            f"{trainer.run_dir}/metrics.json")
+            f"{run.run_dir}/metrics.json")
 
 
 def run():

@@ -5,9 +5,9 @@ from __future__ import annotations
 import os
 
 from cheaper_nerf_tf.config import DataConfig
-from cheaper_nerf_tf.datasets.base import Scene
-from cheaper_nerf_tf.datasets.blender import load_blender
-from cheaper_nerf_tf.datasets.llff import load_llff
+from cheaper_nerf_tf.data.base import Scene
+from cheaper_nerf_tf.data.blender import load_blender
+from cheaper_nerf_tf.data.llff import load_llff
 from cheaper_nerf_tf.errors import DataError
 
 BLENDER_SCENES = ("chair", "drums", "ficus", "hotdog", "lego", "materials", "mic", "ship")
@@ -53,7 +53,7 @@ def load_scene(cfg: DataConfig) -> Scene:
     kind = resolve_dataset_type(cfg)
     root = cfg.data_dir or default_data_dir(cfg)
     if kind == "procedural":
-        from cheaper_nerf_tf.datasets import procedural
+        from cheaper_nerf_tf.data import procedural
 
         procedural.ensure_scene(root, size=cfg.procedural_size)
         scene = load_blender(root, white_bkgd=cfg.white_bkgd, downscale=cfg.downscale,

@@ -9,8 +9,7 @@ from typing import List, Tuple
 
 import numpy as np
 
-from cheaper_nerf_tf import rays
-from cheaper_nerf_tf.datasets.base import (
+from cheaper_nerf_tf.data.base import (
     Scene,
     area_downscale,
     composite,
@@ -20,6 +19,7 @@ from cheaper_nerf_tf.datasets.base import (
     require_file,
 )
 from cheaper_nerf_tf.errors import DataError
+from cheaper_nerf_tf.rendering import rays
 
 SPLITS = ("train", "val", "test")
 # The synthetic scenes sit inside [-1.5, 1.5]^3; cameras are about 4 units away.

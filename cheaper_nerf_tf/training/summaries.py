@@ -15,6 +15,7 @@ import numpy as np
 import tensorflow as tf
 
 from cheaper_nerf_tf.errors import TrainingDiverged
+from cheaper_nerf_tf.evaluation import metrics
 
 STAGES = ("coarse", "fine")
 SCALARS = ("loss", "psnr_coarse", "psnr_fine", "kept_fraction", "kept_fraction_coarse",
@@ -205,3 +206,14 @@ def fmt_seconds(s: float) -> str:
     s = int(s)
     return f"{s // 3600}h{s // 60 % 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
 
+
+def log_heldout_view(writer, step: int, render: Callable[[np.ndarray], Dict], scene,
+                     depth01: Callable[[np.ndarray], np.ndarray]) -> None:
+    """TensorBoard's held-out image: the first val view (test where there is none),
+    rendered by render(c2w), beside its target, with depth01(depth) and the PSNR."""
+    split = "val" if len(scene.splits.get("val", [])) else "test"
+    idx = scene.splits[split][0]
+    out = render(scene.poses[idx])
+    target = scene.images[idx]
+    write_images(writer, step, out, target, depth01(out["depth"]),
+                           metrics.psnr(np.clip(out["rgb"], 0, 1), target))

@@ -17,7 +17,7 @@ from typing import Optional, Sequence
 import keras
 import tensorflow as tf
 
-from cheaper_nerf_tf.encoding import PooledPointEmbedding
+from cheaper_nerf_tf.fields.encoding import PooledPointEmbedding
 
 
 @keras.saving.register_keras_serializable(package="cheaper_nerf_tf")

@@ -14,8 +14,8 @@ import json
 import os
 from typing import Callable, Dict
 
-from cheaper_nerf_tf import checkpoints
 from cheaper_nerf_tf.errors import ConfigError, RunDirError
+from cheaper_nerf_tf.training import checkpoints
 
 CONFIG_FILE = "config.json"
 

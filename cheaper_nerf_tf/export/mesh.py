@@ -20,8 +20,8 @@ from typing import Callable, Optional
 import numpy as np
 import tensorflow as tf
 
-from cheaper_nerf_tf import pipeline
 from cheaper_nerf_tf.errors import ConfigError, UserError
+from cheaper_nerf_tf.rendering import pipeline
 
 
 @dataclasses.dataclass

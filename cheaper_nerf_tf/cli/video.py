@@ -6,8 +6,8 @@ import numpy as np
 from absl import flags
 
 from cheaper_nerf_tf import cli
+from cheaper_nerf_tf.cli.flags import config_from_flags, define_flags
 from cheaper_nerf_tf.errors import UserError
-from cheaper_nerf_tf.flags import config_from_flags, define_flags
 
 define_flags()
 flags.DEFINE_integer("render_frames", 40, "Frames along the path (0: all of it).")
@@ -17,25 +17,23 @@ flags.DEFINE_integer("fps", 15, "Video frame rate.")
 def main(argv):
     import imageio.v2 as imageio
 
-    from cheaper_nerf_tf.train_lib import Trainer
-    from cheaper_nerf_tf.views import to_uint8
+    from cheaper_nerf_tf.rendering.images import to_uint8
+    from cheaper_nerf_tf.training.run import load_run
 
-    trainer = Trainer(config_from_flags(), log=cli.log)
-    if not trainer.restore():
-        raise UserError(f"no checkpoint in {trainer.run_dir}/checkpoints: train first")
-    poses = trainer.scene.render_poses
+    run = load_run(config_from_flags(), log=cli.log)
+    poses = run.scene.render_poses
     if poses is None:
         raise UserError("this scene has no camera path to render")
     n = flags.FLAGS.render_frames
     if n and n < len(poses):
         poses = poses[np.linspace(0, len(poses) - 1, n).round().astype(int)]
-    out_dir = os.path.join(trainer.run_dir, f"render_{trainer.step_value:06d}")
+    out_dir = os.path.join(run.run_dir, f"render_{run.step_value:06d}")
     os.makedirs(out_dir, exist_ok=True)
     rgbs, depths = [], []
     for i, c2w in enumerate(poses):
-        out = trainer.render_pose(c2w)
+        out = run.render_pose(c2w)
         rgbs.append(to_uint8(out["rgb"]))
-        depths.append(to_uint8(trainer.depth_image(out["depth"])))
+        depths.append(to_uint8(run.depth_image(out["depth"])))
         imageio.imwrite(os.path.join(out_dir, f"rgb_{i:03d}.png"), rgbs[-1])
         imageio.imwrite(os.path.join(out_dir, f"depth_{i:03d}.png"), depths[-1])
         cli.log(f"frame {i + 1}/{len(poses)}")

@@ -1,22 +1,47 @@
 """The compiled functions of a run: the train step and the chunk renderer.
 
 tf.function is applied here only, so every other module runs eagerly in tests. Both
-functions read the run's objects (fields, grid, optimizer, step) from the Trainer.
+take what they use explicitly: the config, the fields, a RenderContext (the scene's
+bounds and background, its box and the occupancy grid), and for training the
+optimizer, the step counter and the distribution strategy.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Callable
+import dataclasses
+from typing import Callable, Optional
 
+import numpy as np
 import tensorflow as tf
 
-from cheaper_nerf_tf import metrics, pipeline
+from cheaper_nerf_tf.config import Config
+from cheaper_nerf_tf.evaluation import metrics
+from cheaper_nerf_tf.rendering import occupancy, pipeline
 
-if TYPE_CHECKING:
-    from cheaper_nerf_tf.train_lib import Trainer
+
+@dataclasses.dataclass(frozen=True)
+class RenderContext:
+    """What rendering a run's rays needs besides the fields and the RenderConfig.
+
+    near, far: the scene's ray bounds; background: [3] float32; aabb: [2, 3] the scene box
+    (None when the scene has none); grid: the occupancy grid (cheaper_occ) or None.
+    """
+
+    near: float
+    far: float
+    background: tf.Tensor
+    aabb: Optional[np.ndarray] = None
+    grid: Optional[occupancy.OccupancyGrid] = None
+
+    def render(self, coarse, fine, rays, cfg: Config, **kwargs):
+        """pipeline.render_rays of a ray batch with this context."""
+        return pipeline.render_rays(coarse, fine, rays, self.near, self.far, self.background,
+                                    cfg.render, grid=self.grid, aabb=self.aabb, **kwargs)
 
 
-def make_train_step(trainer: "Trainer") -> Callable:
+def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
+                    ctx: RenderContext,
+                    strategy: Optional[tf.distribute.Strategy] = None) -> Callable:
     """The compiled train step: one optimizer update on one global ray batch.
 
     Each replica renders its share of the batch and computes gradients of its loss
@@ -29,27 +54,25 @@ def make_train_step(trainer: "Trainer") -> Callable:
     Returns step_fn(batch) -> {loss, psnr_<stage>, mlp_points, kept_fraction,
     kept_fraction_<stage> (the stage's MLP points with sigma > 0), coarse_kept, finite}.
     """
-    cfg, strategy, t = trainer.cfg, trainer.strategy, trainer
+    strategy = strategy or tf.distribute.get_strategy()
     replicas = strategy.num_replicas_in_sync
     float16 = cfg.train.precision == "mixed_float16"
-    variables = t.trainable_variables
+    variables = [v for f in (coarse, fine) if f is not None for v in f.trainable_variables]
 
     def replica_step(batch):
-        ctx = tf.distribute.get_replica_context()
-        replica = tf.cast(ctx.replica_id_in_sync_group, tf.int64)
+        replica_ctx = tf.distribute.get_replica_context()
+        replica = tf.cast(replica_ctx.replica_id_in_sync_group, tf.int64)
         seed = tf.stack([tf.constant(cfg.train.seed, tf.int64),
-                         t.step * replicas + replica + 1])
+                         step * replicas + replica + 1])
         with tf.GradientTape() as tape:
-            out = pipeline.render_rays(t.coarse, t.fine, batch, t.near, t.far, t.background,
-                                       cfg.render, seed=seed,
-                                       noise_std=cfg.model.raw_noise_std, grid=t.grid,
-                                       aabb=t.aabb)
+            out = ctx.render(coarse, fine, batch, cfg, seed=seed,
+                             noise_std=cfg.model.raw_noise_std)
             target = batch["rgb"]
             losses = {s: tf.reduce_mean(tf.square(o["rgb"] - target)) for s, o in out.items()}
             loss = tf.add_n(list(losses.values()))
             scaled = loss / replicas
             if float16:
-                scaled = t.optimizer.scale_loss(scaled)
+                scaled = optimizer.scale_loss(scaled)
         grads = tape.gradient(scaled, variables)
         stats = {"loss": loss}
         for s, stage_loss in losses.items():
@@ -66,7 +89,7 @@ def make_train_step(trainer: "Trainer") -> Callable:
         return stats, grads
 
     def apply(grads):
-        t.optimizer.apply(grads, variables)
+        optimizer.apply(grads, variables)
         return tf.no_op()
 
     def step_fn(batch):
@@ -83,26 +106,22 @@ def make_train_step(trainer: "Trainer") -> Callable:
                 finite = tf.logical_and(finite, tf.reduce_all(tf.math.is_finite(g)))
         tf.cond(finite, lambda: apply(grads), lambda: tf.no_op())
         stats["finite"] = tf.cast(finite, tf.float32)
-        t.step.assign_add(1)
+        step.assign_add(1)
         return stats
 
     return tf.function(step_fn, reduce_retracing=True)
 
 
-def make_render_fn(trainer: "Trainer") -> Callable:
+def make_render_fn(cfg: Config, coarse, fine, ctx: RenderContext) -> Callable:
     """Compiled deterministic rendering of a chunk of rays [C, 3] (no retracing):
     render_chunk(origins, directions, viewdirs) -> rgb [C, 3], depth, disp, acc [C],
     points [] and kept [] (summed over the stages)."""
-    t = trainer
     spec = tf.TensorSpec([None, 3], tf.float32)
 
     @tf.function(input_signature=[spec, spec, spec])
     def render_chunk(origins, directions, viewdirs):
-        out = pipeline.render_rays(t.coarse, t.fine,
-                                   {"origins": origins, "directions": directions,
-                                    "viewdirs": viewdirs},
-                                   t.near, t.far, t.background, t.cfg.render,
-                                   grid=t.grid, aabb=t.aabb)
+        out = ctx.render(coarse, fine, {"origins": origins, "directions": directions,
+                                        "viewdirs": viewdirs}, cfg)
         res = dict(pipeline.final(out))
         res["points"] = tf.add_n([tf.cast(o["points"], tf.int64) for o in out.values()])
         res["kept"] = tf.add_n([tf.cast(o["kept"], tf.int64) for o in out.values()])

@@ -1,16 +1,16 @@
 """Train NeRF or Cheaper-NeRF: flags -> Config -> Trainer(config).train().
 
-    python -m cheaper_nerf_tf.train --flagfile=experiments/configs/lego.flags --method=cheaper
+    python -m cheaper_nerf_tf.cli.train --flagfile=experiments/configs/lego.flags --method=cheaper
 """
 
 from cheaper_nerf_tf import cli
-from cheaper_nerf_tf.flags import config_from_flags, define_flags
+from cheaper_nerf_tf.cli.flags import config_from_flags, define_flags
 
 define_flags()
 
 
 def main(argv):
-    from cheaper_nerf_tf.train_lib import Trainer
+    from cheaper_nerf_tf.training.trainer import Trainer
 
     trainer = Trainer(config_from_flags(), log=cli.log)
     stats = trainer.train()

@@ -129,6 +129,12 @@ def segments_of(order: tf.Tensor, num_segments: int) -> tf.Tensor:
     return tf.minimum(tf.cast(tf.floor(order * num_segments), tf.int32), num_segments - 1)
 
 
+def step_for(cfg, aabb) -> float:
+    """The marching step in world units of a RenderConfig: --render_step, or the box
+    diagonal / 1024 (-1)."""
+    return cfg.render_step if cfg.render_step > 0 else auto_step(aabb)
+
+
 def auto_step(aabb, divisions: int = 1024) -> float:
     """nerfacc's render step: the box diagonal / divisions."""
     lo, hi = aabb[0], aabb[1]

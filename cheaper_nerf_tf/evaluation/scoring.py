@@ -1,9 +1,5 @@
-"""Whole images from a trained run: render a pose in chunks of rays, score a split.
-
-These functions see the run only through a compiled chunk renderer
-`render_fn(origins [C, 3], directions [C, 3], viewdirs [C, 3]) -> {rgb [C, 3], depth,
-disp, acc [C], points [], kept []}` and the Scene, so they work for any method.
-"""
+"""Score a split: render each of its views with a run's renderer, compare with the
+photographs (PSNR, SSIM, LPIPS), write metrics.json and the rendered PNGs."""
 
 from __future__ import annotations
 
@@ -13,59 +9,11 @@ import time
 from typing import Callable, Dict, Optional, Sequence
 
 import numpy as np
-import tensorflow as tf
 
-from cheaper_nerf_tf import metrics, rays, summaries
-from cheaper_nerf_tf.datasets import Scene
+from cheaper_nerf_tf.data import Scene
 from cheaper_nerf_tf.errors import UserError
-
-RenderFn = Callable[..., Dict[str, tf.Tensor]]
-
-
-def to_uint8(img: np.ndarray) -> np.ndarray:
-    return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-
-
-def depth_image(depth: np.ndarray, near: float, far: float) -> np.ndarray:
-    """Depth mapped to [0, 1] between the scene's near and far bounds, for viewing."""
-    return np.clip((depth - near) / max(far - near, 1e-6), 0.0, 1.0)
-
-
-def render_pose(render_fn: RenderFn, scene: Scene, chunk: int,
-                c2w: np.ndarray) -> Dict[str, np.ndarray]:
-    """Render one whole image from a camera-to-world pose [4, 4], in chunks of rays.
-
-    Returns rgb [H, W, 3], depth, disp, acc [H, W], and points / kept (totals).
-    """
-    s = scene
-    o, d = rays.image_rays(s.height, s.width, s.focal, c2w)
-    o, d = tf.reshape(o, [-1, 3]), tf.reshape(d, [-1, 3])
-    v = tf.math.l2_normalize(d, -1)
-    if s.ndc:
-        o, d = rays.ndc_rays(s.height, s.width, s.focal, 1.0, o, d)
-    parts: Dict[str, list] = {}
-    for i in range(0, int(o.shape[0]), chunk):
-        res = render_fn(o[i:i + chunk], d[i:i + chunk], v[i:i + chunk])
-        for k, val in res.items():
-            parts.setdefault(k, []).append(val.numpy())
-    out = {k: np.concatenate(parts[k]).reshape(s.height, s.width, -1).squeeze(-1)
-           for k in ("depth", "disp", "acc")}
-    out["rgb"] = np.concatenate(parts["rgb"]).reshape(s.height, s.width, 3)
-    out["points"] = int(sum(parts["points"]))
-    out["kept"] = int(sum(parts["kept"]))
-    return out
-
-
-def log_heldout_view(writer, step: int, render: Callable[[np.ndarray], Dict], scene: Scene,
-                     depth01: Callable[[np.ndarray], np.ndarray]) -> None:
-    """TensorBoard's held-out image: the first val view (test where there is none),
-    rendered by render(c2w), beside its target, with depth01(depth) and the PSNR."""
-    split = "val" if len(scene.splits.get("val", [])) else "test"
-    idx = scene.splits[split][0]
-    out = render(scene.poses[idx])
-    target = scene.images[idx]
-    summaries.write_images(writer, step, out, target, depth01(out["depth"]),
-                           metrics.psnr(np.clip(out["rgb"], 0, 1), target))
+from cheaper_nerf_tf.evaluation import metrics
+from cheaper_nerf_tf.rendering.images import depth_image, to_uint8
 
 
 def evaluate(render: Callable[[np.ndarray], Dict], scene: Scene, run_dir: str, step: int,

@@ -1,6 +1,6 @@
 """Export the trained density as a coloured mesh: <run_dir>/mesh.ply (make mesh).
 
-    python -m cheaper_nerf_tf.export_mesh --flagfile=experiments/configs/lego.flags \
+    python -m cheaper_nerf_tf.cli.mesh --flagfile=experiments/configs/lego.flags \
         --mesh_resolution=256 --mesh_threshold=25
 """
 
@@ -10,9 +10,9 @@ import time
 from absl import flags
 
 from cheaper_nerf_tf import cli
+from cheaper_nerf_tf.cli.flags import config_from_flags, define_flags
 from cheaper_nerf_tf.config import check_range
-from cheaper_nerf_tf.errors import ConfigError, UserError
-from cheaper_nerf_tf.flags import config_from_flags, define_flags
+from cheaper_nerf_tf.errors import ConfigError
 
 define_flags()
 flags.DEFINE_integer("mesh_resolution", 256, "Grid vertices per axis over the scene box.")
@@ -22,30 +22,27 @@ flags.DEFINE_string("mesh_threshold", "auto",
 
 
 def main(argv):
-    from cheaper_nerf_tf import mesh
-    from cheaper_nerf_tf.train_lib import Trainer
+    from cheaper_nerf_tf.export import mesh
+    from cheaper_nerf_tf.training.run import load_run
 
     res, threshold_flag = flags.FLAGS.mesh_resolution, flags.FLAGS.mesh_threshold
     check_range("mesh_resolution", res, "[8, 1024]")
     threshold = mesh.parse_threshold(threshold_flag)
-    trainer = Trainer(config_from_flags(), log=cli.log)
-    if not trainer.restore():
-        raise UserError(f"no checkpoint in {trainer.run_dir}/checkpoints: train first "
-                        "(make train with the same SCENE and METHOD), or set --run_dir")
-    if trainer.aabb is None:
-        raise ConfigError(f"{trainer.scene.name} has no scene box to mesh: pass "
+    run = load_run(config_from_flags(), log=cli.log)
+    if run.aabb is None:
+        raise ConfigError(f"{run.scene.name} has no scene box to mesh: pass "
                           "--aabb=xmin,ymin,zmin,xmax,ymax,zmax")
-    field = trainer.fine if trainer.fine is not None else trainer.coarse
+    field = run.fine if run.fine is not None else run.coarse
     t0 = time.perf_counter()
     if threshold is None:
-        threshold = mesh.auto_threshold(field, trainer.aabb)
+        threshold = mesh.auto_threshold(field, run.aabb)
         cli.log(f"--mesh_threshold=auto: sigma = {threshold:.4g}")
-    m = mesh.extract_mesh(field, trainer.aabb, resolution=res, threshold=threshold,
-                          chunk=max(trainer.cfg.render.chunk * 16, 4096))
-    path = os.path.join(trainer.run_dir, "mesh.ply")
-    mesh.write_ply(m, path, comment=f"cheaper-nerf-tf step {trainer.step_value} "
+    m = mesh.extract_mesh(field, run.aabb, resolution=res, threshold=threshold,
+                          chunk=max(run.cfg.render.chunk * 16, 4096))
+    path = os.path.join(run.run_dir, "mesh.ply")
+    mesh.write_ply(m, path, comment=f"cheaper-nerf-tf step {run.step_value} "
                    f"sigma={threshold:g} res={res}")
-    space = " (NDC coordinates)" if trainer.scene.ndc else ""
+    space = " (NDC coordinates)" if run.scene.ndc else ""
     cli.log(f"{len(m.vertices)} vertices, {len(m.faces)} faces at sigma = {threshold:g} "
             f"({res}^3 grid, {time.perf_counter() - t0:.0f} s){space} -> {path}")
 

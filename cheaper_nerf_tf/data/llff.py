@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 
-from cheaper_nerf_tf.datasets.base import (
+from cheaper_nerf_tf.data.base import (
     Scene,
     composite,
     read_image,

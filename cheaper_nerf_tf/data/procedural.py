@@ -20,7 +20,7 @@ from typing import Dict, Sequence, Tuple
 import numpy as np
 import tensorflow as tf
 
-from cheaper_nerf_tf import rays
+from cheaper_nerf_tf.rendering import rays
 
 GENERATOR_VERSION = 1
 CAMERA_ANGLE_X = 0.6911112070083618  # the NeRF synthetic scenes' field of view

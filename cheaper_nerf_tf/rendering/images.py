@@ -1,0 +1,52 @@
+"""Whole images from a chunk renderer: every pixel's ray of one camera pose, in chunks.
+
+These functions see a run only through its compiled chunk renderer
+`render_fn(origins [C, 3], directions [C, 3], viewdirs [C, 3]) -> {rgb [C, 3], depth,
+disp, acc [C], points [], kept []}` and a camera (anything with height, width, focal and
+ndc, such as a data.Scene), so they work for every method.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Dict
+
+import numpy as np
+import tensorflow as tf
+
+from cheaper_nerf_tf.rendering import rays
+
+RenderFn = Callable[..., Dict[str, tf.Tensor]]
+
+
+def to_uint8(img: np.ndarray) -> np.ndarray:
+    return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def depth_image(depth: np.ndarray, near: float, far: float) -> np.ndarray:
+    """Depth mapped to [0, 1] between the scene's near and far bounds, for viewing."""
+    return np.clip((depth - near) / max(far - near, 1e-6), 0.0, 1.0)
+
+
+def render_pose(render_fn: RenderFn, scene, chunk: int,
+                c2w: np.ndarray) -> Dict[str, np.ndarray]:
+    """Render one whole image from a camera-to-world pose [4, 4], in chunks of rays.
+
+    Returns rgb [H, W, 3], depth, disp, acc [H, W], and points / kept (totals).
+    """
+    s = scene
+    o, d = rays.image_rays(s.height, s.width, s.focal, c2w)
+    o, d = tf.reshape(o, [-1, 3]), tf.reshape(d, [-1, 3])
+    v = tf.math.l2_normalize(d, -1)
+    if s.ndc:
+        o, d = rays.ndc_rays(s.height, s.width, s.focal, 1.0, o, d)
+    parts: Dict[str, list] = {}
+    for i in range(0, int(o.shape[0]), chunk):
+        res = render_fn(o[i:i + chunk], d[i:i + chunk], v[i:i + chunk])
+        for k, val in res.items():
+            parts.setdefault(k, []).append(val.numpy())
+    out = {k: np.concatenate(parts[k]).reshape(s.height, s.width, -1).squeeze(-1)
+           for k in ("depth", "disp", "acc")}
+    out["rgb"] = np.concatenate(parts["rgb"]).reshape(s.height, s.width, 3)
+    out["points"] = int(sum(parts["points"]))
+    out["kept"] = int(sum(parts["kept"]))
+    return out

@@ -1,0 +1,140 @@
+"""What the training loop does around its steps, one hook each, on its own schedule.
+
+The loop (Trainer._train) runs a compiled step, then the hooks in order. A hook whose
+`in_step` is true is part of the step's cost (its time counts as training time: the grid
+refresh, the precision switch); the others run after the step's time is taken, and only
+after a finite step (summaries, stage health, held-out images, checkpoints). nerfstudio's
+training callbacks are the model.
+
+    hook.after_step(info)   after every step; info: StepInfo
+    hook.end(info)          once, when the loop stops (info of the last step, or None)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable, Dict, List, Optional
+
+from cheaper_nerf_tf.training import summaries
+
+
+@dataclasses.dataclass
+class StepInfo:
+    """One finished step as the hooks see it.
+
+    step: the global step after it; out: its statistics (floats), which in-step hooks
+    may add to; last: the step the loop trains to; time_up: the time limit was reached
+    with it; seconds_left: training time left under a time limit (None without one);
+    finite: the step was applied (loss and gradients finite).
+    """
+
+    step: int
+    out: Dict[str, float]
+    last: int
+    time_up: bool = False
+    seconds_left: Optional[float] = None
+    finite: bool = True
+
+
+class Hook:
+    in_step = False
+
+    def after_step(self, info: StepInfo) -> None:
+        pass
+
+    def end(self, info: Optional[StepInfo]) -> None:
+        pass
+
+
+class GridRefresh(Hook):
+    """cheaper_occ: refresh the occupancy grid when its schedule says so (grid.due)."""
+
+    in_step = True
+
+    def __init__(self, schedule):
+        self.schedule = schedule
+
+    def after_step(self, info: StepInfo) -> None:
+        if self.schedule.due(info.step):
+            self.schedule.refresh(info.step)
+        info.out["occupied_fraction"] = self.schedule.occupied_fraction
+
+
+class WarmupPrecision(Hook):
+    """Under --precision=auto, cheaper_occ's unpruned warm-up steps may train in
+    bfloat16 (precision.py): at the grid's first refresh the MLPs go back to the run's
+    policy and retrace() makes the step anew in it."""
+
+    in_step = True
+
+    def __init__(self, policy, warmup: int, retrace: Callable[[], None]):
+        self.policy, self.warmup, self.retrace = policy, warmup, retrace
+
+    def after_step(self, info: StepInfo) -> None:
+        if self.policy.warm and info.step >= self.warmup:  # the grid prunes from here
+            self.policy.set(False)
+            self.retrace()
+
+
+class StageHealth(Hook):
+    """summaries.StepHealth's watch on each finite step (dead or stalled stages)."""
+
+    def __init__(self, health):
+        self.health = health
+
+    def after_step(self, info: StepInfo) -> None:
+        self.health.watch(info.step, info.out)
+
+
+class Progress(Hook):
+    """A progress line and the train/ scalars every log_every steps, at the last step and
+    when the time is up; `stats` keeps the last window's means."""
+
+    def __init__(self, writer, every: int, line: Callable[..., Dict[str, float]]):
+        self.writer, self.every, self.line = writer, every, line
+        self.window: List[Dict[str, float]] = []
+        self.steps = 0
+        self.t0 = time.perf_counter()
+        self.stats: Dict[str, float] = {}
+
+    def after_step(self, info: StepInfo) -> None:
+        self.window.append(info.out)
+        if info.step % self.every == 0 or info.step == info.last or info.time_up:
+            self.stats = self.line(self.writer, info.step, self.window, self.t0,
+                                   self.steps, info.seconds_left)
+            self.window, self.steps, self.t0 = [], 0, time.perf_counter()
+
+    def count(self) -> None:
+        """One more step in the window, finite or not (seconds per step count them all)."""
+        self.steps += 1
+
+
+class HeldoutImages(Hook):
+    """The held-out view in TensorBoard every `every` steps (0: never)."""
+
+    def __init__(self, writer, every: int, render, scene, depth01):
+        self.writer, self.every = writer, every
+        self.render, self.scene, self.depth01 = render, scene, depth01
+
+    def after_step(self, info: StepInfo) -> None:
+        if self.every and info.step % self.every == 0:
+            summaries.log_heldout_view(self.writer, info.step, self.render, self.scene,
+                                       self.depth01)
+
+
+class Checkpoints(Hook):
+    """A checkpoint every `every` steps (0: only at the end), and one at the end unless
+    the last step was just saved or the run ended on non-finite steps."""
+
+    def __init__(self, every: int, save: Callable[[], Optional[str]], step: Callable[[], int]):
+        self.every, self.save, self.step = every, save, step
+        self.last_finite = True
+
+    def after_step(self, info: StepInfo) -> None:
+        if self.every and info.step % self.every == 0:
+            self.save()
+
+    def end(self, info: Optional[StepInfo]) -> None:
+        if self.last_finite and (not self.every or self.step() % self.every):
+            self.save()

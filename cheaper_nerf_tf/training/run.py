@@ -1,0 +1,169 @@
+"""A run's model side: what rendering, evaluation and export need, without an optimizer.
+
+    load_run(config) -> Run    the fields and grid of a run folder's newest readable
+                               checkpoint (one-line error when there is none)
+
+A Run resolves the config (--precision=auto), loads the scene, builds the fields, the
+occupancy grid and the step counter, and restores them from <run_dir>/checkpoints; it
+renders whole images and scores splits. The Trainer (trainer.py) is a Run that also owns
+an optimizer, the run folder's lock and the training loop.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Callable, Dict, List, Optional, Sequence
+
+import keras
+import numpy as np
+import tensorflow as tf
+
+from cheaper_nerf_tf.config import Config
+from cheaper_nerf_tf.data import Scene, load_scene
+from cheaper_nerf_tf.errors import CheckpointError, ConfigError, UserError
+from cheaper_nerf_tf.evaluation import scoring
+from cheaper_nerf_tf.fields.nerf import NeRFField
+from cheaper_nerf_tf.rendering import images
+from cheaper_nerf_tf.training import checkpoints, devices, precision, rundir, train_step
+from cheaper_nerf_tf.training.builders import build_field, build_grid, scene_box
+
+Logger = Callable[[str], None]
+
+
+def default_run_dir(cfg: Config) -> str:
+    return rundir.default_run_dir(cfg.data.scene, cfg.render.method)
+
+
+class Run:
+    """The scene, fields, grid and step of one run folder, and their checkpoints."""
+
+    def __init__(self, config: Config, scene: Optional[Scene] = None, log: Logger = print):
+        self.cfg = config.validate()
+        self.log = log
+        self.precision_choice = ""
+        self.warm_policy = None  # the MLPs' policy until the grid's first refresh, if another
+        if self.cfg.train.precision == "auto":
+            policy, why = precision.resolve(self.cfg)
+            self.warm_policy = precision.warmup_policy(self.cfg, policy)
+            self.cfg = self.cfg.replace(train={"precision": policy})
+            self.precision_choice = f"--precision=auto: {policy} ({why})"
+            if self.warm_policy:
+                self.precision_choice += (f"; its {self.cfg.render.occ_warmup} warm-up steps "
+                                          f"(nothing pruned yet) in {self.warm_policy}")
+            log(self.precision_choice)
+        self.run_dir = self.cfg.train.run_dir or default_run_dir(self.cfg)
+        self.scene = scene if scene is not None else load_scene(self.cfg.data)
+        self.strategy = devices.make_strategy(self.cfg.train.strategy)
+        self.is_chief = devices.is_chief(self.strategy)
+        self.background = tf.constant(self.scene.background, tf.float32)
+        self.near, self.far = float(self.scene.near), float(self.scene.far)
+        r = self.cfg.render
+        self.aabb = scene_box(self.cfg, self.scene)
+        if (r.use_grid or r.clips_rays) and self.aabb is None:
+            why = f"--method={r.method}" if r.use_grid else f"--ray_clip={r.ray_clip}"
+            raise ConfigError(f"{why} needs the scene's bounding box and {self.scene.name} has "
+                              "none: pass --aabb=xmin,ymin,zmin,xmax,ymax,zmax")
+        # one seed fixes the weight initialisation too (ray batches and samples are
+        # stateless functions of the seed and the step)
+        keras.utils.set_random_seed(self.cfg.train.seed)
+        with self.strategy.scope():
+            policy = self.cfg.train.precision
+            self.coarse = build_field(self.cfg, "coarse", policy)
+            self.fine = (build_field(self.cfg, "fine", policy)
+                         if self.cfg.render.n_importance > 0 else None)
+            self.step = tf.Variable(0, dtype=tf.int64, trainable=False, name="step")
+            self.grid = build_grid(self.cfg, self.scene, self.aabb) if r.use_grid else None
+        self.checkpoints = self._checkpoint_store()
+        self.policy = precision.PolicySwitch(self.fields, self.warm_policy,
+                                             self.cfg.train.precision)
+        self._render_fn = None
+
+    def _checkpoint_objects(self) -> Dict[str, object]:
+        """What a checkpoint holds; the names are the checkpoint's variable paths, which a
+        run trained by an older version must still find (tests/test_layout.py)."""
+        objects = {"step": self.step, "coarse": self.coarse}
+        if self.fine is not None:
+            objects["fine"] = self.fine
+        if self.grid is not None:
+            objects["grid"] = self.grid
+        return objects
+
+    def _checkpoint_store(self) -> checkpoints.CheckpointStore:
+        ckpt_dir = os.path.join(self.run_dir, "checkpoints")
+        if not self.is_chief:  # workers write to a throwaway folder (TF's convention)
+            ckpt_dir = os.path.join(self.run_dir, f"worker_tmp_{devices.task_id()}")
+        return checkpoints.CheckpointStore(tf.train.Checkpoint(**self._checkpoint_objects()),
+                                           ckpt_dir, self.cfg.train.keep_checkpoints, self.log)
+
+    # --- state ---------------------------------------------------------------------------
+    @property
+    def fields(self) -> List[NeRFField]:
+        return [f for f in (self.coarse, self.fine) if f is not None]
+
+    @property
+    def step_value(self) -> int:
+        """The global step as a Python int (also for a MirroredVariable)."""
+        return int(self.step.numpy())
+
+    @property
+    def trainable_variables(self):
+        return [v for f in self.fields for v in f.trainable_variables]
+
+    @property
+    def context(self) -> train_step.RenderContext:
+        return train_step.RenderContext(self.near, self.far, self.background, self.aabb,
+                                        self.grid)
+
+    def restore(self) -> int:
+        """Restore the newest readable checkpoint if there is one; returns the step."""
+        if self.checkpoints.recorded():
+            rundir.check_settings(self.run_dir, self.cfg.to_dict(), self.log)
+        try:
+            path = self.checkpoints.restore()
+        except (ValueError, AssertionError) as e:  # settings the config.json check missed
+            raise CheckpointError(
+                f"the checkpoint in {self.checkpoints.directory} does not fit this model "
+                f"({checkpoints.first_line(e)}): pass the flags it was trained with, or "
+                "another --run_dir") from None
+        if path:
+            self.log(f"resumed from {path} at step {self.step_value}")
+        return self.step_value
+
+    # --- rendering and evaluation --------------------------------------------------------
+    def make_render_fn(self) -> Callable:
+        return train_step.make_render_fn(self.cfg, self.coarse, self.fine, self.context)
+
+    def render_pose(self, c2w: np.ndarray) -> Dict[str, np.ndarray]:
+        """One whole image from pose c2w [4, 4]: see images.render_pose."""
+        if self._render_fn is None:
+            self._render_fn = self.make_render_fn()
+        with self.policy.using(False):  # traced (once) in the run's policy
+            return images.render_pose(self._render_fn, self.scene, self.cfg.render.chunk, c2w)
+
+    def depth_image(self, depth: np.ndarray) -> np.ndarray:
+        return images.depth_image(depth, self.near, self.far)
+
+    def evaluate(self, split: str = "test", out_dir: Optional[str] = None,
+                 max_images: int = 0, with_lpips: bool = True, write: bool = True,
+                 indices: Optional[Sequence[int]] = None, nets=("vgg", "alex")) -> Dict:
+        """Render and score a split: see scoring.evaluate."""
+        return scoring.evaluate(self.render_pose, self.scene, self.run_dir, self.step_value,
+                                split=split, out_dir=out_dir, max_images=max_images,
+                                with_lpips=with_lpips, write=write, indices=indices,
+                                nets=nets)
+
+    def grid_density(self, points: tf.Tensor) -> tf.Tensor:
+        """sigma [N] at points [N, 3]: the largest over the fields (each stage is pruned
+        by the same grid, so a cell is kept where any field sees matter)."""
+        sigmas = [f.density(points) for f in self.fields]
+        return sigmas[0] if len(sigmas) == 1 else tf.reduce_max(tf.stack(sigmas), 0)
+
+
+def load_run(config: Config, log: Logger = print) -> Run:
+    """The run of config's run folder at its newest readable checkpoint (no optimizer, no
+    lock: evaluating or rendering beside a training process is safe)."""
+    run = Run(config, log=log)
+    if not run.restore():
+        raise UserError(f"no checkpoint in {run.checkpoints.directory}: train first (make "
+                        "train with the same SCENE and METHOD), or set --run_dir")
+    return run

@@ -1,0 +1,227 @@
+"""Trainer: a Run (run.py: scene, fields, grid, checkpoints) that trains.
+
+It adds the optimizer, the run folder's one-writer lock (runlock.py) and the loop: the
+compiled step (train_step.py) and, around it, the hooks (hooks.py) for the grid refresh,
+the warm-up's precision switch, progress and summaries, the stage health, held-out
+images and checkpoints. The training rays come from data/batching.py.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable, Dict, List, Optional
+
+import tensorflow as tf
+
+from cheaper_nerf_tf.config import Config
+from cheaper_nerf_tf.data import Scene, batching
+from cheaper_nerf_tf.rendering import occupancy
+from cheaper_nerf_tf.training import checkpoints, devices, hooks, rundir, summaries, train_step
+from cheaper_nerf_tf.training.builders import make_optimizer
+from cheaper_nerf_tf.training.run import Logger, Run, default_run_dir  # noqa: F401
+from cheaper_nerf_tf.training.runlock import RunLock
+
+
+class Trainer(Run):
+    """Owns a run: a Run plus its optimizer, lock and training loop."""
+
+    def __init__(self, config: Config, scene: Optional[Scene] = None, log: Logger = print):
+        super().__init__(config, scene, log)
+        with self.strategy.scope():
+            self.optimizer = make_optimizer(self.cfg)
+            self.optimizer.build(self.trainable_variables)
+        self.checkpoints = self._checkpoint_store()  # now with the optimizer's state
+        self.lock = RunLock(self.run_dir, log)
+        self._train_step = None
+        self._step_warm = False  # _train_step was made for the warm-up's policy
+        r = self.cfg.render
+        self.grid_schedule = (None if self.grid is None else occupancy.GridSchedule(
+            self.grid, self.grid_density, warmup=r.occ_warmup, every=r.occ_update_every,
+            fraction=r.occ_update_fraction, seed=self.cfg.train.seed))
+        self._fresh_done = False
+        self._announced = False
+        self._batcher = None
+        self._writer = None
+        self.step_times: List[float] = []
+        self.health = summaries.StepHealth(
+            [s for s in ("coarse", "fine") if s == "coarse" or self.fine is not None],
+            patience=self.cfg.train.stall_steps, max_bad=self.cfg.train.max_bad_steps,
+            use_mask=self.cfg.render.use_mask, has_grid=self.grid is not None, log=log)
+
+    def _checkpoint_objects(self):
+        objects = super()._checkpoint_objects()
+        if hasattr(self, "optimizer"):
+            objects["optimizer"] = self.optimizer
+        return objects
+
+    # --- state ---------------------------------------------------------------------------
+    def restore(self) -> int:
+        step = super().restore()
+        if step and self.grid_schedule is not None:
+            self.grid_schedule.forget()
+        return step
+
+    def save(self) -> Optional[str]:
+        if not all(bool(tf.reduce_all(tf.math.is_finite(v))) for v in self.trainable_variables):
+            self.log("not saving a checkpoint: the weights hold NaN/Inf")
+            return None
+        return self.checkpoints.save(self.step_value)
+
+    def write_config(self) -> None:
+        """The resolved config (plus device and scene) as <run_dir>/config.json."""
+        resolved = self.cfg.to_dict()
+        resolved["device"] = devices.describe()
+        if self.precision_choice:
+            resolved["precision_choice"] = self.precision_choice
+        resolved["scene_summary"] = self.scene.summary()
+        rundir.write_config(self.run_dir, resolved)
+
+    def start_fresh(self) -> None:
+        """--fresh: move the run's checkpoints aside (never deleted) and start at step 0."""
+        moved = self.checkpoints.move_aside()
+        if moved:
+            self.log(f"--fresh: moved the old checkpoints to {moved}; training from step 0")
+
+    def make_train_step(self) -> Callable:
+        return train_step.make_train_step(self.cfg, self.coarse, self.fine, self.optimizer,
+                                          self.step, self.context, self.strategy)
+
+    @property
+    def grid_points(self) -> int:
+        """Density evaluations spent on grid refreshes in this process."""
+        return 0 if self.grid_schedule is None else self.grid_schedule.points
+
+    # --- training ------------------------------------------------------------------------
+    def train(self, until: Optional[int] = None,
+              max_seconds: Optional[float] = None) -> Dict[str, float]:
+        """Train until step `until` (default cfg.train.max_steps), or until this call has
+        spent max_seconds of training time (the step that crosses it is finished), resuming
+        from the newest readable checkpoint; the chief holds the run directory's lock.
+
+        Returns the last logged statistics plus steps_run, train_seconds (time in data and
+        train steps only: no logging, images or checkpoints), seconds (wall time),
+        bad_steps, all_masked_steps and stage_warnings. Per-step times are appended to
+        self.step_times.
+        """
+        if not self.is_chief:
+            return self._train(until, max_seconds)
+        with self.lock:
+            return self._train(until, max_seconds)
+
+    def _hooks(self, writer) -> List[hooks.Hook]:
+        """The loop's hooks, in the order they run after a step."""
+        t, out = self.cfg.train, []
+        if self.grid_schedule is not None:
+            out.append(hooks.GridRefresh(self.grid_schedule))
+        if self.policy.warm_policy is not None:
+            out.append(hooks.WarmupPrecision(self.policy, self.cfg.render.occ_warmup,
+                                             self._retrace))
+        out += [hooks.StageHealth(self.health),
+                hooks.Progress(writer, t.log_every, self._log_window),
+                hooks.HeldoutImages(writer, t.image_every, self.render_pose, self.scene,
+                                    self.depth_image),
+                hooks.Checkpoints(t.ckpt_every, self.save, lambda: self.step_value)]
+        return out
+
+    def _retrace(self) -> None:
+        self._train_step, self._step_warm = self.make_train_step(), self.policy.warm
+
+    def _train(self, until: Optional[int], max_seconds: Optional[float]) -> Dict[str, float]:
+        t = self.cfg.train
+        end = t.max_steps if until is None else min(until, t.max_steps)
+        if t.fresh and not self._fresh_done:
+            self.start_fresh()
+        self._fresh_done = True
+        start = self.restore() if self.step_value == 0 else self.step_value
+        t_grid = time.perf_counter()
+        if self.grid_schedule is not None:
+            # a run stopped between its step and that step's refresh: the refresh counts as
+            # training time
+            self.grid_schedule.catch_up(start)
+        train_seconds = time.perf_counter() - t_grid
+        self.write_config()
+        if start >= end:
+            self.log(f"already at step {start} >= {end}: nothing to train")
+            return {"steps_run": 0, "seconds": 0.0, "train_seconds": 0.0}
+        if not self._announced:
+            self._announced = True
+            self.log(f"{self.scene.summary()}; method {self.cfg.render.method}; "
+                     f"{devices.describe()}")
+        dataset = batching.train_dataset(self._batcher_for, self.strategy,
+                                         t.batch_size, start, end)
+        # under auto, cheaper_occ's unpruned warm-up steps may run in bfloat16 (precision.py)
+        warm = self.policy.warm_policy is not None and start < self.cfg.render.occ_warmup
+        if self._writer is None:
+            self._writer = (tf.summary.create_file_writer(self.run_dir) if self.is_chief
+                            else tf.summary.create_noop_writer())
+        writer = self._writer
+        loop_hooks = self._hooks(writer)
+        in_step = [h for h in loop_hooks if h.in_step]
+        after = [h for h in loop_hooks if not h.in_step]
+        progress = next(h for h in loop_hooks if isinstance(h, hooks.Progress))
+        saver = next(h for h in loop_hooks if isinstance(h, hooks.Checkpoints))
+        info: Optional[hooks.StepInfo] = None
+        bad_run = 0
+        t_begin = time.perf_counter()
+        batches = iter(dataset)
+        with checkpoints.SaveOnInterrupt(self.save, lambda: self.step_value,
+                                         self.log), self.policy.using(warm):
+            if self._train_step is None or self._step_warm != self.policy.warm:
+                self._retrace()
+            while True:
+                t0 = time.perf_counter()
+                try:
+                    batch = next(batches)
+                except StopIteration:
+                    break
+                out = {k: float(v) for k, v in self._train_step(batch).items()}
+                info = hooks.StepInfo(self.step_value, out, end, finite=out["finite"] >= 1)
+                for h in in_step:  # part of the step's cost
+                    h.after_step(info)
+                dt = time.perf_counter() - t0
+                train_seconds += dt
+                self.step_times.append(dt)
+                progress.count()
+                if not info.finite:
+                    bad_run = self.health.bad_step(writer, info.step, bad_run + 1,
+                                                   self.run_dir)
+                    continue
+                bad_run = 0
+                info.time_up = max_seconds is not None and train_seconds >= max_seconds
+                info.seconds_left = (None if max_seconds is None
+                                     else max(max_seconds - train_seconds, 0))
+                for h in after:
+                    h.after_step(info)
+                if info.time_up:
+                    break
+            saver.last_finite = bad_run == 0
+            for h in loop_hooks:
+                h.end(info)
+        writer.flush()
+        stats = dict(progress.stats)
+        stats.update(steps_run=self.step_value - start, train_seconds=train_seconds,
+                     seconds=time.perf_counter() - t_begin, grid_points=self.grid_points,
+                     **self.health.counters())
+        return stats
+
+    def _batcher_for(self, batch_size: int) -> batching.RayBatcher:
+        """The training-ray batcher of batch_size rays (cached: it holds the images)."""
+        if self._batcher is None or self._batcher.batch_size != batch_size:
+            self._batcher = batching.scene_batcher(self.scene, self.cfg.train, batch_size)
+        return self._batcher
+
+    def _log_window(self, writer, step, window, t_start, n_steps,
+                    seconds_left: Optional[float] = None) -> Dict[str, float]:
+        t = self.cfg.train
+        sec_per_step = max(time.perf_counter() - t_start, 1e-9) / max(n_steps, 1)
+        mean = summaries.window_means(window)
+        lr = float(self.optimizer.learning_rate)
+        summaries.write_scalars(writer, step, mean, {
+            "lr": lr, "seconds_per_step": sec_per_step,
+            "rays_per_second": t.batch_size / sec_per_step, **self.health.counters()})
+        if mean:
+            self.log(summaries.progress_line(step, t.max_steps, mean, sec_per_step,
+                                             self.cfg.render.use_mask, self.grid is not None,
+                                             seconds_left))
+        mean.update(seconds_per_step=sec_per_step, lr=lr)
+        return mean

@@ -1,0 +1,81 @@
+"""experiments/results/README.md: every results folder with its date, commit, command,
+the machine's speed that day and its headline, written from the folders' benchmark.json.
+
+    python -m experiments.bench.index
+
+The date and commit are those of the commit that added the folder (git log); the
+machine-speed index is vanilla NeRF's median seconds per step where the run has vanilla
+(shared machines drift: compare runs only through ratios made inside one run).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from typing import Dict, List
+
+from experiments.bench.configs import ROOT
+
+RESULTS = os.path.join(ROOT, "experiments", "results")
+# folders whose question a later run answers better: folder -> what to read instead
+SUPERSEDED = {
+    "lego-budget": "lego-budget-warmup-bf16 (same 15-minute budget; newer defaults)",
+    "lego-budget-warmup": "lego-budget-warmup-bf16",
+    "lego-budget-warmup-5m": "lego-budget-warmup-bf16-5m",
+    "lego": "the budget runs (made before the learning rate decayed over the run)",
+    "lego-mixed_bfloat16": "docs/precision.md (the encoding has since moved to float32)",
+}
+
+
+def added_in(folder: str) -> str:
+    """'<short commit> <date>' of the commit that added the folder, or '-'."""
+    out = subprocess.run(["git", "log", "--diff-filter=A", "--format=%h %ad", "--date=short",
+                          "--", folder], cwd=ROOT, capture_output=True, text=True).stdout
+    lines = out.strip().splitlines()
+    return lines[-1] if lines else "-"
+
+
+def headline(report: Dict) -> str:
+    """Each run's final test PSNR (and the views it was scored on)."""
+    views = len(report["config"].get("eval_indices", []))
+    parts = []
+    for r in report["runs"]:
+        final = r.get("final_views", r["final"])
+        n = final.get("num_images", views)
+        parts.append(f"{r['method']} {final['psnr']:.2f} dB")
+    return ", ".join(parts) + f" ({n} test views)"
+
+
+def rows() -> List[str]:
+    out = []
+    for name in sorted(os.listdir(RESULTS)):
+        path = os.path.join(RESULTS, name, "benchmark.json")
+        if not os.path.isfile(path):
+            continue
+        with open(path) as f:
+            report = json.load(f)
+        vanilla = next((r for r in report["runs"] if r["method"] == "vanilla"), None)
+        speed = "-" if vanilla is None else f"{vanilla['seconds_per_step']:.3f}"
+        note = f" **Superseded**: see {SUPERSEDED[name]}." if name in SUPERSEDED else ""
+        out.append(f"| [{name}]({name}/benchmark.md) | {added_in(os.path.join(RESULTS, name))} "
+                   f"| `{report['command']}` | {speed} | {headline(report)}.{note} |")
+    return out
+
+
+def main() -> None:
+    lines = ["# Results", "",
+             "Every folder here was written by `experiments/benchmark.py` (its benchmark.md "
+             "holds the figure, the tables and the exact command); this index is written by "
+             "`python -m experiments.bench.index`. Date and commit: the commit that added the "
+             "folder. Speed: vanilla NeRF's median seconds per step that day, a measure of how "
+             "fast the shared machine ran (compare runs only through ratios inside one run).",
+             "", "| folder | commit, date | command | vanilla s/step | headline |",
+             "|---|---|---|---|---|"] + rows()
+    with open(os.path.join(RESULTS, "README.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print(f"wrote {os.path.join(RESULTS, 'README.md')}")
+
+
+if __name__ == "__main__":
+    main()
