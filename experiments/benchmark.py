@@ -63,6 +63,9 @@ flags.DEFINE_bool("fresh", False, "Budget mode: move the old runs aside and star
 flags.DEFINE_integer("eval_images", 4, "Test images scored, evenly spaced over the split.")
 flags.DEFINE_integer("eval_stride", 0, "Score every Nth test image instead (all of them where "
                      "that leaves fewer than 25); 0: --eval_images.")
+flags.DEFINE_integer("final_stride", 8, "Budget mode: score each run's final state again on "
+                     "every Nth test view (all where that leaves fewer than 25): the quoted "
+                     "final quality (0: off; the intermediate points use --eval_images).")
 flags.DEFINE_bool("converge", False, "The convergence study: pool 1 (vanilla_occ) against pool "
                   "4 (cheaper_occ) on the paper's network, trained side by side until both "
                   "converge or --budget (default 90m) runs out; every 8th test view; "
@@ -113,7 +116,8 @@ def settings() -> Settings:
                     extra=tuple(FLAGS.extra), budget_seconds=seconds,
                     variants=tuple(parse_variant(v) for v in FLAGS.variant),
                     eval_ratio=CONVERGE_RATIO if FLAGS.converge else 0.0,
-                    eval_stride=FLAGS.eval_stride or (8 if FLAGS.converge else 0))
+                    eval_stride=FLAGS.eval_stride or (8 if FLAGS.converge else 0),
+                    final_stride=0 if FLAGS.converge or FLAGS.quick else FLAGS.final_stride)
 
 
 def raise_user(msg: str) -> None:

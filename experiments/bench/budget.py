@@ -209,6 +209,8 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
         settings.update(budget_seconds=s.budget_seconds, eval_times=times)
         if s.eval_stride:
             settings["eval_stride"] = s.eval_stride
+    if s.final_stride:
+        settings["final_stride"] = s.final_stride
     if s.variants:
         settings["variants"] = [[label, base, list(f)] for label, base, f in s.variants]
     progress = Progress(run_root, settings, methods, log)
@@ -257,12 +259,32 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
     for run in progress.runs.values():
         run["stop"] = run["stop"] or "budget"
     progress.save()
+    if s.final_stride:
+        score_final(trainers, progress, eval_positions(n_test, 0, s.final_stride), log)
     images = {m: np.load(os.path.join(trainers[m].run_dir, "last_view.npy")) for m in methods}
     return {"runs": [summarize(progress.runs[m], trainers[m]) for m in methods],
             "empty_psnr": empty_psnr(first, eval_pos), "eval_indices": eval_pos,
             "eval_times": times, "images": images,
             "target": first.images[first.splits["test"][eval_pos[0]]],
             "config": {m: trainers[m].cfg.to_dict() for m in methods}}
+
+
+def score_final(trainers: Dict, progress: Progress, positions: List[int],
+                log: Callable) -> None:
+    """Score each run's final state on the test views at positions (once per final step:
+    a resumed benchmark does not score it again) into run['final_views']."""
+    for m, trainer in trainers.items():
+        run = progress.runs[m]
+        if (run.get("final_views") or {}).get("step") == run["step"]:
+            continue
+        t0 = time.perf_counter()
+        res = trainer.evaluate("test", indices=positions, write=False, nets=("vgg",))
+        run["final_views"] = {"step": run["step"], "num_images": len(positions),
+                              **{k: res[k] for k in ("psnr", "ssim", "lpips_vgg")}}
+        log(f"[{m}] final state on {len(positions)} test views: PSNR {res['psnr']:.2f}, SSIM "
+            f"{res['ssim']:.4f}, LPIPS {res['lpips_vgg']:.4f} "
+            f"({time.perf_counter() - t0:.0f} s)")
+        progress.save()
 
 
 def empty_psnr(scene, positions) -> float:
@@ -291,6 +313,7 @@ def summarize(run: Dict, trainer) -> Dict:
            "kept_fraction": float(np.mean([r["kept_fraction"] for r in rounds] or [1.0])),
            "final": {k: run["curve"][-1][k] for k in ("psnr", "ssim", "lpips_vgg")},
            "converged": run["stop"] == "converged", "stop": run["stop"],
+           "final_views": run.get("final_views"),
            "seconds_estimated": run["seconds_estimated"],
            "rounds": run["rounds"]}
     out.update(run_summary(trainer))

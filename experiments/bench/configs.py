@@ -47,6 +47,9 @@ class Settings:
     # > 0: score every eval_stride-th test view (all of them where that leaves fewer than
     # 25); 0: eval_images views evenly spaced over the split
     eval_stride: int = 0
+    # > 0 (budget mode): score each run's final state again on every final_stride-th test
+    # view (all where that leaves fewer than 25), the figure quoted as its final quality
+    final_stride: int = 0
     # label -> (a method of METHODS, its own --flag=value overrides): --variant
     variants: Tuple[Tuple[str, str, Tuple[str, ...]], ...] = ()
 

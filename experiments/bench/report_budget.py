@@ -82,12 +82,16 @@ def write_markdown(out_dir: str, report: Dict) -> None:
                       f"{_s(q['vanilla_seconds'])}{saved}; at equal time "
                       f"({q['equal_seconds']:.0f} s) {delta}."]
         lines.append("")
-    lines += ["## Final quality", "",
+    views = next((r["final_views"]["num_images"] for r in runs if r.get("final_views")), None)
+    every = " (every 8th)" if views and views >= 25 else ""
+    on = (f"on {views} test views{every}; the curves use the {len(cfg['eval_indices'])} above"
+          if views else f"on the test images {cfg['eval_indices']}")
+    lines += ["## Final quality", "", f"Each run's final state, scored {on}.", "",
               "| method | stopped | steps | training s | PSNR | SSIM | LPIPS (VGG) | "
               "MLP points/step | s/step | grid refresh points/step | kept by mask | peak MB |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
-        f = r["final"]
+        f = r.get("final_views") or r["final"]
         stop = "converged" if r["converged"] else "budget"
         lines.append(f"| {r['method']} | {stop} | {r['steps']} | {r['train_seconds']:.0f} | "
                      f"{f['psnr']:.2f} | {f['ssim']:.4f} | {f['lpips_vgg']:.4f} | "
