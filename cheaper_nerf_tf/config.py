@@ -1,7 +1,11 @@
 """One typed configuration, built once from flags at the entry point.
 
-Library code takes these dataclasses (or plain arguments), never the parsed absl flags.
-Defaults follow the NeRF TensorFlow reference implementation where it has one.
+Every setting is declared once, here: its default, its help text (the flag's), its
+accepted range or choices, and whether it decides the variables a checkpoint holds. The
+absl flags (cli/flags.py), the range checks (Config.validate) and the resume check
+(training/checkpoints.py) are all generated from these declarations. Library code takes
+these dataclasses (or plain arguments), never the parsed flags. Defaults follow the NeRF
+TensorFlow reference implementation where it has one.
 """
 
 from __future__ import annotations
@@ -9,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from typing import Any, Optional, Tuple
+from typing import Any, Dict, Iterator, Optional, Tuple
 
 from cheaper_nerf_tf.errors import ConfigError
 
@@ -19,35 +23,70 @@ PRECISIONS = ("auto", "float32", "mixed_bfloat16", "mixed_float16")
 DENSITY_ACTIVATIONS = ("relu", "softplus")
 DATASET_TYPES = ("auto", "blender", "llff", "procedural")
 STRATEGIES = ("default", "mirrored", "multi_worker")
+# how a setting decides a checkpoint's variables (the `shapes` of setting()):
+#   always     its value fixes variables or shapes
+#   presence   only whether it is > 0 does (n_importance: a fine network or none)
+#   grid       as always, where either run has the occupancy grid (cheaper_occ)
+#   loss_scale as always, where either run is mixed_float16 (its loss scale is a variable)
+#   fine       as always, where both runs have a fine network (0 means the coarse size)
+SHAPE_RULES = ("always", "presence", "grid", "loss_scale", "fine")
+
+
+def setting(default, help: str, *, range: str = "", choices: Tuple[str, ...] = (),
+            shapes: str = "") -> Any:
+    """A config field with everything said about it: default, help text, the accepted
+    range as an interval ('[' and ']' include the end, '(' and ')' exclude it; inf: no
+    upper bound) or the allowed choices, and a SHAPE_RULES entry when it decides which
+    variables a checkpoint holds."""
+    if shapes and shapes not in SHAPE_RULES:
+        raise ValueError(f"shapes={shapes!r} is not one of {SHAPE_RULES}")
+    return dataclasses.field(default=default, metadata={
+        "help": help, "range": range, "choices": tuple(choices), "shapes": shapes})
 
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
-    scene: str = "embedded"
-    data_dir: str = ""  # empty: data/<layout>/<scene>, see datasets.default_data_dir
-    dataset_type: str = "auto"
-    white_bkgd: bool = True  # Blender only; LLFF scenes have no alpha
-    downscale: int = 1  # Blender: area-average factor (2 = the original half_res)
-    testskip: int = 1  # Blender: keep every testskip-th val/test frame
-    llff_factor: int = 8  # LLFF: read images_<factor>/
-    llffhold: int = 8  # LLFF: every llffhold-th image is held out for test
-    spherify: bool = False  # LLFF: 360-degree captures
-    ndc: bool = True  # LLFF: NDC rays for forward-facing scenes
-    procedural_size: int = 64  # the embedded scene's image side in pixels
+    scene: str = setting("embedded", "Scene name: embedded, a Blender scene (lego, drums, ...) "
+                         "or an LLFF scene (fern, flower, ...).")
+    data_dir: str = setting("", "Scene folder; default data/<layout>/<scene> "
+                            "(data.default_data_dir).")
+    dataset_type: str = setting("auto", "Scene layout; auto guesses from the name or the "
+                                "folder.", choices=DATASET_TYPES)
+    white_bkgd: bool = setting(True, "Blender: composite over white (else black); LLFF "
+                               "scenes have no alpha.")
+    downscale: int = setting(1, "Blender: area-downscale factor (2 = the original half_res).",
+                             range="[1, 64]")
+    testskip: int = setting(1, "Blender: keep every Nth val/test frame.", range="[1, 100000]")
+    llff_factor: int = setting(8, "LLFF: read images_<factor>/.", range="[1, 64]")
+    llffhold: int = setting(8, "LLFF: every Nth image is held out for test.",
+                            range="[1, 100000]")
+    spherify: bool = setting(False, "LLFF: a 360-degree capture.")
+    ndc: bool = setting(True, "LLFF: normalized device coordinates (forward-facing scenes).")
+    procedural_size: int = setting(64, "The embedded scene's image side in pixels.",
+                                   range="[4, 2048]")
 
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    netdepth: int = 8
-    netwidth: int = 256
-    netdepth_fine: int = 0  # 0: the coarse network's depth
-    netwidth_fine: int = 0  # 0: the coarse network's width
-    skips: Tuple[int, ...] = (4,)
-    multires: int = 10  # log2 of the max frequency for positions
-    multires_views: int = 4  # the same for view directions
-    use_viewdirs: bool = True
-    density_activation: str = "relu"
-    raw_noise_std: float = 0.0
+    netdepth: int = setting(8, "Layers of the coarse MLP.", range="[1, 64]", shapes="always")
+    netwidth: int = setting(256, "Units per layer of the coarse MLP.", range="[1, 8192]",
+                            shapes="always")
+    netdepth_fine: int = setting(0, "Layers of the fine MLP (0: as many as the coarse one).",
+                                 range="[0, 64]", shapes="fine")
+    netwidth_fine: int = setting(0, "Units per layer of the fine MLP (0: as many as the "
+                                 "coarse one).", range="[0, 8192]", shapes="fine")
+    skips: Tuple[int, ...] = setting((4,), "Layers followed by the input skip (each in "
+                                     "[0, 64]).", shapes="always")
+    multires: int = setting(10, "Positional-encoding frequencies of points (log2 of the "
+                            "highest).", range="[0, 24]", shapes="always")
+    multires_views: int = setting(4, "Positional-encoding frequencies of view directions.",
+                                  range="[0, 24]", shapes="always")
+    use_viewdirs: bool = setting(True, "Condition colour on the view direction.",
+                                 shapes="always")
+    density_activation: str = setting("relu", "Activation giving sigma >= 0.",
+                                      choices=DENSITY_ACTIVATIONS)
+    raw_noise_std: float = setting(0.0, "Noise on density logits in training.",
+                                   range="[0, 1000]")
 
     @property
     def fine_depth(self) -> int:
@@ -60,38 +99,53 @@ class ModelConfig:
 
 @dataclasses.dataclass(frozen=True)
 class RenderConfig:
-    method: str = "vanilla"
-    n_samples: int = 64
-    n_importance: int = 0
-    perturb: bool = True
-    lindisp: bool = False
-    chunk: int = 4096  # rays per forward pass when rendering whole images
-    pool_factor: int = 4  # Cheaper-NeRF: k consecutive samples are averaged into one
-    pool_coarse: bool = True
-    pool_fine: bool = True
-    mask_threshold: float = 0.0  # Cheaper-NeRF: keep samples with sigma > threshold
-    # cheaper_occ: Cheaper-NeRF plus an occupancy grid that prunes samples before the MLP
-    ray_clip: str = "auto"  # clip rays to the scene box: auto = for cheaper_occ only
-    aabb: Tuple[float, ...] = ()  # the box, xmin,ymin,zmin,xmax,ymax,zmax; () = the scene's
-    occ_resolution: int = 64  # cells per axis
-    occ_threshold: float = 0.01  # a cell is empty when its opacity estimate is below this
-    occ_decay: float = 0.95  # per-visit decay of a cell's estimate
-    occ_warmup: int = 200  # steps before the first refresh (nothing is pruned before it)
-    occ_update_every: int = 16  # steps between refreshes
-    occ_update_fraction: float = 0.0625  # random cells per refresh (and as many occupied)
-    # cheaper_occ, experimental: samples every render_step world units where the grid is
-    # occupied (packed.py); -1: the box diagonal / 1024 (nerfacc's choice); 0 (default):
-    # n_samples per ray, then pruned
-    render_step: float = 0.0
-    # cheaper_occ: MLP points per ray a training batch is kept within, by pooling more:
-    # marching, at every step; with n_samples, until the grid's first refresh (the
-    # warm-up, when nothing is pruned); -1: 16 when marching, none with n_samples (4 there
-    # leads for the first ~2 minutes on lego_100 and then falls behind); 0: no bound
-    points_per_ray: int = -1
-    early_stop: float = 1e-4  # stop a ray where transmittance falls below this (0: off)
-    # pieces a ray is marched in, checking transmittance between; 0: 4 when marching, 1
-    # with n_samples (its pruned rays keep ~2 points: 4 small MLP calls cost more)
-    march_segments: int = 0
+    method: str = setting("vanilla", "vanilla NeRF, Cheaper-NeRF, or Cheaper-NeRF with an "
+                          "occupancy grid.", choices=METHODS, shapes="always")
+    n_samples: int = setting(64, "Coarse samples per ray.", range="[1, 8192]")
+    n_importance: int = setting(0, "Extra fine samples (0: no fine MLP).", range="[0, 8192]",
+                                shapes="presence")
+    perturb: bool = setting(True, "Jitter stratified samples during training.")
+    lindisp: bool = setting(False, "Sample linearly in disparity.")
+    chunk: int = setting(4096, "Rays per forward pass when rendering images.",
+                         range="[1, 4194304]")
+    pool_factor: int = setting(4, "Cheaper-NeRF: consecutive samples averaged into one MLP "
+                               "point.", range="[1, 64]")
+    pool_coarse: bool = setting(True, "Cheaper-NeRF: pool the coarse samples.")
+    pool_fine: bool = setting(True, "Cheaper-NeRF: pool the fine samples.")
+    mask_threshold: float = setting(0.0, "Cheaper-NeRF: drop samples with sigma <= threshold "
+                                    "before compositing.", range="[0, 1e6]")
+    ray_clip: str = setting("auto", "Clip rays to the scene box (auto: for cheaper_occ only).",
+                            choices=RAY_CLIPS)
+    aabb: Tuple[float, ...] = setting((), "Scene box xmin,ymin,zmin,xmax,ymax,zmax (default: "
+                                      "the scene's own).")
+    occ_resolution: int = setting(64, "cheaper_occ: grid cells per axis.", range="[1, 512]",
+                                  shapes="grid")
+    occ_threshold: float = setting(0.01, "cheaper_occ: opacity (sigma * step) at or below "
+                                   "which a cell is empty.", range="[0, 1e6]")
+    occ_decay: float = setting(0.95, "cheaper_occ: per-visit decay of a cell's estimate.",
+                               range="(0, 1]")
+    occ_warmup: int = setting(200, "cheaper_occ: steps before the first refresh (nothing is "
+                              "pruned before it).", range="[0, inf)")
+    occ_update_every: int = setting(16, "cheaper_occ: steps between grid refreshes.",
+                                    range="[1, inf)")
+    occ_update_fraction: float = setting(0.0625, "cheaper_occ: random cells per refresh, as a "
+                                         "fraction of all (and as many occupied ones).",
+                                         range="(0, 1]")
+    render_step: float = setting(0.0, "cheaper_occ (experimental): world units between "
+                                 "samples, kept where the grid is occupied (marching.py; "
+                                 "-1: the box diagonal / 1024; 0: --n_samples per ray, "
+                                 "pruned).", range="[-1, 1000]")
+    points_per_ray: int = setting(-1, "cheaper_occ: bound on MLP points per ray in a training "
+                                  "batch, kept by pooling more than --pool_factor: marching, "
+                                  "at every step; with --n_samples, until the grid's first "
+                                  "refresh (-1: 16 when marching, none with --n_samples; "
+                                  "0: none).", range="[-1, 100000]")
+    early_stop: float = setting(1e-4, "cheaper_occ: stop rays whose transmittance is below "
+                                "this (0: off).", range="[0, 1)")
+    march_segments: int = setting(0, "cheaper_occ: pieces a ray is marched in for early "
+                                  "stopping (0: 4 when marching with --render_step, 1 with "
+                                  "--n_samples, whose pruned rays keep ~2 points).",
+                                  range="[0, 256]")
 
     def stage_pool_factor(self, stage: str) -> int:
         """The pool factor of one stage ('coarse' or 'fine'); 1 for vanilla."""
@@ -109,7 +163,7 @@ class RenderConfig:
         return self.method == "cheaper_occ"
 
     def marches(self, aabb) -> bool:
-        """Whether samples follow the grid (packed.march) instead of n_samples per ray."""
+        """Whether samples follow the grid (marching.march) instead of n_samples per ray."""
         return self.use_grid and self.render_step != 0 and aabb is not None
 
     def budget_per_ray(self, marching: bool) -> int:
@@ -127,30 +181,54 @@ class RenderConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    run_dir: str = ""  # empty: runs/<scene>-<method>
-    seed: int = 0
-    batch_size: int = 1024  # rays per step (N_rand)
-    max_steps: int = 1000
-    lrate: float = 5e-4
-    # lr = lrate * 0.1 ** (step / lrate_decay_steps); 0: 2.5 max_steps, NeRF's blender
-    # ratio (500k for 200k steps), so that a longer run decays over its own length
-    lrate_decay_steps: int = 0
-    precrop_iters: int = 0
-    precrop_frac: float = 0.5
-    log_every: int = 50
-    image_every: int = 250
-    ckpt_every: int = 250
-    keep_checkpoints: int = 3
-    precision: str = "auto"  # precision.py: mixed_bfloat16 where it pays, else float32
-    max_bad_steps: int = 20  # consecutive NaN/Inf steps before the run stops
-    strategy: str = "default"
-    eval_max_images: int = 0  # 0: the whole test split
-    fresh: bool = False  # start over: move the run's checkpoints aside first
-    stall_steps: int = 200  # warn when a stage has not learned for this many steps (0: off)
+    run_dir: str = setting("", "Run folder; default runs/<scene>-<method>.")
+    seed: int = setting(0, "Seed of every random choice.", range="[0, 2147483647]")
+    batch_size: int = setting(1024, "Rays per step (N_rand).", range="[1, 16777216]")
+    max_steps: int = setting(1000, "Train until this step.", range="[0, 1e9]")
+    lrate: float = setting(5e-4, "Adam learning rate.", range="(0, 1]")
+    lrate_decay_steps: int = setting(0, "lr = lrate * 0.1 ** (step / this) (0: 2.5 x "
+                                     "max_steps, NeRF's blender ratio, so that a longer run "
+                                     "decays over its own length).", range="[0, 1e12]")
+    precrop_iters: int = setting(0, "Steps trained on centre crops.", range="[0, inf)")
+    precrop_frac: float = setting(0.5, "Centre-crop fraction.", range="(0, 1]")
+    log_every: int = setting(50, "Steps between progress lines and summaries.",
+                             range="[1, inf)")
+    image_every: int = setting(250, "Steps between held-out images (0: off).",
+                               range="[0, inf)")
+    ckpt_every: int = setting(250, "Steps between checkpoints.", range="[0, inf)")
+    keep_checkpoints: int = setting(3, "Checkpoints kept.", range="[1, 1000]")
+    precision: str = setting("auto", "MLP precision; auto: mixed_bfloat16 where the chip has "
+                             "it and it pays (training/precision.py).", choices=PRECISIONS,
+                             shapes="loss_scale")
+    max_bad_steps: int = setting(20, "Consecutive NaN/Inf steps that stop the run.",
+                                 range="[1, inf)")
+    strategy: str = setting("default", "tf.distribute strategy.", choices=STRATEGIES)
+    eval_max_images: int = setting(0, "Images scored (0: all).", range="[0, inf)")
+    fresh: bool = setting(False, "Start the run over: move its checkpoints aside first "
+                          "(without it, a run resumes from its newest readable checkpoint).")
+    stall_steps: int = setting(200, "Warn when a stage's density stays 0, or its PSNR flat "
+                               "while another stage improves, for this many steps (0: never).",
+                               range="[0, inf)")
 
     @property
     def decay_steps(self) -> int:
         return self.lrate_decay_steps or max(round(2.5 * self.max_steps), 1)
+
+
+SECTIONS = {"data": DataConfig, "model": ModelConfig, "render": RenderConfig,
+            "train": TrainConfig}
+
+
+def settings() -> Iterator[Tuple[str, dataclasses.Field]]:
+    """Every setting as (section name, its dataclass field), in declaration order."""
+    for name, cls in SECTIONS.items():
+        for f in dataclasses.fields(cls):
+            yield name, f
+
+
+# the accepted range of every numeric setting, from the declarations above
+RANGES: Dict[str, str] = {f.name: f.metadata["range"] for _, f in settings()
+                          if f.metadata["range"]}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,17 +240,13 @@ class Config:
 
     def validate(self) -> "Config":
         """Raise ConfigError (one line, with the fix) on an invalid combination."""
-        r, m, t, d = self.render, self.model, self.train, self.data
-        _choice("method", r.method, METHODS)
-        _choice("precision", t.precision, PRECISIONS)
-        _choice("density_activation", m.density_activation, DENSITY_ACTIVATIONS)
-        _choice("dataset_type", d.dataset_type, DATASET_TYPES)
-        _choice("strategy", t.strategy, STRATEGIES)
-        _choice("ray_clip", r.ray_clip, RAY_CLIPS)
-        for section in (d, m, r, t):
-            for f in dataclasses.fields(section):
-                if f.name in RANGES:
-                    check_range(f.name, getattr(section, f.name))
+        r, m = self.render, self.model
+        for section, f in settings():
+            value = getattr(getattr(self, section), f.name)
+            if f.metadata["choices"]:
+                _choice(f.name, value, f.metadata["choices"])
+            elif f.metadata["range"]:
+                check_range(f.name, value)
         if any(not 0 <= skip <= 64 for skip in m.skips):
             raise ConfigError(f"--skips={','.join(map(str, m.skips))}: each skip must be a "
                               "layer index in [0, 64]")
@@ -213,50 +287,18 @@ class Config:
             unknown = set(values) - set(names)
             if unknown:
                 raise ConfigError(f"unknown {sub_cls.__name__} keys: {sorted(unknown)}")
-            for key in ("skips", "aabb"):
-                if key in values:
-                    values[key] = tuple(values[key])
+            for key, value in values.items():
+                if isinstance(value, list):  # JSON has no tuples
+                    values[key] = tuple(value)
             return sub_cls(**values)
 
-        return cls(data=build(DataConfig, d.get("data")),
-                   model=build(ModelConfig, d.get("model")),
-                   render=build(RenderConfig, d.get("render")),
-                   train=build(TrainConfig, d.get("train")))
+        return cls(**{name: build(sub, d.get(name)) for name, sub in SECTIONS.items()})
 
     def replace(self, **sections: dict) -> "Config":
         """A copy with fields of sections replaced: cfg.replace(train={"max_steps": 2})."""
-        out = {}
-        for name in ("data", "model", "render", "train"):
-            current = getattr(self, name)
-            out[name] = dataclasses.replace(current, **sections.get(name, {}))
-        return Config(**out)
-
-
-# The accepted range of every numeric setting, as an interval ('[' and ']' include the
-# end, '(' and ')' exclude it; inf: no upper bound). Checked at configuration time, so a
-# bad value is one line naming the flag, not an error deep inside TensorFlow.
-RANGES = {
-    # data
-    "downscale": "[1, 64]", "testskip": "[1, 100000]", "llff_factor": "[1, 64]",
-    "llffhold": "[1, 100000]", "procedural_size": "[4, 2048]",
-    # model
-    "netdepth": "[1, 64]", "netwidth": "[1, 8192]", "netdepth_fine": "[0, 64]",
-    "netwidth_fine": "[0, 8192]", "multires": "[0, 24]", "multires_views": "[0, 24]",
-    "raw_noise_std": "[0, 1000]",
-    # render
-    "n_samples": "[1, 8192]", "n_importance": "[0, 8192]", "chunk": "[1, 4194304]",
-    "pool_factor": "[1, 64]", "mask_threshold": "[0, 1e6]", "occ_resolution": "[1, 512]",
-    "occ_threshold": "[0, 1e6]", "occ_decay": "(0, 1]", "occ_warmup": "[0, inf)",
-    "occ_update_every": "[1, inf)", "occ_update_fraction": "(0, 1]", "early_stop": "[0, 1)",
-    "march_segments": "[0, 256]", "render_step": "[-1, 1000]",
-    "points_per_ray": "[-1, 100000]",
-    # train
-    "seed": "[0, 2147483647]", "batch_size": "[1, 16777216]", "max_steps": "[0, 1e9]",
-    "lrate": "(0, 1]", "lrate_decay_steps": "[0, 1e12]", "precrop_iters": "[0, inf)",
-    "precrop_frac": "(0, 1]", "log_every": "[1, inf)", "image_every": "[0, inf)",
-    "ckpt_every": "[0, inf)", "keep_checkpoints": "[1, 1000]", "max_bad_steps": "[1, inf)",
-    "eval_max_images": "[0, inf)", "stall_steps": "[0, inf)",
-}
+        return Config(**{name: dataclasses.replace(getattr(self, name),
+                                                   **sections.get(name, {}))
+                         for name in SECTIONS})
 
 
 def check_range(name: str, value, spec: str = "") -> None:

@@ -236,3 +236,52 @@ def test_malformed_poses_bounds_gives_only_project_errors(arr, perturb):
         except UserError:
             return
         assert_sane(scene)
+
+
+def test_every_setting_is_declared_once_with_its_help_and_every_flag_has_a_setting():
+    """config.py declares each setting once; the flags are generated from it."""
+    from absl import flags
+
+    from cheaper_nerf_tf.cli.flags import define_flags
+
+    settings = {f.name: f for _, f in config_lib.settings()}
+    assert not [n for n, f in settings.items() if not f.metadata["help"].strip()], \
+        "settings without help"
+    values = flags.FlagValues()
+    define_flags(values)
+    defined = {name for name in values if name not in flags.FlagValues()}
+    assert defined == set(settings), (f"flags without a setting: {defined - set(settings)}; "
+                                      f"settings without a flag: {set(settings) - defined}")
+    for name, f in settings.items():
+        assert values[name].help.endswith(f.metadata["help"])  # enums get their choices first
+        if f.metadata["choices"]:
+            assert f.default in f.metadata["choices"]
+
+
+def test_the_resume_check_covers_exactly_the_settings_that_shape_variables():
+    """checkpoints.settings_mismatch reads config.setting's `shapes`: changing any such
+    setting is named, changing any other is not."""
+    from cheaper_nerf_tf.training.checkpoints import settings_mismatch
+
+    base = config_lib.Config().replace(render={"method": "cheaper_occ", "n_importance": 8},
+                                       model={"netdepth_fine": 4, "netwidth_fine": 64},
+                                       train={"precision": "mixed_float16"})
+    for section, f in config_lib.settings():
+        value = getattr(getattr(base, section), f.name)
+        if isinstance(value, bool):
+            other = not value
+        elif f.metadata["shapes"] == "presence":  # only whether it is > 0 counts
+            other = 0 if value else 1
+        elif isinstance(value, (int, float)):
+            other = value + 1
+        elif isinstance(value, tuple):
+            other = value + (1,)
+        elif f.metadata["choices"]:
+            other = next(c for c in f.metadata["choices"] if c != value)
+        else:
+            other = value + "x"
+        changed = base.replace(**{section: {f.name: other}})
+        named = settings_mismatch(base.to_dict(), changed.to_dict())
+        assert bool(named) == bool(f.metadata["shapes"]), (f.name, named)
+        if named:
+            assert named[0].startswith(f"--{f.name}")

@@ -25,24 +25,12 @@ from typing import Callable, Dict, Iterable, List, Optional
 
 import tensorflow as tf
 
-from cheaper_nerf_tf import errors
+from cheaper_nerf_tf import config, errors
 from cheaper_nerf_tf.errors import CheckpointError, RunDirError
 
 STATE_FILE = "checkpoint"
 PREFIX = "ckpt"
 _STEP = re.compile(rf"^{PREFIX}-(\d+)$")
-
-# Settings that decide which variables a checkpoint holds, and their shapes. A resumed
-# run must match the one that wrote the checkpoint in each of these (the rest, such as
-# the learning rate or the step count, may change between runs).
-SHAPE_SETTINGS = (
-    ("model", "netdepth"), ("model", "netwidth"), ("model", "skips"),
-    ("model", "multires"), ("model", "multires_views"), ("model", "use_viewdirs"),
-    ("render", "method"), ("render", "n_importance"), ("render", "occ_resolution"),
-    ("train", "precision"),
-)
-FINE_SETTINGS = (("model", "netdepth_fine"), ("model", "netwidth_fine"))
-
 
 def step_of(path: str) -> int:
     """The step number of a checkpoint path such as runs/x/checkpoints/ckpt-250."""
@@ -68,34 +56,32 @@ def first_line(e: BaseException) -> str:
 
 
 def settings_mismatch(saved: Dict, current: Dict) -> List[str]:
-    """The shape-deciding settings in which config dicts `saved` and `current` differ,
-    as '--name=saved (now current)' strings."""
+    """The settings deciding a checkpoint's variables (config.setting's `shapes`) in which
+    config dicts `saved` and `current` differ, as '--name=saved (now current)' strings. A
+    resumed run must match the run that wrote the checkpoint in each; the rest (learning
+    rate, step count, ...) may change between runs."""
     def get(d, section, name):
         value = d.get(section, {}).get(name)
-        if name in ("netdepth_fine", "netwidth_fine") and not value:  # 0: the coarse size
-            value = d.get(section, {}).get(name[:-len("_fine")])
-        return value
+        return tuple(value) if isinstance(value, list) else value
 
-    keys = list(SHAPE_SETTINGS)
-    if (get(saved, "render", "n_importance") or 0) > 0 and \
-            (get(current, "render", "n_importance") or 0) > 0:
-        keys += FINE_SETTINGS
+    def fine_size(d, name):  # 0: the coarse network's size
+        return get(d, "model", name) or get(d, "model", name[:-len("_fine")])
+
+    both = (saved, current)
+    has_fine = all((get(d, "render", "n_importance") or 0) > 0 for d in both)
+    has_grid = any(get(d, "render", "method") == "cheaper_occ" for d in both)
     out = []
-    for section, name in keys:
-        a, b = get(saved, section, name), get(current, section, name)
-        if isinstance(a, list):
-            a = tuple(a)
-        if isinstance(b, list):
-            b = tuple(b)
-        if name == "n_importance":  # what matters is whether there is a fine network
+    for section, f in config.settings():
+        rule, name = f.metadata["shapes"], f.name
+        if not rule or (rule == "fine" and not has_fine) or (rule == "grid" and not has_grid):
+            continue
+        a, b = (fine_size(d, name) if rule == "fine" else get(d, section, name) for d in both)
+        if rule == "presence":  # what matters is whether the stage exists
             a, b = bool(a), bool(b)
             if a != b:
-                out.append(f"--n_importance {'> 0' if a else '= 0'} (now {'> 0' if b else '= 0'})")
+                out.append(f"--{name} {'> 0' if a else '= 0'} (now {'> 0' if b else '= 0'})")
             continue
-        if name == "occ_resolution" and "cheaper_occ" not in (get(saved, "render", "method"),
-                                                              get(current, "render", "method")):
-            continue
-        if name == "precision" and "mixed_float16" not in (a, b):
+        if rule == "loss_scale" and "mixed_float16" not in (a, b):
             continue  # only float16's loss scale adds variables
         if a is not None and b is not None and a != b:
             out.append(f"--{name}={_fmt(a)} (now {_fmt(b)})")
