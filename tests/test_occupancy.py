@@ -280,7 +280,8 @@ def test_the_point_budget_merges_kept_points_as_a_naive_loop_does(per_ray):
     args = (_SmoothField(), grid, tf.constant(points), tf.constant(z), tf.constant(deltas),
             views)
     kw = dict(early_stop=0.0, segments=1, noise_std=0.0, noise_seed=None)
-    rgb, sigma, z_out, d_out, count, m = pipeline._pruned_field(*args, points_per_ray=per_ray, **kw)
+    rgb, sigma, z_out, d_out, count, m = pipeline._prune_merged(*args, points_per_ray=per_ray,
+                                                                **kw)
     keep = grid.query(tf.constant(points)).numpy() & (deltas > 0)
     m_ref = max(1, min(p, -(-int(keep.sum()) // (r * per_ray))))
     assert int(m) == m_ref > 1
@@ -302,14 +303,14 @@ def test_the_point_budget_merges_kept_points_as_a_naive_loop_does(per_ray):
     assert int(count) == groups  # one MLP point per group
     assert np.all(np.diff(z_out.numpy(), axis=-1) >= 0)  # still sorted for importance sampling
     # within the budget (m = 1) it is the plain pruning, exactly
-    plain = pipeline._pruned_field(*args, points_per_ray=0, **kw)
-    wide = pipeline._pruned_field(*args, points_per_ray=p, **kw)
-    assert int(wide[5]) == 1 and int(plain[4]) == int(keep.sum())
+    plain = pipeline._prune(*args, **kw)
+    wide = pipeline._prune_merged(*args, points_per_ray=p, **kw)
+    assert int(wide.merge) == 1 and int(plain.evaluated) == int(keep.sum())
     for a, b in zip(plain[:5], wide[:5]):
         np.testing.assert_array_equal(a.numpy(), b.numpy())
-    np.testing.assert_array_equal(plain[1].numpy() > 0, keep & (plain[1].numpy() > 0))
+    np.testing.assert_array_equal(plain.sigma.numpy() > 0, keep & (plain.sigma.numpy() > 0))
     grid.refreshes.assign(1)  # a refreshed grid prunes: the bound is the warm-up's only
-    after = pipeline._pruned_field(*args, points_per_ray=per_ray, **kw)
-    assert int(after[5]) == 1
+    after = pipeline._prune_merged(*args, points_per_ray=per_ray, **kw)
+    assert int(after.merge) == 1
     for a, b in zip(plain[:5], after[:5]):
         np.testing.assert_array_equal(a.numpy(), b.numpy())

@@ -10,9 +10,8 @@ drops exactly, so the kept samples are composited with their original deltas.
 
 from __future__ import annotations
 
-import functools
 import math
-from typing import Callable, Dict, Optional, Tuple
+from typing import Callable, Dict, NamedTuple, Optional, Tuple
 
 import tensorflow as tf
 
@@ -20,6 +19,11 @@ from cheaper_nerf_tf.config import RenderConfig
 from cheaper_nerf_tf.rendering import compositing, marching, occupancy, sampling
 
 Field = Callable[..., tuple]
+# what every stage returns, whatever its sampler: rgb [R, 3], depth, disp, acc [R] (the
+# composited ray), kept [] (samples composited), points [] (MLP points), live [] (MLP
+# points with sigma > 0), pool [] (the pool factor used: the field's, or larger where a
+# point bound merged more), samples [] (samples before pooling)
+STAGE_KEYS = ("rgb", "depth", "disp", "acc", "kept", "points", "live", "pool", "samples")
 
 
 def query_points(field: Field, points: tf.Tensor, viewdirs: tf.Tensor, **noise
@@ -79,44 +83,76 @@ def _query_in_segments(field: Field, points: tf.Tensor, views: tf.Tensor, ray_id
     return rgb, sigma, tf.shape(where)[0]
 
 
-def _pruned_field(field: Field, grid: occupancy.OccupancyGrid, points: tf.Tensor,
-                  z_vals: tf.Tensor, deltas: tf.Tensor, viewdirs: tf.Tensor, *,
-                  early_stop: float, segments: int, noise_std: float,
-                  noise_seed: Optional[tf.Tensor], points_per_ray: int = 0):
-    """Run the field only where the grid is occupied (and the ray is not yet opaque).
+class Pruned(NamedTuple):
+    """The field's outputs at a stage's pooled samples after pruning.
 
-    points_per_ray > 0 bounds the MLP's work in the warm-up, before the grid's first
-    refresh, when nothing is pruned yet: if the K kept points exceed R * points_per_ray,
-    each ray's kept points are merged in groups of m consecutive columns, m =
-    ceil(K / (R * points_per_ray)): a group is the mean of its kept points, its z the
-    mean z and its delta the sum of theirs (pruned columns inside a group are left out).
-    A group's result goes to its first column and its z to all of its columns; the
-    others keep sigma = 0, which composites as if absent. With m = 1 this is the plain
-    pruning, exactly (points_per_ray = 0 takes the plain path directly).
+    rgb [R, P, 3] and sigma [R, P] (zeros where pruned or merged away); z_vals and deltas
+    [R, P] (a merged group's mean z in all its columns, its summed delta in its first);
+    evaluated [] the field evaluations; merge [] int32 the columns merged per group (1:
+    plain pruning).
+    """
+
+    rgb: tf.Tensor
+    sigma: tf.Tensor
+    z_vals: tf.Tensor
+    deltas: tf.Tensor
+    evaluated: tf.Tensor
+    merge: tf.Tensor
+
+
+def _kept(grid: occupancy.OccupancyGrid, points: tf.Tensor, deltas: tf.Tensor,
+          segments: int, early_stop: float):
+    """The pooled samples the grid keeps, and where a ray's pieces begin.
+
+    Returns idx [K, 2] int64 (ray, column) in row-major order, edges [pieces - 1] int64
+    (the first column of each later piece), pieces (1 without early stopping)."""
+    p = points.shape[1]
+    idx = tf.where(grid.query(points) & (deltas > 0))
+    pieces = max(1, min(segments if early_stop > 0 else 1, p))
+    edges = tf.constant([round(i * p / pieces) for i in range(1, pieces)], tf.int64)
+    return idx, edges, pieces
+
+
+def _prune(field: Field, grid: occupancy.OccupancyGrid, points: tf.Tensor,
+           z_vals: tf.Tensor, deltas: tf.Tensor, viewdirs: tf.Tensor, *,
+           early_stop: float, segments: int, noise_std: float,
+           noise_seed: Optional[tf.Tensor]) -> Pruned:
+    """Run the field only where the grid is occupied (and the ray is not yet opaque).
 
     Args:
       points: [R, P, 3] pooled sample points; z_vals, deltas: [R, P]; viewdirs: [R, 3].
       early_stop, segments: as _query_in_segments, the pieces being equal column ranges.
-    Returns:
-      rgb [R, P, 3], sigma [R, P] (zeros where pruned), z_vals and deltas [R, P] (a
-      group's at its first column), points [] (field evaluations), m [] int32.
     """
     r, p = tf.shape(points)[0], points.shape[1]
-    idx = tf.where(grid.query(points) & (deltas > 0))  # [K, 2] (ray, sample), row-major
-    segments = max(1, min(segments if early_stop > 0 else 1, p))
-    edges = tf.constant([round(i * p / segments) for i in range(1, segments)], tf.int64)
-    query = functools.partial(_query_in_segments, field, segments=segments,
-                              early_stop=early_stop, noise_std=noise_std,
-                              noise_seed=noise_seed)
+    idx, edges, pieces = _kept(grid, points, deltas, segments, early_stop)
+    segment = tf.cast(tf.searchsorted(edges, idx[:, 1], side="right"), tf.int32)
+    rgb_k, sig_k, evaluated = _query_in_segments(
+        field, tf.gather_nd(points, idx), tf.gather(viewdirs, idx[:, 0]), idx[:, 0],
+        tf.gather_nd(deltas, idx), segment, r, segments=pieces, early_stop=early_stop,
+        noise_std=noise_std, noise_seed=noise_seed)
     shape = tf.stack([tf.cast(r, tf.int64), p])
-    if points_per_ray <= 0:
-        segment = tf.cast(tf.searchsorted(edges, idx[:, 1], side="right"), tf.int32)
-        rgb_k, sig_k, evaluated = query(tf.gather_nd(points, idx),
-                                        tf.gather(viewdirs, idx[:, 0]), idx[:, 0],
-                                        tf.gather_nd(deltas, idx), segment, r)
-        return (tf.scatter_nd(idx, rgb_k, tf.concat([shape, [3]], 0)),
-                tf.scatter_nd(idx, sig_k, shape), z_vals, deltas, evaluated,
-                tf.constant(1, tf.int32))
+    return Pruned(tf.scatter_nd(idx, rgb_k, tf.concat([shape, [3]], 0)),
+                  tf.scatter_nd(idx, sig_k, shape), z_vals, deltas, evaluated,
+                  tf.constant(1, tf.int32))
+
+
+def _prune_merged(field: Field, grid: occupancy.OccupancyGrid, points: tf.Tensor,
+                  z_vals: tf.Tensor, deltas: tf.Tensor, viewdirs: tf.Tensor, *,
+                  early_stop: float, segments: int, noise_std: float,
+                  noise_seed: Optional[tf.Tensor], points_per_ray: int) -> Pruned:
+    """_prune with the warm-up's point bound (points_per_ray > 0).
+
+    Before the grid's first refresh nothing is pruned yet: if the K kept points exceed
+    R * points_per_ray, each ray's kept points are merged in groups of m consecutive
+    columns, m = ceil(K / (R * points_per_ray)): a group is the mean of its kept points,
+    its z the mean z and its delta the sum of theirs (pruned columns inside a group are
+    left out). A group's result goes to its first column and its z to all of its
+    columns; the others keep sigma = 0, which composites as if absent. With m = 1 (and
+    always once the grid has been refreshed) this is _prune, exactly.
+    """
+    r, p = tf.shape(points)[0], points.shape[1]
+    idx, edges, pieces = _kept(grid, points, deltas, segments, early_stop)
+    shape = tf.stack([tf.cast(r, tf.int64), p])
     budget = tf.cast(tf.maximum(r * points_per_ray, 1), tf.int64)
     kept = tf.shape(idx, out_type=tf.int64)[0]
     m = tf.minimum(tf.maximum(tf.constant(1, tf.int64), -(-kept // budget)), p)
@@ -133,8 +169,9 @@ def _pruned_field(field: Field, grid: occupancy.OccupancyGrid, points: tf.Tensor
     g_z = tf.math.unsorted_segment_sum(tf.gather_nd(z_vals, idx), slot, n) / count
     g_deltas = tf.math.unsorted_segment_sum(tf.gather_nd(deltas, idx), slot, n)
     segment = tf.cast(tf.searchsorted(edges, where[:, 1], side="right"), tf.int32)
-    rgb_k, sig_k, evaluated = query(g_points, tf.gather(viewdirs, where[:, 0]), where[:, 0],
-                                    g_deltas, segment, r)
+    rgb_k, sig_k, evaluated = _query_in_segments(
+        field, g_points, tf.gather(viewdirs, where[:, 0]), where[:, 0], g_deltas, segment, r,
+        segments=pieces, early_stop=early_stop, noise_std=noise_std, noise_seed=noise_seed)
     heads = tf.scatter_nd(where, tf.ones_like(g_z, tf.bool), shape)  # a group's first column
     # every column of a kept group takes its mean z, so z stays sorted along the ray
     g_shape = tf.stack([tf.cast(r, tf.int64), groups])
@@ -143,10 +180,10 @@ def _pruned_field(field: Field, grid: occupancy.OccupancyGrid, points: tf.Tensor
                          col_group, axis=1)
     z_out = tf.where(in_group, tf.gather(tf.scatter_nd(by_group, g_z, g_shape), col_group,
                                          axis=1), z_vals)
-    return (tf.scatter_nd(where, rgb_k, tf.concat([shape, [3]], 0)),
-            tf.scatter_nd(where, sig_k, shape), z_out,
-            tf.where(heads, tf.scatter_nd(where, g_deltas, shape), deltas),
-            evaluated, tf.cast(m, tf.int32))
+    return Pruned(tf.scatter_nd(where, rgb_k, tf.concat([shape, [3]], 0)),
+                  tf.scatter_nd(where, sig_k, shape), z_out,
+                  tf.where(heads, tf.scatter_nd(where, g_deltas, shape), deltas),
+                  evaluated, tf.cast(m, tf.int32))
 
 
 def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions: tf.Tensor,
@@ -161,10 +198,8 @@ def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions
     in groups of k = field.pool_factor, so the pooled quadrature still spans [near, far].
     With a grid, the pooled points in empty cells are pruned before the field runs.
 
-    Returns:
-      the compositing outputs (rgb [R, 3], depth, disp, acc [R], weights [R, S/k],
-      kept []) plus z_vals [R, S/k] (the pooled parameters), points [] (MLP points) and
-      live [] (MLP points with sigma > 0).
+    Returns the STAGE_KEYS plus weights [R, S/k] and z_vals [R, S/k] (the pooled
+    parameters, which the fine stage samples from).
     """
     k = getattr(field, "pool_factor", 1)
     deltas = compositing.compute_deltas(z_vals, directions, far)
@@ -172,23 +207,26 @@ def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions
     if grid is not None:
         # p = o + d mean(z) is the mean of the k points: the pooled points, directly
         points = origins[:, None, :] + directions[:, None, :] * z_pooled[..., None]
-        rgb, sigma, z_pooled, deltas_pooled, count, merged = _pruned_field(
-            field, grid, points, z_pooled, deltas_pooled, viewdirs, early_stop=early_stop,
-            segments=march_segments, noise_std=noise_std, noise_seed=noise_seed,
-            points_per_ray=points_per_ray)
+        opts = dict(early_stop=early_stop, segments=march_segments, noise_std=noise_std,
+                    noise_seed=noise_seed)
+        pruned = (_prune_merged(field, grid, points, z_pooled, deltas_pooled, viewdirs,
+                                points_per_ray=points_per_ray, **opts) if points_per_ray > 0
+                  else _prune(field, grid, points, z_pooled, deltas_pooled, viewdirs, **opts))
+        rgb, sigma, z_pooled, deltas_pooled = pruned[:4]
+        count, pool = pruned.evaluated, pruned.merge * k
     else:
         points = origins[:, None, :] + directions[:, None, :] * z_vals[..., None]
         if noise_std > 0 and noise_seed is not None:
             rgb, sigma = field(points, viewdirs, noise_std=noise_std, noise_seed=noise_seed)
         else:
             rgb, sigma = field(points, viewdirs)
-        count = tf.size(sigma)
+        count, pool = tf.size(sigma), tf.constant(k, tf.int32)
     out = compositing.render_samples(rgb, sigma, z_pooled, deltas_pooled, background,
                                 use_mask=use_mask, threshold=mask_threshold)
     out["z_vals"] = z_pooled
     out["points"] = count
-    if grid is not None:
-        out["pool"] = merged * k  # the pool factor the point budget chose
+    out["pool"] = pool
+    out["samples"] = tf.size(z_vals)
     # evaluated points with density > 0 (pruned ones have sigma 0 and are not counted in
     # `points`): 0 on every sample means a dead stage, whatever the method
     out["live"] = tf.math.count_nonzero(sigma > 0, dtype=tf.int32)
@@ -216,8 +254,7 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
     later pieces (its unevaluated points keep sigma = 0, which composites exactly as if
     they were absent). Cheaper-NeRF's density mask then drops sigma <= mask_threshold.
 
-    Returns rgb [R, 3], depth, disp, acc [R], kept [] (composited points), points [] (MLP
-    points), live [] (MLP points with sigma > 0), samples [] (kept samples before pooling).
+    Returns the STAGE_KEYS (samples: the kept samples before pooling).
     """
     k = getattr(field, "pool_factor", 1)
     num_rays = tf.shape(origins)[0]

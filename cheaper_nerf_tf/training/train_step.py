@@ -84,8 +84,7 @@ def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
         stats["mlp_points"] = points
         stats["kept_fraction"] = kept / tf.maximum(points, 1.0)
         stats["coarse_kept"] = tf.cast(out["coarse"]["kept"], tf.float32)
-        if "pool" in out["coarse"]:  # marching: the pool factor the point budget chose
-            stats["pool_factor"] = tf.cast(out["coarse"]["pool"], tf.float32)
+        stats["pool_factor"] = tf.cast(out["coarse"]["pool"], tf.float32)
         return stats, grads
 
     def apply(grads):
