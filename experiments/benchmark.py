@@ -156,7 +156,7 @@ def probe_memory(method: str) -> None:
         cfg = cfg.replace(train={"max_steps": FLAGS.memory_probe_steps})
         trainer = Trainer(cfg, log=lambda s: None)
         trainer.train()
-        trainer.render_pose(trainer.scene.poses[trainer.scene.splits["test"][0]])
+        trainer.render_image(trainer.scene.poses[trainer.scene.splits["test"][0]])
         print(json.dumps({"peak_memory_mb": peak_memory_mb()}))
 
 

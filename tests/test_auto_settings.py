@@ -86,10 +86,10 @@ def test_warm_up_steps_run_in_bfloat16_and_the_rest_in_float32(tiny_embedded, tm
     assert seen == ["bfloat16"] * 2
     assert trainer.coarse.mlp.hidden[0].compute_dtype == "float32"
     pose = trainer.scene.poses[0]
-    rgb = trainer.render_pose(pose)["rgb"]
+    rgb = trainer.render_image(pose)["rgb"]
     reference = Trainer(cfg.replace(train={"precision": "float32"}), log=lambda s: None)
     assert reference.restore() == 2 and reference.policy.warm_policy is None
-    np.testing.assert_array_equal(reference.render_pose(pose)["rgb"], rgb)
+    np.testing.assert_array_equal(reference.render_image(pose)["rgb"], rgb)
     trainer.train()
     assert seen == ["bfloat16"] * 3 + ["float32"] * 2
     assert int(trainer.grid.refreshes.numpy()) == 1

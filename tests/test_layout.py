@@ -112,7 +112,7 @@ def test_a_run_trained_before_the_package_move_resumes(tmp_path):
     expected = np.load(os.path.join(v1.OUT, "expected.npz"))
     trainer = Trainer(Config().replace(**s), log=lambda m: None)
     assert trainer.restore() == int(expected["step"]) == 4
-    out = trainer.make_render_fn()(*v1.probe_rays())
+    out = trainer.make_chunk_renderer()(*v1.probe_rays())
     np.testing.assert_allclose(out["rgb"].numpy(), expected["rgb"], atol=1e-5)
     np.testing.assert_allclose(out["acc"].numpy(), expected["acc"], atol=1e-5)
     np.testing.assert_array_equal(trainer.grid.occupied.numpy(), expected["occupied"])

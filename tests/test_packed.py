@@ -169,5 +169,5 @@ def test_marching_trains_resumes_exactly_and_compiles_once(tiny_embedded, tmp_pa
     for a, b in zip(straight.trainable_variables, second.trainable_variables):
         np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(straight.grid.occupied.numpy(), second.grid.occupied.numpy())
-    view = second.render_pose(second.scene.poses[second.scene.splits["test"][0]])
+    view = second.render_image(second.scene.poses[second.scene.splits["test"][0]])
     assert np.all(np.isfinite(view["rgb"])) and view["points"] > 0

@@ -132,7 +132,7 @@ def test_train_step_does_not_retrace_across_batches(tiny_embedded, tmp_path, met
         batch = _random_batch(seed, n=64)
         step(batch)
     assert step.experimental_get_tracing_count() == 1
-    render = trainer.make_render_fn()
+    render = trainer.make_chunk_renderer()
     for n in (100, 37):
         b = _random_batch(n, n)
         render(b["origins"], b["directions"], b["viewdirs"])

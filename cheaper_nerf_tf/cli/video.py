@@ -31,7 +31,7 @@ def main(argv):
     os.makedirs(out_dir, exist_ok=True)
     rgbs, depths = [], []
     for i, c2w in enumerate(poses):
-        out = run.render_pose(c2w)
+        out = run.render_image(c2w)
         rgbs.append(to_uint8(out["rgb"]))
         depths.append(to_uint8(run.depth_image(out["depth"])))
         imageio.imwrite(os.path.join(out_dir, f"rgb_{i:03d}.png"), rgbs[-1])

@@ -27,7 +27,7 @@ def depth_image(depth: np.ndarray, near: float, far: float) -> np.ndarray:
     return np.clip((depth - near) / max(far - near, 1e-6), 0.0, 1.0)
 
 
-def render_pose(render_fn: RenderFn, scene, chunk: int,
+def render_image(render_fn: RenderFn, scene, chunk: int,
                 c2w: np.ndarray) -> Dict[str, np.ndarray]:
     """Render one whole image from a camera-to-world pose [4, 4], in chunks of rays.
 

@@ -76,7 +76,7 @@ class Run:
         self.checkpoints = self._checkpoint_store()
         self.policy = precision.PolicySwitch(self.fields, self.warm_policy,
                                              self.cfg.train.precision)
-        self._render_fn = None
+        self._chunk_renderer = None
 
     def _checkpoint_objects(self) -> Dict[str, object]:
         """What a checkpoint holds; the names are the checkpoint's variable paths, which a
@@ -130,15 +130,15 @@ class Run:
         return self.step_value
 
     # --- rendering and evaluation --------------------------------------------------------
-    def make_render_fn(self) -> Callable:
-        return train_step.make_render_fn(self.cfg, self.coarse, self.fine, self.context)
+    def make_chunk_renderer(self) -> Callable:
+        return train_step.make_chunk_renderer(self.cfg, self.coarse, self.fine, self.context)
 
-    def render_pose(self, c2w: np.ndarray) -> Dict[str, np.ndarray]:
-        """One whole image from pose c2w [4, 4]: see images.render_pose."""
-        if self._render_fn is None:
-            self._render_fn = self.make_render_fn()
+    def render_image(self, c2w: np.ndarray) -> Dict[str, np.ndarray]:
+        """One whole image from pose c2w [4, 4]: see images.render_image."""
+        if self._chunk_renderer is None:
+            self._chunk_renderer = self.make_chunk_renderer()
         with self.policy.using(False):  # traced (once) in the run's policy
-            return images.render_pose(self._render_fn, self.scene, self.cfg.render.chunk, c2w)
+            return images.render_image(self._chunk_renderer, self.scene, self.cfg.render.chunk, c2w)
 
     def depth_image(self, depth: np.ndarray) -> np.ndarray:
         return images.depth_image(depth, self.near, self.far)
@@ -147,7 +147,7 @@ class Run:
                  max_images: int = 0, with_lpips: bool = True, write: bool = True,
                  indices: Optional[Sequence[int]] = None, nets=("vgg", "alex")) -> Dict:
         """Render and score a split: see scoring.evaluate."""
-        return scoring.evaluate(self.render_pose, self.scene, self.run_dir, self.step_value,
+        return scoring.evaluate(self.render_image, self.scene, self.run_dir, self.step_value,
                                 split=split, out_dir=out_dir, max_images=max_images,
                                 with_lpips=with_lpips, write=write, indices=indices,
                                 nets=nets)

@@ -111,7 +111,7 @@ def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
     return tf.function(step_fn, reduce_retracing=True)
 
 
-def make_render_fn(cfg: Config, coarse, fine, ctx: RenderContext) -> Callable:
+def make_chunk_renderer(cfg: Config, coarse, fine, ctx: RenderContext) -> Callable:
     """Compiled deterministic rendering of a chunk of rays [C, 3] (no retracing):
     render_chunk(origins, directions, viewdirs) -> rgb [C, 3], depth, disp, acc [C],
     points [] and kept [] (summed over the stages)."""

@@ -118,7 +118,7 @@ class Trainer(Run):
                                              self._retrace))
         out += [hooks.StageHealth(self.health),
                 hooks.Progress(writer, t.log_every, self._log_window),
-                hooks.HeldoutImages(writer, t.image_every, self.render_pose, self.scene,
+                hooks.HeldoutImages(writer, t.image_every, self.render_image, self.scene,
                                     self.depth_image),
                 hooks.Checkpoints(t.ckpt_every, self.save, lambda: self.step_value)]
         return out
