@@ -1,0 +1,136 @@
+"""The hash encoding and the spherical harmonics against naive float64 references."""
+
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from cheaper_nerf_tf.fields.hash_encoding import (
+    PRIMES,
+    HashEncoding,
+    level_resolutions,
+    spherical_harmonics,
+)
+
+
+def naive_encoding(points, table, enc):
+    """Instant-NGP's lookup, one point, level and corner at a time, in float64 and Python
+    integers (no wraparound). Returns features [N, L F] and d(features . g)/d(table) for
+    a given upstream g as a function."""
+    table = np.asarray(table, np.float64)
+    n_pts, feats = len(points), []
+    rows_weights = []  # per point: [(row, weight, level)]
+    for p in np.clip(np.asarray(points, np.float64), 0.0, 1.0):
+        out, rw = [], []
+        for level, n in enumerate(enc.resolutions):
+            pos = p * n
+            cell = np.minimum(np.floor(pos), n - 1)
+            frac = pos - cell
+            acc = np.zeros(table.shape[1])
+            for c in range(8):
+                d = ((c >> 2) & 1, (c >> 1) & 1, c & 1)
+                v = [int(cell[k]) + d[k] for k in range(3)]
+                if enc.hashed[level]:
+                    i = (v[0] * PRIMES[0]) ^ (v[1] * PRIMES[1]) ^ (v[2] * PRIMES[2])
+                    i %= enc.sizes[level]
+                else:
+                    i = v[0] + v[1] * (n + 1) + v[2] * (n + 1) ** 2
+                w = np.prod([frac[k] if d[k] else 1.0 - frac[k] for k in range(3)])
+                row = int(enc.offsets[level]) + i
+                acc += w * table[row]
+                rw.append((row, w, level))
+            out.append(acc)
+        feats.append(np.concatenate(out))
+        rows_weights.append(rw)
+
+    def grad(g):
+        out = np.zeros_like(table)
+        f = table.shape[1]
+        for k in range(n_pts):
+            for row, w, level in rows_weights[k]:
+                out[row] += w * g[k, level * f:(level + 1) * f]
+        return out
+
+    return np.stack(feats), grad
+
+
+def make(num_levels=4, log2=6, min_res=2, max_res=32, features=2, seed=0):
+    enc = HashEncoding(num_levels, features, log2, min_res, max_res)
+    enc.build((None, 3))
+    rng = np.random.default_rng(seed)
+    enc.table.assign(rng.normal(size=enc.table.shape).astype(np.float32))
+    return enc
+
+
+def check(enc, points, seed=1):
+    x = tf.constant(points, tf.float32)
+    g = np.random.default_rng(seed).normal(size=(len(points), enc.output_dim))
+    with tf.GradientTape() as tape:
+        out = enc(x)
+        loss = tf.reduce_sum(out * tf.constant(g, tf.float32))
+    grad = tf.convert_to_tensor(tape.gradient(loss, enc.table))
+    want, want_grad = naive_encoding(points, enc.table.numpy(), enc)
+    np.testing.assert_allclose(out.numpy(), want, atol=2e-5)
+    np.testing.assert_allclose(grad.numpy(), want_grad(g), atol=2e-4)
+
+
+def test_levels_are_geometric_and_dense_where_the_grid_fits():
+    assert level_resolutions(16, 16, 1024)[0] == 16 and level_resolutions(16, 16, 1024)[-1] == 1024
+    enc = make(num_levels=4, log2=6, min_res=2, max_res=32)
+    assert enc.resolutions == [2, 5, 12, 32]
+    assert enc.hashed == [False, True, True, True]  # 3^3 = 27 corners fit in 64 entries
+    assert enc.sizes == [27, 64, 64, 64]
+
+
+def test_features_and_table_gradients_match_the_naive_loop_at_random_points():
+    rng = np.random.default_rng(3)
+    check(make(), rng.uniform(0, 1, (50, 3)))
+
+
+def test_points_on_cell_faces_corners_and_the_box_faces():
+    enc = make()
+    n = enc.resolutions[2]
+    on_grid = np.array([[k / n, 0.5, 0.25] for k in range(n + 1)])  # cell faces at level 2
+    corners = np.array([[0, 0, 0], [1, 1, 1], [1, 0, 1], [0, 1, 0], [0.5, 0.5, 0.5]])
+    outside = np.array([[-0.3, 0.5, 1.7], [2.0, -1.0, 0.5]])  # clamped onto the box
+    check(enc, np.concatenate([on_grid, corners, outside]))
+
+
+def test_colliding_hashes_accumulate_their_gradients():
+    enc = make(num_levels=2, log2=3, min_res=8, max_res=64)  # 8 entries for 9^3 corners
+    assert all(enc.hashed)
+    check(enc, np.random.default_rng(5).uniform(0, 1, (40, 3)))
+
+
+def test_the_table_starts_tiny_and_the_config_round_trips():
+    enc = HashEncoding(3, 4, 10, 4, 64, name="h")
+    enc.build((None, 3))
+    assert np.abs(enc.table.numpy()).max() <= 1e-4
+    again = HashEncoding.from_config(enc.get_config())
+    assert (again.resolutions, again.sizes, again.output_dim) == (enc.resolutions, enc.sizes, 12)
+
+
+@pytest.mark.parametrize("policy", ["float32", "mixed_bfloat16", "mixed_float16"])
+def test_lookup_and_weights_stay_float32_under_every_policy(policy):
+    """Only the finished features are cast: they equal the float32 features rounded once."""
+    ref = make(seed=2)
+    enc = HashEncoding(4, 2, 6, 2, 32, dtype=policy)
+    enc.build((None, 3))
+    enc.table.assign(ref.table)
+    x = tf.constant(np.random.default_rng(4).uniform(0, 1, (64, 3)), tf.float32)
+    out = enc(x)
+    assert enc.table.dtype == tf.float32
+    want = ref(x).numpy()
+    np.testing.assert_array_equal(out.numpy(), tf.cast(want, out.dtype).numpy())
+
+
+def test_spherical_harmonics_are_orthonormal_by_quadrature():
+    """Gauss-Legendre in cos(theta) times uniform phi: exact for these polynomials."""
+    nodes, weights = np.polynomial.legendre.leggauss(16)
+    phi = np.linspace(0, 2 * np.pi, 32, endpoint=False)
+    ct, ph = np.meshgrid(nodes, phi, indexing="ij")
+    st = np.sqrt(1 - ct ** 2)
+    d = np.stack([st * np.cos(ph), st * np.sin(ph), ct], -1).reshape(-1, 3)
+    w = (weights[:, None] * np.full(phi.shape, 2 * np.pi / len(phi))[None]).reshape(-1)
+    y = spherical_harmonics(tf.constant(d, tf.float32)).numpy().astype(np.float64)
+    gram = (y * w[:, None]).T @ y
+    np.testing.assert_allclose(gram, np.eye(16), atol=1e-5)
