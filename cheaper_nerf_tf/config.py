@@ -17,7 +17,9 @@ from typing import Any, Dict, Iterator, Optional, Tuple
 
 from cheaper_nerf_tf.errors import ConfigError
 
-METHODS = ("vanilla", "cheaper", "cheaper_occ")
+METHODS = ("vanilla", "cheaper", "cheaper_occ", "cheaper_hash")
+# the methods whose occupancy grid prunes samples before the field
+GRID_METHODS = ("cheaper_occ", "cheaper_hash")
 RAY_CLIPS = ("auto", "aabb", "none")
 PRECISIONS = ("auto", "float32", "mixed_bfloat16", "mixed_float16")
 DENSITY_ACTIVATIONS = ("relu", "softplus")
@@ -26,10 +28,11 @@ STRATEGIES = ("default", "mirrored", "multi_worker")
 # how a setting decides a checkpoint's variables (the `shapes` of setting()):
 #   always     its value fixes variables or shapes
 #   presence   only whether it is > 0 does (n_importance: a fine network or none)
-#   grid       as always, where either run has the occupancy grid (cheaper_occ)
+#   grid       as always, where either run has the occupancy grid (GRID_METHODS)
+#   hash       as always, where either run has the hash field (cheaper_hash)
 #   loss_scale as always, where either run is mixed_float16 (its loss scale is a variable)
 #   fine       as always, where both runs have a fine network (0 means the coarse size)
-SHAPE_RULES = ("always", "presence", "grid", "loss_scale", "fine")
+SHAPE_RULES = ("always", "presence", "grid", "hash", "loss_scale", "fine")
 
 
 def setting(default, help: str, *, range: str = "", choices: Tuple[str, ...] = (),
@@ -87,6 +90,22 @@ class ModelConfig:
                                       choices=DENSITY_ACTIVATIONS)
     raw_noise_std: float = setting(0.0, "Noise on density logits in training.",
                                    range="[0, 1000]")
+    # cheaper_hash's field (fields/hash_field.py): Instant-NGP's encoding and tiny MLPs
+    hash_levels: int = setting(16, "cheaper_hash: hash-grid levels.", range="[1, 32]",
+                               shapes="hash")
+    hash_features: int = setting(2, "cheaper_hash: features per level.", range="[1, 8]",
+                                 shapes="hash")
+    hash_log2_size: int = setting(15, "cheaper_hash: log2 of the table entries per level "
+                                  "(Adam updates the whole table every step: keep it small on "
+                                  "a CPU).", range="[4, 24]", shapes="hash")
+    hash_min_res: int = setting(16, "cheaper_hash: the coarsest level's resolution.",
+                                range="[2, 4096]", shapes="hash")
+    hash_max_res: int = setting(512, "cheaper_hash: the finest level's resolution.",
+                                range="[2, 65536]", shapes="hash")
+    hash_hidden: int = setting(64, "cheaper_hash: units of the tiny MLPs' hidden layers.",
+                               range="[8, 1024]", shapes="hash")
+    hash_xla: bool = setting(True, "cheaper_hash: compile the field's query with XLA (padded "
+                             "to a few fixed sizes).")
 
     @property
     def fine_depth(self) -> int:
@@ -99,8 +118,9 @@ class ModelConfig:
 
 @dataclasses.dataclass(frozen=True)
 class RenderConfig:
-    method: str = setting("vanilla", "vanilla NeRF, Cheaper-NeRF, or Cheaper-NeRF with an "
-                          "occupancy grid.", choices=METHODS, shapes="always")
+    method: str = setting("vanilla", "vanilla NeRF, Cheaper-NeRF, Cheaper-NeRF with an "
+                          "occupancy grid, or that with the hash-grid field.", choices=METHODS,
+                          shapes="always")
     n_samples: int = setting(64, "Coarse samples per ray.", range="[1, 8192]")
     n_importance: int = setting(0, "Extra fine samples (0: no fine MLP).", range="[0, 8192]",
                                 shapes="presence")
@@ -156,11 +176,15 @@ class RenderConfig:
 
     @property
     def use_mask(self) -> bool:
-        return self.method in ("cheaper", "cheaper_occ")
+        return self.method in ("cheaper",) + GRID_METHODS
 
     @property
     def use_grid(self) -> bool:
-        return self.method == "cheaper_occ"
+        return self.method in GRID_METHODS
+
+    @property
+    def use_hash(self) -> bool:
+        return self.method == "cheaper_hash"
 
     def marches(self, aabb) -> bool:
         """Whether samples follow the grid (marching.march) instead of n_samples per ray."""
@@ -185,7 +209,11 @@ class TrainConfig:
     seed: int = setting(0, "Seed of every random choice.", range="[0, 2147483647]")
     batch_size: int = setting(1024, "Rays per step (N_rand).", range="[1, 16777216]")
     max_steps: int = setting(1000, "Train until this step.", range="[0, 1e9]")
-    lrate: float = setting(5e-4, "Adam learning rate.", range="(0, 1]")
+    lrate: float = setting(5e-4, "Adam learning rate of the NeRF MLP methods.", range="(0, 1]")
+    hash_lrate: float = setting(1e-2, "cheaper_hash: Adam learning rate (betas 0.9, 0.99, "
+                                "eps 1e-15, as Instant-NGP).", range="(0, 1]")
+    hash_weight_decay: float = setting(1e-6, "cheaper_hash: weight decay of the MLP weights "
+                                       "(not the table, not the biases).", range="[0, 1]")
     lrate_decay_steps: int = setting(0, "lr = lrate * 0.1 ** (step / this) (0: 2.5 x "
                                      "max_steps, NeRF's blender ratio, so that a longer run "
                                      "decays over its own length).", range="[0, 1e12]")
@@ -262,8 +290,14 @@ class Config:
         if r.render_step < 0 and r.render_step != -1:
             raise ConfigError(f"--render_step={r.render_step} must be a step in world units "
                               "(> 0), 0 (n_samples per ray) or -1 (the box diagonal / 1024)")
+        if r.use_hash and r.n_importance > 0:
+            raise ConfigError("--method=cheaper_hash has one field and no fine stage: set "
+                              "--n_importance=0")
+        if m.hash_max_res < m.hash_min_res:
+            raise ConfigError(f"--hash_max_res={m.hash_max_res} is below --hash_min_res="
+                              f"{m.hash_min_res}: the finest level must be at least as fine")
         if r.use_grid and r.render_step != 0 and r.n_importance > 0:
-            raise ConfigError("--method=cheaper_occ samples along the grid (--render_step), "
+            raise ConfigError(f"--method={r.method} samples along the grid (--render_step), "
                               "which has no fine stage: set --n_importance=0, or "
                               "--render_step=0 for n_samples per ray with a fine stage")
         if r.aabb and (len(r.aabb) != 6 or not all(math.isfinite(x) for x in r.aabb)

@@ -134,3 +134,111 @@ def test_spherical_harmonics_are_orthonormal_by_quadrature():
     y = spherical_harmonics(tf.constant(d, tf.float32)).numpy().astype(np.float64)
     gram = (y * w[:, None]).T @ y
     np.testing.assert_allclose(gram, np.eye(16), atol=1e-5)
+
+
+# --- the hash field behind the field contract ------------------------------------------
+
+def hash_field(**kw):
+    from cheaper_nerf_tf.fields.hash_field import HashField
+
+    kw = {"num_levels": 4, "log2_table_size": 8, "min_res": 4, "max_res": 32, "hidden": 16,
+          **kw}
+    return HashField(**kw).build_for(8)
+
+
+def rays_of(n, seed=0, spread=1.6):
+    rng = np.random.default_rng(seed)
+    pts = tf.constant(rng.uniform(-spread, spread, (n, 3)), tf.float32)
+    views = tf.math.l2_normalize(tf.constant(rng.normal(size=(n, 3)), tf.float32), -1)
+    return pts, views
+
+
+def test_the_xla_query_equals_the_plain_one_with_its_gradients():
+    """Padding to a bucket, XLA and the custom gradient change nothing: outputs and every
+    variable's gradient match the plain TensorFlow query (float32 round-off)."""
+    fast, plain = hash_field(xla=True), hash_field(xla=False)
+    for a, b in zip(fast.weights, plain.weights):
+        b.assign(tf.random.stateless_normal(a.shape, [0, 1]) * 0.3)
+        a.assign(b)
+    pts, views = rays_of(1500)  # padded to the 1536 bucket
+    grads = []
+    for f in (fast, plain):
+        with tf.GradientTape() as tape:
+            rgb, sigma = f.query(pts, views)
+            loss = tf.reduce_sum(rgb * rgb) + tf.reduce_sum(tf.sqrt(sigma + 1.0))
+        grads.append([tf.convert_to_tensor(g).numpy()
+                      for g in tape.gradient(loss, f.trainable_variables)])
+        if f is fast:
+            want_rgb, want_sigma = rgb.numpy(), sigma.numpy()
+    rgb, sigma = plain.query(pts, views)
+    np.testing.assert_allclose(want_rgb, rgb.numpy(), atol=1e-5)
+    np.testing.assert_allclose(want_sigma, sigma.numpy(), rtol=1e-4, atol=1e-5)
+    for a, b in zip(*grads):
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4 * max(1.0, np.abs(b).max()))
+
+
+def test_the_contract_pools_samples_and_zeroes_density_outside_the_box():
+    f = hash_field(pool_factor=4)
+    pts, views = rays_of(6 * 8, spread=5.0)
+    pts = tf.reshape(pts, [6, 8, 3])
+    rgb, sigma = f(pts, views[:6])
+    assert rgb.shape == (6, 2, 3) and sigma.shape == (6, 2)
+    pooled = tf.reduce_mean(tf.reshape(pts, [6, 2, 4, 3]), 2)
+    q_rgb, q_sigma = f.query(tf.reshape(pooled, [-1, 3]), tf.repeat(views[:6], 2, axis=0))
+    np.testing.assert_allclose(rgb.numpy().reshape(-1, 3), q_rgb.numpy(), atol=1e-6)
+    np.testing.assert_allclose(sigma.numpy().reshape(-1), q_sigma.numpy(), rtol=1e-6)
+    np.testing.assert_allclose(f.density(tf.reshape(pooled, [-1, 3])).numpy(), q_sigma.numpy(),
+                               rtol=1e-6)
+    outside = np.any(np.abs(pooled.numpy().reshape(-1, 3)) > 1.5, -1)
+    assert outside.any() and (~outside).any()
+    assert np.all(q_sigma.numpy()[outside] == 0) and np.all(q_sigma.numpy()[~outside] > 0)
+
+
+def test_the_density_gradient_is_truncated_and_finite_for_huge_logits():
+    from cheaper_nerf_tf.fields.hash_field import trunc_exp
+
+    x = tf.constant([0.0, 10.0, 20.0, 1e4])
+    with tf.GradientTape() as tape:
+        tape.watch(x)
+        y = trunc_exp(x)
+        total = tf.reduce_sum(tf.minimum(y, 1e30))
+    g = tape.gradient(total, x).numpy()
+    assert g[1] == pytest.approx(np.exp(10.0), rel=1e-5)
+    assert g[2] == pytest.approx(np.exp(15.0), rel=1e-5) and np.isfinite(g[3])
+
+
+@pytest.mark.slow
+def test_cheaper_hash_trains_resumes_and_renders(tiny_embedded, tmp_path):
+    from cheaper_nerf_tf.config import Config, DataConfig, ModelConfig, RenderConfig, TrainConfig
+    from cheaper_nerf_tf.training.run import load_run
+    from cheaper_nerf_tf.training.trainer import Trainer
+
+    def cfg(steps):
+        return Config(data=DataConfig(scene="embedded", data_dir=tiny_embedded,
+                                      procedural_size=16),
+                      model=ModelConfig(hash_levels=4, hash_log2_size=10, hash_max_res=64,
+                                        hash_hidden=16),
+                      render=RenderConfig(method="cheaper_hash", n_samples=16, chunk=128,
+                                          occ_resolution=8, occ_warmup=3, occ_update_every=2),
+                      train=TrainConfig(run_dir=str(tmp_path / "run"), batch_size=64,
+                                        max_steps=steps, log_every=1, image_every=0,
+                                        ckpt_every=0, precision="auto"))
+
+    logs = []
+    trainer = Trainer(cfg(6), log=logs.append)
+    assert trainer.cfg.train.precision == "float32"
+    first = trainer.train()
+    assert first["steps_run"] == 6 and np.isfinite(first["loss"])
+    assert int(trainer.grid.refreshes.numpy()) == 2  # after steps 3 and 5
+    # the optimizer is Instant-NGP's, with weight decay on the MLP kernels only
+    opt = trainer.optimizer
+    assert opt.beta_2 == 0.99 and opt.epsilon == 1e-15
+    decayed = {v.path for v in trainer.trainable_variables if opt._use_weight_decay(v)}
+    assert decayed and all("kernel" in p for p in decayed)
+    run = load_run(cfg(6), log=logs.append)
+    assert run.step_value == 6 and not hasattr(run, "optimizer")
+    view = run.render_image(run.scene.poses[run.scene.splits["test"][0]])
+    again = trainer.render_image(run.scene.poses[run.scene.splits["test"][0]])
+    np.testing.assert_allclose(view["rgb"], again["rgb"], atol=1e-6)
+    more = Trainer(cfg(8), log=logs.append)
+    assert more.train()["steps_run"] == 2

@@ -118,3 +118,37 @@ def test_a_run_trained_before_the_package_move_resumes(tmp_path):
     np.testing.assert_array_equal(trainer.grid.occupied.numpy(), expected["occupied"])
     stats = trainer.train()
     assert stats["steps_run"] == 2 and trainer.step_value == 6
+
+
+def test_load_run_restores_the_fields_of_old_and_new_checkpoints_without_an_optimizer(
+        tmp_path, monkeypatch):
+    """Keras 3 layers do not expose their variables to tf.train.Checkpoint: a checkpoint
+    from before the `weights` entry holds them only through the optimizer, and load_run
+    (which has none) must still restore them; a new one restores them directly."""
+    from cheaper_nerf_tf.config import Config
+    from cheaper_nerf_tf.data import procedural
+    from cheaper_nerf_tf.training import checkpoints
+    from cheaper_nerf_tf.training.run import Run, load_run
+    from cheaper_nerf_tf.training.trainer import Trainer
+
+    scene = str(tmp_path / "scene")
+    procedural.write_scene(scene, size=16, n_train=6, n_val=2, n_test=2)
+    run_dir = str(tmp_path / "run")
+    shutil.copytree(v1.OUT, run_dir)
+    s = {k: dict(v) for k, v in v1.SETTINGS.items()}
+    s["data"]["data_dir"] = scene
+    s["train"].update(run_dir=run_dir, max_steps=6)
+    cfg = Config().replace(**s)
+    expected = np.load(os.path.join(v1.OUT, "expected.npz"))
+    old = load_run(cfg, log=lambda m: None)
+    assert not hasattr(old, "optimizer")
+    out = old.make_chunk_renderer()(*v1.probe_rays())
+    np.testing.assert_allclose(out["rgb"].numpy(), expected["rgb"], atol=1e-5)
+    trainer = Trainer(cfg, log=lambda m: None)
+    trainer.train()  # writes ckpt-6 in today's layout
+    assert checkpoints.has_entry(trainer.checkpoints.latest, checkpoints.WEIGHTS)
+    monkeypatch.setattr(Run, "_legacy_checkpoint", lambda self: 1 / 0)
+    new = load_run(cfg, log=lambda m: None)
+    assert new.step_value == 6
+    for a, b in zip(trainer.trainable_variables, new.trainable_variables):
+        np.testing.assert_array_equal(a.numpy(), b.numpy())

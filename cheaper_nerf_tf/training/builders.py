@@ -9,14 +9,22 @@ import numpy as np
 
 from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.data import Scene
+from cheaper_nerf_tf.fields.hash_field import HashField
 from cheaper_nerf_tf.fields.nerf import NeRFField
 from cheaper_nerf_tf.rendering import marching, occupancy
 
 
-def build_field(cfg: Config, stage: str, policy: str) -> NeRFField:
+def build_field(cfg: Config, stage: str, policy: str, aabb=None):
+    """The field of one stage: the hash field for cheaper_hash (over aabb [2, 3], the
+    scene box), the NeRF field otherwise."""
     m = cfg.model
     fine = stage == "fine"
     n = cfg.render.n_samples + (cfg.render.n_importance if fine else 0)
+    if cfg.render.use_hash:
+        return HashField(np.asarray(aabb).reshape(-1), m.hash_levels, m.hash_features,
+                         m.hash_log2_size, m.hash_min_res, m.hash_max_res, m.hash_hidden,
+                         pool_factor=cfg.render.stage_pool_factor(stage), xla=m.hash_xla,
+                         dtype=policy, name=stage).build_for(n)
     field = NeRFField(depth=m.fine_depth if fine else m.netdepth,
                       width=m.fine_width if fine else m.netwidth, skips=m.skips,
                       use_viewdirs=m.use_viewdirs, multires=m.multires,
@@ -54,9 +62,21 @@ def lr_schedule(cfg: Config) -> keras.optimizers.schedules.LearningRateSchedule:
     return keras.optimizers.schedules.ExponentialDecay(t.lrate, t.decay_steps, 0.1)
 
 
-def make_optimizer(cfg: Config) -> keras.optimizers.Optimizer:
-    """Adam on lr_schedule (loss-scaled under mixed_float16)."""
-    opt = keras.optimizers.Adam(learning_rate=lr_schedule(cfg))
+def make_optimizer(cfg: Config, variables=()) -> keras.optimizers.Optimizer:
+    """Adam on lr_schedule (loss-scaled under mixed_float16); for cheaper_hash, Instant-NGP's
+    settings (--hash_lrate, betas 0.9 and 0.99, eps 1e-15) with --hash_weight_decay on the
+    MLP kernels only (variables: the fields' trainable variables, to exclude the rest)."""
+    t = cfg.train
+    if cfg.render.use_hash:
+        opt = keras.optimizers.Adam(
+            learning_rate=keras.optimizers.schedules.ExponentialDecay(
+                t.hash_lrate, t.decay_steps, 0.1),
+            beta_1=0.9, beta_2=0.99, epsilon=1e-15, weight_decay=t.hash_weight_decay or None)
+        if t.hash_weight_decay:
+            opt.exclude_from_weight_decay(
+                var_list=[v for v in variables if "kernel" not in v.path])
+    else:
+        opt = keras.optimizers.Adam(learning_rate=lr_schedule(cfg))
     if cfg.train.precision == "mixed_float16":
         opt = keras.optimizers.LossScaleOptimizer(opt)
     return opt

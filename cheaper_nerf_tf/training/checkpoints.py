@@ -32,6 +32,20 @@ STATE_FILE = "checkpoint"
 PREFIX = "ckpt"
 _STEP = re.compile(rf"^{PREFIX}-(\d+)$")
 
+# the checkpoint entry that holds every field variable by its path (training/run.py)
+WEIGHTS = "weights"
+
+
+def has_entry(path: str, name: str) -> bool:
+    """Whether checkpoint `path` has an object `name` at its root (read from its object
+    graph: a variable reachable along several paths is stored under only one of them)."""
+    from tensorflow.core.protobuf import trackable_object_graph_pb2
+
+    graph = trackable_object_graph_pb2.TrackableObjectGraph()
+    graph.ParseFromString(tf.train.load_checkpoint(path).get_tensor("_CHECKPOINTABLE_OBJECT_GRAPH"))
+    return any(child.local_name == name for child in graph.nodes[0].children)
+
+
 def step_of(path: str) -> int:
     """The step number of a checkpoint path such as runs/x/checkpoints/ckpt-250."""
     m = _STEP.match(os.path.basename(path))
@@ -69,11 +83,13 @@ def settings_mismatch(saved: Dict, current: Dict) -> List[str]:
 
     both = (saved, current)
     has_fine = all((get(d, "render", "n_importance") or 0) > 0 for d in both)
-    has_grid = any(get(d, "render", "method") == "cheaper_occ" for d in both)
+    has_grid = any(get(d, "render", "method") in config.GRID_METHODS for d in both)
+    has_hash = any(get(d, "render", "method") == "cheaper_hash" for d in both)
     out = []
     for section, f in config.settings():
         rule, name = f.metadata["shapes"], f.name
-        if not rule or (rule == "fine" and not has_fine) or (rule == "grid" and not has_grid):
+        if not rule or (rule == "fine" and not has_fine) or (rule == "grid" and not has_grid) \
+                or (rule == "hash" and not has_hash):
             continue
         a, b = (fine_size(d, name) if rule == "fine" else get(d, section, name) for d in both)
         if rule == "presence":  # what matters is whether the stage exists
@@ -103,8 +119,12 @@ class CheckpointStore:
     """
 
     def __init__(self, checkpoint: tf.train.Checkpoint, directory: str, keep: int,
-                 log: Callable[[str], None] = print):
+                 log: Callable[[str], None] = print,
+                 legacy: Optional[Callable[[], tf.train.Checkpoint]] = None):
         self.checkpoint = checkpoint
+        # how to read a checkpoint written before the fields' weights had their own entry
+        # (LEGACY_MARK absent): they were saved only through the optimizer that holds them
+        self.legacy = legacy
         # created now so that write() saves it too: a checkpoint then restores with every
         # object matched, as one written by CheckpointManager does
         checkpoint.save_counter  # noqa: B018
@@ -231,7 +251,12 @@ class CheckpointStore:
                          + (f"using the older {os.path.basename(older)}" if older
                             else "no older checkpoint is left"))
                 continue
-            self.checkpoint.restore(path).assert_existing_objects_matched()
+            # every object of ours must be matched; a checkpoint may hold more (the
+            # optimizer of a run that load_run restores without one)
+            checkpoint = self.checkpoint
+            if self.legacy is not None and not has_entry(path, WEIGHTS):
+                checkpoint = self.legacy()
+            checkpoint.restore(path).assert_existing_objects_matched().expect_partial()
             self._verified.add(path)
             return path
         if failures:

@@ -70,6 +70,9 @@ def expected_points(cfg) -> float:
 
 def resolve(cfg) -> Tuple[str, str]:
     """(the policy --precision=auto runs, why), for this machine and config."""
+    if cfg.render.use_hash:
+        return "float32", ("the hash field: its 64-wide MLPs and table lookups are not "
+                           "measured to gain from bfloat16")
     chip = chip_bf16()
     points = expected_points(cfg)
     if chip is None:
@@ -86,7 +89,8 @@ def warmup_policy(cfg, policy: str) -> Optional[str]:
     at least MIN_POINTS MLP points: 16384 for a 1024-ray lego batch, 1.85x faster in
     bfloat16 here, against about 2k once the grid prunes); else None."""
     r = cfg.render
-    if policy != "float32" or not r.use_grid or r.render_step != 0 or r.occ_warmup <= 0:
+    if policy != "float32" or not r.use_grid or r.use_hash or r.render_step != 0 \
+            or r.occ_warmup <= 0:
         return None
     per_ray = r.n_samples // r.stage_pool_factor("coarse")
     bound = r.budget_per_ray(marching=False)

@@ -22,16 +22,31 @@ from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.data import Scene, load_scene
 from cheaper_nerf_tf.errors import CheckpointError, ConfigError, UserError
 from cheaper_nerf_tf.evaluation import scoring
-from cheaper_nerf_tf.fields.nerf import NeRFField
 from cheaper_nerf_tf.rendering import images
 from cheaper_nerf_tf.training import checkpoints, devices, precision, rundir, train_step
-from cheaper_nerf_tf.training.builders import build_field, build_grid, scene_box
+from cheaper_nerf_tf.training.builders import (
+    build_field,
+    build_grid,
+    make_optimizer,
+    scene_box,
+)
 
 Logger = Callable[[str], None]
 
 
 def default_run_dir(cfg: Config) -> str:
     return rundir.default_run_dir(cfg.data.scene, cfg.render.method)
+
+
+class FieldWeights(tf.Module):
+    """Every variable of a run's fields, keyed '<stage>:<variable path>': the checkpoint
+    entry the fields are saved and restored through."""
+
+    def __init__(self, run: "Run"):
+        super().__init__(name=checkpoints.WEIGHTS)
+        self.variables_by_path = {f"{stage}:{v.path}": v
+                                  for stage, field in (("coarse", run.coarse), ("fine", run.fine))
+                                  if field is not None for v in field.weights}
 
 
 class Run:
@@ -68,8 +83,8 @@ class Run:
         keras.utils.set_random_seed(self.cfg.train.seed)
         with self.strategy.scope():
             policy = self.cfg.train.precision
-            self.coarse = build_field(self.cfg, "coarse", policy)
-            self.fine = (build_field(self.cfg, "fine", policy)
+            self.coarse = build_field(self.cfg, "coarse", policy, self.aabb)
+            self.fine = (build_field(self.cfg, "fine", policy, self.aabb)
                          if self.cfg.render.n_importance > 0 else None)
             self.step = tf.Variable(0, dtype=tf.int64, trainable=False, name="step")
             self.grid = build_grid(self.cfg, self.scene, self.aabb) if r.use_grid else None
@@ -80,7 +95,15 @@ class Run:
 
     def _checkpoint_objects(self) -> Dict[str, object]:
         """What a checkpoint holds; the names are the checkpoint's variable paths, which a
-        run trained by an older version must still find (tests/test_layout.py)."""
+        run trained by an older version must still find (tests/test_layout.py).
+
+        Keras 3 layers do not expose their variables to tf.train.Checkpoint, so the
+        fields' variables have their own entry, `weights` (FieldWeights). Checkpoints
+        written before it held them only through the optimizer (_legacy_objects)."""
+        # first, so that the variables are stored under weights/ (each is stored once)
+        return {checkpoints.WEIGHTS: FieldWeights(self), **self._legacy_objects()}
+
+    def _legacy_objects(self) -> Dict[str, object]:
         objects = {"step": self.step, "coarse": self.coarse}
         if self.fine is not None:
             objects["fine"] = self.fine
@@ -88,16 +111,25 @@ class Run:
             objects["grid"] = self.grid
         return objects
 
+    def _legacy_checkpoint(self) -> tf.train.Checkpoint:
+        """How an older checkpoint restores the fields: through an optimizer built for
+        them (a Run has none of its own: this one is thrown away)."""
+        with self.strategy.scope():
+            optimizer = make_optimizer(self.cfg, self.trainable_variables)
+            optimizer.build(self.trainable_variables)
+        return tf.train.Checkpoint(**self._legacy_objects(), optimizer=optimizer)
+
     def _checkpoint_store(self) -> checkpoints.CheckpointStore:
         ckpt_dir = os.path.join(self.run_dir, "checkpoints")
         if not self.is_chief:  # workers write to a throwaway folder (TF's convention)
             ckpt_dir = os.path.join(self.run_dir, f"worker_tmp_{devices.task_id()}")
         return checkpoints.CheckpointStore(tf.train.Checkpoint(**self._checkpoint_objects()),
-                                           ckpt_dir, self.cfg.train.keep_checkpoints, self.log)
+                                           ckpt_dir, self.cfg.train.keep_checkpoints, self.log,
+                                           legacy=self._legacy_checkpoint)
 
     # --- state ---------------------------------------------------------------------------
     @property
-    def fields(self) -> List[NeRFField]:
+    def fields(self) -> List[keras.Model]:
         return [f for f in (self.coarse, self.fine) if f is not None]
 
     @property

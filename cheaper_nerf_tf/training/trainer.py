@@ -28,7 +28,7 @@ class Trainer(Run):
     def __init__(self, config: Config, scene: Optional[Scene] = None, log: Logger = print):
         super().__init__(config, scene, log)
         with self.strategy.scope():
-            self.optimizer = make_optimizer(self.cfg)
+            self.optimizer = make_optimizer(self.cfg, self.trainable_variables)
             self.optimizer.build(self.trainable_variables)
         self.checkpoints = self._checkpoint_store()  # now with the optimizer's state
         self.lock = RunLock(self.run_dir, log)
@@ -48,11 +48,14 @@ class Trainer(Run):
             patience=self.cfg.train.stall_steps, max_bad=self.cfg.train.max_bad_steps,
             use_mask=self.cfg.render.use_mask, has_grid=self.grid is not None, log=log)
 
-    def _checkpoint_objects(self):
-        objects = super()._checkpoint_objects()
-        if hasattr(self, "optimizer"):
+    def _legacy_objects(self):
+        objects = super()._legacy_objects()
+        if hasattr(self, "optimizer"):  # built after the Run's first checkpoint store
             objects["optimizer"] = self.optimizer
         return objects
+
+    def _legacy_checkpoint(self) -> tf.train.Checkpoint:
+        return tf.train.Checkpoint(**self._legacy_objects())
 
     # --- state ---------------------------------------------------------------------------
     def restore(self) -> int:
