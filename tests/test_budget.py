@@ -42,15 +42,18 @@ def curve(points):
 def test_convergence_needs_a_flat_last_quarter_and_enough_points():
     rising = curve([(10, 15), (20, 17), (40, 19), (80, 20.5)])
     assert not budget.has_converged(rising, 0.1)
-    flat = curve([(10, 15), (20, 17), (40, 19), (80, 19.05)])
+    flat = curve([(10, 15), (20, 17), (40, 19), (60, 19.02), (80, 19.05)])
     assert budget.has_converged(flat, 0.1)
     assert not budget.has_converged(flat, 0.0)  # 0: never
     assert not budget.has_converged(flat[:3], 0.1)  # too early to say
+    # one flat stretch is not convergence: the evaluation before must be flat too
+    once = curve([(10, 15), (20, 17), (40, 19), (80, 19.05)])
+    assert not budget.has_converged(once, 0.1)
     # the comparison is with the latest evaluation at or before 3/4 of the time
-    late = curve([(10, 15), (20, 17), (55, 19), (80, 19.05)])
+    late = curve([(10, 15), (20, 17), (40, 18.99), (55, 19), (80, 19.05)])
     assert budget.has_converged(late, 0.1)
-    close = curve([(10, 15), (20, 17), (61, 19.0), (80, 19.05)])
-    assert not budget.has_converged(close, 0.1)  # 61 > 60: compared with 17 dB at 20 s
+    close = curve([(10, 15), (20, 17), (45, 18.0), (61, 19.0), (80, 19.05)])
+    assert not budget.has_converged(close, 0.1)  # 61 > 60: compared with 18 dB at 45 s
 
 
 def run(method, points, stop="budget"):
@@ -192,6 +195,17 @@ def test_budget_benchmark_killed_between_rounds_resumes_and_reports(tmp_path):
     for a, b in zip(rewritten, report["runs"]):
         a.pop("peak_memory_mb"), b.pop("peak_memory_mb")  # NaN: not probed
         assert a == b
+    # a stop is derived from the curve: one recorded by an older, looser rule is undone
+    progress = json.loads((runs / budget.PROGRESS).read_text())
+    name = next(m for m, r in progress["runs"].items()
+                if not budget.has_converged(r["curve"], 0.1))
+    progress["runs"][name]["stop"] = "converged"
+    (runs / budget.PROGRESS).write_text(json.dumps(progress))
+    undone = subprocess.run(bench_cmd(out, runs), cwd=ROOT, capture_output=True, text=True,
+                            timeout=300)
+    assert undone.returncode == 0 and f"[{name}] was stopped as converged" in undone.stdout
+    after = {r["method"]: r for r in json.loads((out / "benchmark.json").read_text())["runs"]}
+    assert not after[name]["converged"]
 
 
 def test_variants_are_further_runs_with_their_own_flags():
@@ -207,3 +221,4 @@ def test_variants_are_further_runs_with_their_own_flags():
     for bad in ("nolabel", "x:nomethod", "vanilla:cheaper", "x:cheaper:flag"):
         with pytest.raises(UserError, match="--variant="):
             parse_variant(bad)
+

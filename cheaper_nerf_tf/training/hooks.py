@@ -77,6 +77,23 @@ class WarmupPrecision(Hook):
             self.retrace()
 
 
+class XlaShapes(Hook):
+    """cheaper_hash: the padded sizes the XLA field has met (each one compiled once, with
+    its backward), logged when a new one appears, so that a run compiling anew every step
+    would show at once. bucket_of: points -> padded size (fields/hash_field.py)."""
+
+    def __init__(self, bucket_of: Callable[[int], int], log: Callable[[str], None]):
+        self.bucket_of, self.log = bucket_of, log
+        self.sizes: set = set()
+
+    def after_step(self, info: StepInfo) -> None:
+        size = self.bucket_of(int(info.out["mlp_points"]))
+        if size not in self.sizes:
+            self.sizes.add(size)
+            self.log(f"step {info.step}: XLA field compiled for {size} points "
+                     f"({len(self.sizes)} training shapes so far)")
+
+
 class StageHealth(Hook):
     """summaries.StepHealth's watch on each finite step (dead or stalled stages)."""
 

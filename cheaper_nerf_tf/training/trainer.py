@@ -119,6 +119,10 @@ class Trainer(Run):
         if self.policy.warm_policy is not None:
             out.append(hooks.WarmupPrecision(self.policy, self.cfg.render.occ_warmup,
                                              self._retrace))
+        if self.cfg.render.use_hash and self.cfg.model.hash_xla:
+            from cheaper_nerf_tf.fields.hash_field import bucket_of
+
+            out.append(hooks.XlaShapes(bucket_of, self.log))
         out += [hooks.StageHealth(self.health),
                 hooks.Progress(writer, t.log_every, self._log_window),
                 hooks.HeldoutImages(writer, t.image_every, self.render_image, self.scene,

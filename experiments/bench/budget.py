@@ -70,12 +70,19 @@ def in_warmup(trainer) -> bool:
 
 
 def has_converged(curve: List[Dict], converge_db: float, min_points: int = 4) -> bool:
-    """True when the PSNR rose less than converge_db over the last quarter of the time."""
+    """True when the PSNR rose less than converge_db over the last quarter of the time,
+    at the latest evaluation and at the one before it: one flat stretch between two
+    noisy evaluations is not convergence (on 4 lego views Cheaper-NeRF read 19.14 dB at
+    200 s and 19.01 at 270 s, then kept rising)."""
     if converge_db <= 0 or len(curve) < min_points:
         return False
-    now = curve[-1]
-    earlier = [p for p in curve[:-1] if p["seconds"] <= 0.75 * now["seconds"]]
-    return bool(earlier) and now["psnr"] - earlier[-1]["psnr"] < converge_db
+
+    def flat(c):
+        now = c[-1]
+        earlier = [p for p in c[:-1] if p["seconds"] <= 0.75 * now["seconds"]]
+        return bool(earlier) and now["psnr"] - earlier[-1]["psnr"] < converge_db
+
+    return flat(curve) and flat(curve[:-1])
 
 
 def value_at(curve: List[Dict], seconds: float, key: str = "psnr",
@@ -222,6 +229,13 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
         + ", ".join(f"{t:.0f}" for t in times) + f" s on test images {eval_pos}")
     for m in methods:
         reconcile(trainers[m], progress.runs[m], log)
+        run = progress.runs[m]
+        if run["stop"] == "converged" and not has_converged(run["curve"], converge_db):
+            # the stop is derived from the curve: a rule that has since become stricter
+            # lets the run go on
+            log(f"[{m}] was stopped as converged by an older rule; its curve is not flat "
+                "by today's, so it trains on")
+            run["stop"] = None
     for i, t_end in enumerate(times):
         order = methods[i % len(methods):] + methods[:i % len(methods)]
         for m in order:
