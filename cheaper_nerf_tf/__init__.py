@@ -1,7 +1,18 @@
 """Cheaper-NeRF and vanilla NeRF in TensorFlow 2 / Keras 3.
 
-The pipeline, one module per stage:
-scene files -> datasets -> rays -> sampling -> encoding -> model -> render -> metrics -> train_lib
+The packages, lowest layer first (a module imports only its own package and lower
+layers; tests/test_layout.py checks it):
+
+    config, errors   the typed Config (every setting declared once) and one-line errors
+    rendering/       the method's math: rays, sampling, compositing, occupancy, marching,
+                     pipeline (one batch of rays), images (whole images)
+    fields/          what the renderer queries: encodings, the NeRF field, the hash field
+    data/            scene loaders and the training-ray batcher
+    evaluation/      metrics and the scoring of a split
+    export/, capture/  mesh export; structure from motion for your photos
+    training/        a run (fields, grid, checkpoints), the trainer, its loop's hooks,
+                     the compiled step, precision, the run folder
+    cli/             flags and the thin entry points (the only code that reads them)
 """
 
 __version__ = "0.1.0"

@@ -165,7 +165,8 @@ def test_budget_benchmark_killed_between_rounds_resumes_and_reports(tmp_path):
     report = json.loads((out / "benchmark.json").read_text())
     assert {"budget_seconds", "time_to_psnr", "envelope", "paper_comparison", "runs",
             "ratios"} <= set(report) and report["budget_seconds"] == 12
-    assert [r["method"] for r in report["runs"]] == ["vanilla", "cheaper", "cheaper_occ"]
+    assert [r["method"] for r in report["runs"]] == ["vanilla", "cheaper", "cheaper_occ",
+                                                     "cheaper_hash"]
     for r in report["runs"]:
         c = r["curve"]
         # the evaluations made before the kill are kept as they were

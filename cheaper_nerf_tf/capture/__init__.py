@@ -1,0 +1,1 @@
+"""Camera poses for your own photos (structure from motion with pycolmap)."""

@@ -1,0 +1,1 @@
+"""Image quality (PSNR, SSIM, LPIPS) and the scoring of a split."""

@@ -1,0 +1,1 @@
+"""Exporting a trained field: the density's level set as a coloured mesh."""

@@ -8,15 +8,18 @@ from typing import List, Tuple
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SHARED_LEGO = os.path.join(ROOT, "..", "shared", "data", "nerf_synthetic", "lego_100")
-METHODS = ("vanilla", "cheaper", "vanilla_equal_cost", "cheaper_occ", "vanilla_occ")
+METHODS = ("vanilla", "cheaper", "vanilla_equal_cost", "cheaper_occ", "vanilla_occ",
+           "cheaper_hash")
 # the runs of the steps mode unless --methods says otherwise (the paper's table)
 STEP_METHODS = ("vanilla", "cheaper", "vanilla_equal_cost", "cheaper_occ")
-# the runs of the budget mode unless --methods says otherwise: the paper's two methods and
-# the empty-space-skipping one (vanilla_equal_cost answers a per-step question)
-BUDGET_METHODS = ("vanilla", "cheaper", "cheaper_occ")
+# the runs of the budget mode unless --methods says otherwise: the paper's two methods, the
+# empty-space-skipping one and its hash-grid field (vanilla_equal_cost answers a per-step
+# question)
+BUDGET_METHODS = ("vanilla", "cheaper", "cheaper_occ", "cheaper_hash")
 # the --method each benchmark run trains with
 TRAIN_METHOD = {"vanilla": "vanilla", "vanilla_equal_cost": "vanilla", "cheaper": "cheaper",
-                "cheaper_occ": "cheaper_occ", "vanilla_occ": "cheaper_occ"}
+                "cheaper_occ": "cheaper_occ", "vanilla_occ": "cheaper_occ",
+                "cheaper_hash": "cheaper_hash"}
 # vanilla_occ: NeRF (pool 1) with cheaper_occ's grid; the density mask it keeps drops only
 # sigma == 0 samples, which composites exactly as dense NeRF does (render.render_masked)
 METHOD_FLAGS = {"vanilla_occ": ("--pool_factor=1",)}
@@ -103,7 +106,9 @@ def run_overrides(s: Settings, run_root: str, method: str) -> List[str]:
     if s.quick:
         base += ["--procedural_size=32", "--netdepth=2", "--netwidth=32", "--n_samples=16",
                  "--batch_size=128", "--multires=4", "--multires_views=2", "--chunk=1024",
-                 "--occ_resolution=16", "--occ_warmup=5", "--occ_update_every=5"]
+                 "--occ_resolution=16", "--occ_warmup=5", "--occ_update_every=5",
+                 "--hash_levels=4", "--hash_log2_size=10", "--hash_max_res=64",
+                 "--hash_hidden=16"]
     base += list(METHOD_FLAGS.get(s.base_method(method), ()))
     base += [f"--{x.lstrip('-')}" for x in s.extra]
     return base + list(s.variant_flags(method))
