@@ -266,8 +266,16 @@ def test_the_resume_check_covers_exactly_the_settings_that_shape_variables():
     base = config_lib.Config().replace(render={"method": "cheaper_occ", "n_importance": 8},
                                        model={"netdepth_fine": 4, "netwidth_fine": 64},
                                        train={"precision": "mixed_float16"})
+    hash_base = base.replace(render={"method": "cheaper_hash", "n_importance": 0})
     for section, f in config_lib.settings():
-        value = getattr(getattr(base, section), f.name)
+        rule = f.metadata["shapes"]
+        if rule == "hash":  # the hash field's settings shape only a cheaper_hash run's
+            unshaped = dataclasses.replace(getattr(base, section), **{
+                f.name: getattr(getattr(base, section), f.name) + 1})
+            assert not settings_mismatch(base.to_dict(),
+                                         base.replace(**{section: vars(unshaped)}).to_dict())
+        checked = hash_base if rule == "hash" else base
+        value = getattr(getattr(checked, section), f.name)
         if isinstance(value, bool):
             other = not value
         elif f.metadata["shapes"] == "presence":  # only whether it is > 0 counts
@@ -280,8 +288,8 @@ def test_the_resume_check_covers_exactly_the_settings_that_shape_variables():
             other = next(c for c in f.metadata["choices"] if c != value)
         else:
             other = value + "x"
-        changed = base.replace(**{section: {f.name: other}})
-        named = settings_mismatch(base.to_dict(), changed.to_dict())
+        changed = checked.replace(**{section: {f.name: other}})
+        named = settings_mismatch(checked.to_dict(), changed.to_dict())
         assert bool(named) == bool(f.metadata["shapes"]), (f.name, named)
         if named:
             assert named[0].startswith(f"--{f.name}")

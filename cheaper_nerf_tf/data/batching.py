@@ -85,7 +85,7 @@ class RayBatcher:
 
 
 def scene_batcher(scene, train_cfg, batch_size: int) -> RayBatcher:
-    """The batcher of a scene's training split (a datasets.Scene and a TrainConfig)."""
+    """The batcher of a scene's training split (a data.Scene and a TrainConfig)."""
     idx = scene.splits["train"]
     return RayBatcher(scene.images[idx], scene.poses[idx], scene.focal, batch_size=batch_size,
                       seed=train_cfg.seed, precrop_iters=train_cfg.precrop_iters,

@@ -8,7 +8,7 @@ grid prunes (3.6k) 0.130 / 0.153; cheaper_occ on the embedded scene at 8x128 (1.
 0.025 / 0.070. Below some thousands of points a step is a chain of small matmuls whose
 casts and launches bfloat16 does not speed up: the crossover lies between 3.6k and 14k,
 and MIN_POINTS sits in that gap. The embedding and compositing stay in float32 under
-either policy (model.py, render.py).
+either policy (fields/nerf.py, rendering/compositing.py).
 """
 
 from __future__ import annotations

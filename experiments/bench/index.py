@@ -20,7 +20,7 @@ from experiments.bench.configs import ROOT
 RESULTS = os.path.join(ROOT, "experiments", "results")
 # folders whose question a later run answers better: folder -> what to read instead
 SUPERSEDED = {
-    "lego-budget": "lego-budget-warmup-bf16 (same 15-minute budget; newer defaults)",
+    "lego-budget": "lego-budget-15m (same 15-minute budget, newer defaults, 25-view finals)",
     "lego-budget-warmup": "lego-budget-warmup-bf16",
     "lego-budget-warmup-5m": "lego-budget-warmup-bf16-5m",
     "lego": "the budget runs (made before the learning rate decayed over the run)",
