@@ -242,3 +242,6 @@ def test_cheaper_hash_trains_resumes_and_renders(tiny_embedded, tmp_path):
     np.testing.assert_allclose(view["rgb"], again["rgb"], atol=1e-6)
     more = Trainer(cfg(8), log=logs.append)
     assert more.train()["steps_run"] == 2
+    # XLA compiled a bounded set of sizes, each logged once per trainer
+    compiled = [line for line in logs if "XLA field compiled" in line]
+    assert trainer.xla_shapes and len(compiled) == len(trainer.xla_shapes) + len(more.xla_shapes)

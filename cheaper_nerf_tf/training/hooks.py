@@ -82,9 +82,10 @@ class XlaShapes(Hook):
     its backward), logged when a new one appears, so that a run compiling anew every step
     would show at once. bucket_of: points -> padded size (fields/hash_field.py)."""
 
-    def __init__(self, bucket_of: Callable[[int], int], log: Callable[[str], None]):
+    def __init__(self, bucket_of: Callable[[int], int], log: Callable[[str], None],
+                 sizes: set):
         self.bucket_of, self.log = bucket_of, log
-        self.sizes: set = set()
+        self.sizes = sizes  # the run's, kept across its train() calls
 
     def after_step(self, info: StepInfo) -> None:
         size = self.bucket_of(int(info.out["mlp_points"]))

@@ -43,6 +43,7 @@ class Trainer(Run):
         self._batcher = None
         self._writer = None
         self.step_times: List[float] = []
+        self.xla_shapes: set = set()  # cheaper_hash: the padded sizes compiled so far
         self.health = summaries.StepHealth(
             [s for s in ("coarse", "fine") if s == "coarse" or self.fine is not None],
             patience=self.cfg.train.stall_steps, max_bad=self.cfg.train.max_bad_steps,
@@ -122,7 +123,7 @@ class Trainer(Run):
         if self.cfg.render.use_hash and self.cfg.model.hash_xla:
             from cheaper_nerf_tf.fields.hash_field import bucket_of
 
-            out.append(hooks.XlaShapes(bucket_of, self.log))
+            out.append(hooks.XlaShapes(bucket_of, self.log, self.xla_shapes))
         out += [hooks.StageHealth(self.health),
                 hooks.Progress(writer, t.log_every, self._log_window),
                 hooks.HeldoutImages(writer, t.image_every, self.render_image, self.scene,
