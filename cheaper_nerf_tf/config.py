@@ -130,6 +130,9 @@ class RenderConfig:
                          range="[1, 4194304]")
     pool_factor: int = setting(4, "Cheaper-NeRF: consecutive samples averaged into one MLP "
                                "point.", range="[1, 64]")
+    hash_pool_factor: int = setting(1, "cheaper_hash: consecutive samples averaged into one "
+                                    "point (1: none, measured better for this field than "
+                                    "Cheaper-NeRF's 4; docs/hash-field.md).", range="[1, 64]")
     pool_coarse: bool = setting(True, "Cheaper-NeRF: pool the coarse samples.")
     pool_fine: bool = setting(True, "Cheaper-NeRF: pool the fine samples.")
     mask_threshold: float = setting(0.0, "Cheaper-NeRF: drop samples with sigma <= threshold "
@@ -172,7 +175,8 @@ class RenderConfig:
         if self.method == "vanilla":
             return 1
         enabled = self.pool_coarse if stage == "coarse" else self.pool_fine
-        return self.pool_factor if enabled else 1
+        k = self.hash_pool_factor if self.use_hash else self.pool_factor
+        return k if enabled else 1
 
     @property
     def use_mask(self) -> bool:
