@@ -18,7 +18,7 @@ from cheaper_nerf_tf.data import Scene, batching
 from cheaper_nerf_tf.rendering import occupancy
 from cheaper_nerf_tf.training import checkpoints, devices, hooks, rundir, summaries, train_step
 from cheaper_nerf_tf.training.builders import make_optimizer
-from cheaper_nerf_tf.training.run import Logger, Run, default_run_dir  # noqa: F401
+from cheaper_nerf_tf.training.run import Logger, Run
 from cheaper_nerf_tf.training.runlock import RunLock
 
 
