@@ -41,7 +41,7 @@ def headline(report: Dict) -> str:
     views = len(report["config"].get("eval_indices", []))
     parts = []
     for r in report["runs"]:
-        final = r.get("final_views", r["final"])
+        final = r.get("final_views") or r["final"]
         n = final.get("num_images", views)
         parts.append(f"{r['method']} {final['psnr']:.2f} dB")
     return ", ".join(parts) + f" ({n} test views)"
