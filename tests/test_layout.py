@@ -94,13 +94,10 @@ def test_the_import_graph_has_no_cycle():
     assert not cycles, f"import cycles: {cycles}"
 
 
-def test_a_run_trained_before_the_package_move_resumes(tmp_path):
-    """tests/fixtures/checkpoint_v1 was written by the code before the package layout
-    moved (commit 80ba4e7): today's code restores every variable, renders the same
-    colours and keeps training it."""
+def fixture_run(tmp_path):
+    """(the Config of a copy of checkpoint_v1's run, to step 6; its expected outputs)."""
     from cheaper_nerf_tf.config import Config
     from cheaper_nerf_tf.data import procedural
-    from cheaper_nerf_tf.training.trainer import Trainer
 
     scene = str(tmp_path / "scene")
     procedural.write_scene(scene, size=16, n_train=6, n_val=2, n_test=2)
@@ -109,8 +106,17 @@ def test_a_run_trained_before_the_package_move_resumes(tmp_path):
     s = {k: dict(v) for k, v in v1.SETTINGS.items()}
     s["data"]["data_dir"] = scene
     s["train"].update(run_dir=run, max_steps=6)
-    expected = np.load(os.path.join(v1.OUT, "expected.npz"))
-    trainer = Trainer(Config().replace(**s), log=lambda m: None)
+    return Config().replace(**s), np.load(os.path.join(v1.OUT, "expected.npz"))
+
+
+def test_a_run_trained_before_the_package_move_resumes(tmp_path):
+    """tests/fixtures/checkpoint_v1 was written by the code before the package layout
+    moved (commit 80ba4e7): today's code restores every variable, renders the same
+    colours and keeps training it."""
+    from cheaper_nerf_tf.training.trainer import Trainer
+
+    cfg, expected = fixture_run(tmp_path)
+    trainer = Trainer(cfg, log=lambda m: None)
     assert trainer.restore() == int(expected["step"]) == 4
     out = trainer.make_chunk_renderer()(*v1.probe_rays())
     np.testing.assert_allclose(out["rgb"].numpy(), expected["rgb"], atol=1e-5)
@@ -125,21 +131,11 @@ def test_load_run_restores_the_fields_of_old_and_new_checkpoints_without_an_opti
     """Keras 3 layers do not expose their variables to tf.train.Checkpoint: a checkpoint
     from before the `weights` entry holds them only through the optimizer, and load_run
     (which has none) must still restore them; a new one restores them directly."""
-    from cheaper_nerf_tf.config import Config
-    from cheaper_nerf_tf.data import procedural
     from cheaper_nerf_tf.training import checkpoints
     from cheaper_nerf_tf.training.run import Run, load_run
     from cheaper_nerf_tf.training.trainer import Trainer
 
-    scene = str(tmp_path / "scene")
-    procedural.write_scene(scene, size=16, n_train=6, n_val=2, n_test=2)
-    run_dir = str(tmp_path / "run")
-    shutil.copytree(v1.OUT, run_dir)
-    s = {k: dict(v) for k, v in v1.SETTINGS.items()}
-    s["data"]["data_dir"] = scene
-    s["train"].update(run_dir=run_dir, max_steps=6)
-    cfg = Config().replace(**s)
-    expected = np.load(os.path.join(v1.OUT, "expected.npz"))
+    cfg, expected = fixture_run(tmp_path)
     old = load_run(cfg, log=lambda m: None)
     assert not hasattr(old, "optimizer")
     out = old.make_chunk_renderer()(*v1.probe_rays())
