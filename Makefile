@@ -25,7 +25,7 @@ POSES_ARGS = --images=$(IMAGES) $(if $(OUT),--out=$(OUT)) $(if $(FACTOR),--facto
 .PHONY: help install train eval render mesh poses benchmark benchmark-quick tensorboard test lint clean check-scene
 
 help:  ## list the targets
-	@echo "make train [SCENE=embedded|lego|drums|fern|...] [METHOD=vanilla|cheaper|cheaper_occ] [DATA_DIR=...] [ARGS='--max_steps=2000']"
+	@echo "make train [SCENE=embedded|lego|drums|fern|...] [METHOD=vanilla|cheaper|cheaper_occ|cheaper_hash] [DATA_DIR=...] [ARGS='--max_steps=2000']"
 	@echo "make eval | make render | make mesh   (same variables: the run's latest checkpoint)"
 	@echo "make poses IMAGES=photos/ [OUT=data/nerf_llff_data/<name>]   your photos -> an LLFF scene"
 	@echo "make benchmark [SCENE=...] [STEPS=1000]   vanilla vs Cheaper-NeRF, error against time"
