@@ -149,6 +149,10 @@ class RenderConfig:
                                range="(0, 1]")
     occ_warmup: int = setting(200, "cheaper_occ: steps before the first refresh (nothing is "
                               "pruned before it).", range="[0, inf)")
+    hash_occ_warmup: int = setting(64, "cheaper_hash: its --occ_warmup (the field learns the "
+                                   "coarse shape in fewer steps, and its unpruned steps are "
+                                   "5x dearer than pruned ones; docs/hash-field.md).",
+                                   range="[0, inf)")
     occ_update_every: int = setting(16, "cheaper_occ: steps between grid refreshes.",
                                     range="[1, inf)")
     occ_update_fraction: float = setting(0.0625, "cheaper_occ: random cells per refresh, as a "
@@ -189,6 +193,12 @@ class RenderConfig:
     @property
     def use_hash(self) -> bool:
         return self.method == "cheaper_hash"
+
+    @property
+    def warmup_steps(self) -> int:
+        """Steps before the grid's first refresh: --hash_occ_warmup for cheaper_hash, else
+        --occ_warmup."""
+        return self.hash_occ_warmup if self.use_hash else self.occ_warmup
 
     def marches(self, aabb) -> bool:
         """Whether samples follow the grid (marching.march) instead of n_samples per ray."""
@@ -236,6 +246,11 @@ class TrainConfig:
                                  range="[1, inf)")
     strategy: str = setting("default", "tf.distribute strategy.", choices=STRATEGIES)
     eval_max_images: int = setting(0, "Images scored (0: all).", range="[0, inf)")
+    view_factor: int = setting(0, "Downscale of the views make train renders for a person "
+                               "(TensorBoard's held-out view, the final test views): 0 = "
+                               "auto, on a CPU the smallest factor that brings the longer "
+                               "side to 200 px or less, full size on a GPU; 1 = full size. "
+                               "make eval always scores full size.", range="[0, 64]")
     fresh: bool = setting(False, "Start the run over: move its checkpoints aside first "
                           "(without it, a run resumes from its newest readable checkpoint).")
     stall_steps: int = setting(200, "Warn when a stage's density stays 0, or its PSNR flat "

@@ -32,14 +32,17 @@ def main(method: str) -> None:
         cfg = Config(
             data=DataConfig(scene="embedded", data_dir=data, procedural_size=16),
             model=ModelConfig(netdepth=2, netwidth=16, netdepth_fine=2, netwidth_fine=16,
-                              skips=(), multires=4, multires_views=2),
+                              skips=(), multires=4, multires_views=2, hash_levels=4,
+                              hash_log2_size=10, hash_max_res=64, hash_hidden=16),
             # deterministic sampling: each replica draws its own jitter, a single device
             # another, so only without jitter can the two steps agree exactly
             render=RenderConfig(method=method, n_samples=16, perturb=False,
-                                n_importance=0 if method == "cheaper_occ" else 8,
+                                n_importance=0 if method in ("cheaper_occ", "cheaper_hash")
+                                else 8,
                                 # cheaper_occ: the grid is refreshed after every step
                                 # from step 1 on (the compared step is before any pruning)
-                                occ_resolution=8, occ_warmup=1, occ_update_every=1),
+                                occ_resolution=8, occ_warmup=1, hash_occ_warmup=1,
+                                occ_update_every=1),
             train=TrainConfig(run_dir=os.path.join(tmp, strategy), batch_size=64,
                               max_steps=1, strategy=strategy))
         trainer = Trainer(cfg, log=lambda s: None)

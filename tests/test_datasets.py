@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from cheaper_nerf_tf.config import DataConfig
+from cheaper_nerf_tf.config import DataConfig, TrainConfig
 from cheaper_nerf_tf.data import batching, load_blender, load_llff, load_scene, procedural
 from cheaper_nerf_tf.errors import DataError
 from cheaper_nerf_tf.rendering import rays
@@ -40,7 +40,7 @@ def test_embedded_scene_loads_in_blender_layout(tiny_embedded):
     scene = load_scene(DataConfig(scene="embedded", data_dir=tiny_embedded, procedural_size=16))
     assert {k: len(v) for k, v in scene.splits.items()} == {"train": 6, "val": 2, "test": 2}
     assert scene.images.shape == (10, 16, 16, 3) and scene.images.dtype == np.float32
-    assert 0.0 <= scene.images.min() and scene.images.max() <= 1.0
+    assert 0.0 <= scene.images[:].min() and scene.images[:].max() <= 1.0
     assert scene.focal == pytest.approx(0.5 * 16 / np.tan(0.5 * procedural.CAMERA_ANGLE_X))
     assert (scene.near, scene.far) == (2.0, 6.0)
     np.testing.assert_array_equal(scene.background, [1, 1, 1])
@@ -144,7 +144,9 @@ def test_blender_downscale_is_an_area_average(tmp_path):
 
     rgba = iio.imread(os.path.join(root, "train", "r_0.png")).astype(np.float64) / 255
     block = rgba.reshape(4, 2, 4, 2, 4).mean((1, 3))
-    np.testing.assert_allclose(half.images[0], block[..., :3] * block[..., 3:], atol=1e-6)
+    # images are stored as uint8: the nearest level, within half of one
+    np.testing.assert_allclose(half.images[0], block[..., :3] * block[..., 3:],
+                               atol=0.5 / 255 + 1e-6)
 
 
 # --- bad input: one line naming the file and the fix ----------------------------------------
@@ -255,3 +257,53 @@ def test_precrop_keeps_rays_in_the_centre(tiny_embedded):
     full = b.batch(tf.constant(5))["pixels"].numpy()
     assert full[:, 1:].min() < 4 and full[:, 1:].max() >= 12
     assert set(full[:, 0]) == set(range(len(scene.images)))
+
+
+# --- images: uint8, read on first use -------------------------------------------------------
+
+def test_image_set_reads_each_image_once_and_on_first_use():
+    from cheaper_nerf_tf.data.images import ImageSet
+
+    rng = np.random.default_rng(0)
+    data = rng.random((5, 4, 6, 3)).astype(np.float32)
+    reads = []
+
+    def read(i):
+        reads.append(i)
+        return data[i]
+
+    images = ImageSet(5, 4, 6, read)
+    assert images.shape == (5, 4, 6, 3) and len(images) == 5 and reads == []
+    np.testing.assert_allclose(images[2], data[2], atol=0.5 / 255 + 1e-7)
+    assert images[2].dtype == np.float32 and reads == [2]
+    images[2], images[-3]  # cached: no second read
+    assert reads == [2] and images.resident_bytes == 4 * 6 * 3
+    # lists, slices, boolean masks and tuples index as a float32 array would
+    q = np.rint(data * 255) / 255
+    np.testing.assert_allclose(images[[4, 0]], q[[4, 0]], atol=1e-6)
+    np.testing.assert_allclose(images[1:3], q[1:3], atol=1e-6)
+    np.testing.assert_allclose(images[np.arange(5) % 2 == 0], q[::2], atol=1e-6)
+    np.testing.assert_allclose(images[3, 1:, 2], q[3, 1:, 2], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(images), q, atol=1e-6)
+    # the stored form without keeping it resident
+    fresh = ImageSet(5, 4, 6, read)
+    np.testing.assert_array_equal(fresh.uint8([1], cache=False)[0], np.rint(data[1] * 255))
+    assert fresh.resident_bytes == 0
+    with pytest.raises(IndexError):
+        images[5]
+
+
+def test_blender_scene_reads_test_images_only_when_used(tmp_path):
+    root = write_blender_scene(tmp_path / "s", size=8, frames=2)
+    scene = load_blender(root)
+    train, test = scene.splits["train"], scene.splits["test"]
+    per_image = 8 * 8 * 3
+    assert scene.images.resident_bytes == len(train) * per_image  # uint8, train split only
+    scene.images[test[0]]
+    assert scene.images.resident_bytes == (len(train) + 1) * per_image
+    # the batcher samples the stored uint8 training pixels and converts them per batch
+    b = batching.scene_batcher(scene, TrainConfig(seed=0), batch_size=16)
+    assert b.images.dtype == tf.uint8
+    rgb, pix = b.batch(0)["rgb"].numpy(), b.batch(0)["pixels"].numpy()
+    want = np.stack([scene.images[train[i]][r, c] for i, r, c in pix])
+    np.testing.assert_array_equal(rgb, want)

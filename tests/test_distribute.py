@@ -11,7 +11,7 @@ from conftest import ROOT
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("method", ["vanilla", "cheaper", "cheaper_occ"])
+@pytest.mark.parametrize("method", ["vanilla", "cheaper", "cheaper_occ", "cheaper_hash"])
 def test_mirrored_step_equals_single_device_step(method):
     script = os.path.join(ROOT, "tests", "mirrored_check.py")
     proc = subprocess.run([sys.executable, script, method], capture_output=True, text=True,
@@ -24,4 +24,4 @@ def test_mirrored_step_equals_single_device_step(method):
     assert res["update_size"] > 1e-5  # the step did change the weights
     assert res["weight_diff"] < 1e-6
     assert res["train_steps"] == 3 and res["train_loss"] > 0 and res["checkpoint"]
-    assert res["grid_refreshes"] == (3 if method == "cheaper_occ" else None)
+    assert res["grid_refreshes"] == (3 if method in ("cheaper_occ", "cheaper_hash") else None)

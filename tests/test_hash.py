@@ -219,7 +219,7 @@ def test_cheaper_hash_trains_resumes_and_renders(tiny_embedded, tmp_path):
                       model=ModelConfig(hash_levels=4, hash_log2_size=10, hash_max_res=64,
                                         hash_hidden=16),
                       render=RenderConfig(method="cheaper_hash", n_samples=16, chunk=128,
-                                          occ_resolution=8, occ_warmup=3, occ_update_every=2),
+                                          occ_resolution=8, hash_occ_warmup=3, occ_update_every=2),
                       train=TrainConfig(run_dir=str(tmp_path / "run"), batch_size=64,
                                         max_steps=steps, log_every=1, image_every=0,
                                         ckpt_every=0, precision="auto"))

@@ -276,7 +276,8 @@ def test_nan_steps_are_skipped_counted_and_stop_the_run_without_losing_the_check
     logs = []
     bad = Trainer(tiny_config(tiny_embedded, run, max_steps=10, image_every=0,
                               max_bad_steps=3), log=logs.append)
-    bad.scene.images[:] = np.nan  # every target is NaN: every loss is NaN
+    # every target is NaN: every loss is NaN (a float array stands in for the ImageSet)
+    bad.scene.images = np.full(bad.scene.images.shape, np.nan, np.float32)
     with pytest.raises(TrainingDiverged, match="3 consecutive steps"):
         bad.train()
     assert bad.health.bad_steps == 3 and sum("update skipped" in m for m in logs) == 3

@@ -8,6 +8,7 @@ from absl import flags
 from cheaper_nerf_tf import cli
 from cheaper_nerf_tf.cli.flags import config_from_flags, define_flags
 from cheaper_nerf_tf.errors import UserError
+from cheaper_nerf_tf.progress import Eta
 
 define_flags()
 flags.DEFINE_integer("render_frames", 40, "Frames along the path (0: all of it).")
@@ -30,13 +31,17 @@ def main(argv):
     out_dir = os.path.join(run.run_dir, f"render_{run.step_value:06d}")
     os.makedirs(out_dir, exist_ok=True)
     rgbs, depths = [], []
+    s = run.scene
+    cli.log(f"rendering {len(poses)} frames at {s.height}x{s.width} "
+            f"({len(poses) * s.height * s.width} rays)")
+    eta = Eta(len(poses), "frame", cli.log)
     for i, c2w in enumerate(poses):
         out = run.render_image(c2w)
         rgbs.append(to_uint8(out["rgb"]))
         depths.append(to_uint8(run.depth_image(out["depth"])))
         imageio.imwrite(os.path.join(out_dir, f"rgb_{i:03d}.png"), rgbs[-1])
         imageio.imwrite(os.path.join(out_dir, f"depth_{i:03d}.png"), depths[-1])
-        cli.log(f"frame {i + 1}/{len(poses)}")
+        eta.advance()
     for name, frames in (("rgb", rgbs), ("depth", depths)):
         path = os.path.join(out_dir, f"{name}.mp4")
         # macro_block_size=1: tiny NeRF frames (100x100) are not multiples of 16

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from typing import Dict, Optional
+from typing import Dict, Optional, Union
 
 import numpy as np
 
+from cheaper_nerf_tf.data.images import ImageSet
 from cheaper_nerf_tf.errors import DataError, first_line
 
 
@@ -16,8 +17,9 @@ class Scene:
     """A captured scene, ready for ray generation.
 
     Attributes:
-      images: [N, H, W, 3] float32 in [0, 1], composited over `background` where the
-        source had alpha.
+      images: [N, H, W, 3], composited over `background` where the source had alpha:
+        an images.ImageSet (uint8, read on first use; indexing gives float32 in [0, 1])
+        or any float32 array of that shape.
       poses: [N, 4, 4] float32 camera-to-world, OpenGL convention (x right, y up, the
         camera looks along -z).
       height, width: image size in pixels.
@@ -31,7 +33,7 @@ class Scene:
       aabb: [2, 3] a world-space box that holds the scene's content, if known.
     """
 
-    images: np.ndarray
+    images: Union[ImageSet, np.ndarray]
     poses: np.ndarray
     height: int
     width: int
@@ -50,6 +52,25 @@ class Scene:
 
     def split_poses(self, split: str) -> np.ndarray:
         return self.poses[self.splits[split]]
+
+    def downscaled(self, factor: int) -> "Scene":
+        """The same cameras at 1/factor of the size (focal scaled alike, as NeRF's half_res
+        does), images area-averaged when first used; factor 1 is the scene itself."""
+        if factor <= 1:
+            return self
+        h, w = max(self.height // factor, 1), max(self.width // factor, 1)
+        src = self.images
+
+        def read(i: int) -> np.ndarray:
+            img = src[i]
+            if img.shape[0] == h * factor and img.shape[1] == w * factor:
+                return area_downscale(img, factor)
+            from skimage.transform import resize  # a size the factor does not divide
+
+            return resize(img, (h, w), anti_aliasing=True).astype(np.float32)
+
+        return dataclasses.replace(self, images=ImageSet(len(src), h, w, read), height=h,
+                                   width=w, focal=self.focal * w / self.width)
 
     def summary(self) -> str:
         counts = ", ".join(f"{k} {len(v)}" for k, v in self.splits.items())

@@ -22,12 +22,17 @@ class RayBatcher:
     uninterrupted run would have seen, and nothing about the pipeline needs checkpointing.
     Pixels are drawn uniformly over all training images (with replacement); during the
     first `precrop_iters` steps only from the central `precrop_frac` of each image.
+    `images` are [N, H, W, 3], uint8 (the batch divides by 255) or float32 in [0, 1].
     """
 
     def __init__(self, images: np.ndarray, poses: np.ndarray, focal: float, *,
                  batch_size: int, seed: int, precrop_iters: int = 0,
                  precrop_frac: float = 0.5, ndc_near: Optional[float] = None):
-        self.images = tf.constant(images.reshape(-1, 3), tf.float32)  # [N*H*W, 3]
+        images = np.asarray(images)
+        # uint8 stays uint8 on the device (a quarter of float32's memory) and is
+        # converted per batch
+        self.images = tf.constant(images.reshape(-1, 3),
+                                  tf.uint8 if images.dtype == np.uint8 else tf.float32)
         self.poses = tf.constant(poses[:, :3, :4], tf.float32)
         self.n, self.h, self.w = images.shape[:3]
         self.focal = float(focal)
@@ -66,8 +71,14 @@ class RayBatcher:
         if self.ndc_near is not None:
             origins, dirs = ndc_rays(self.h, self.w, self.focal, self.ndc_near, origins, dirs)
         return {"origins": origins, "directions": dirs, "viewdirs": viewdirs,
-                "rgb": tf.gather(self.images, flat), "pixels": tf.stack([img, row, col], -1),
+                "rgb": self._colours(flat), "pixels": tf.stack([img, row, col], -1),
                 "step": step}
+
+    def _colours(self, flat: tf.Tensor) -> tf.Tensor:
+        rgb = tf.gather(self.images, flat)
+        if rgb.dtype == tf.uint8:
+            return tf.cast(rgb, tf.float32) / 255.0
+        return rgb
 
     def dataset(self, start_step: int, end_step: int, *, per_step: int = 1,
                 pipeline: int = 0, num_pipelines: int = 1) -> tf.data.Dataset:
@@ -87,7 +98,8 @@ class RayBatcher:
 def scene_batcher(scene, train_cfg, batch_size: int) -> RayBatcher:
     """The batcher of a scene's training split (a data.Scene and a TrainConfig)."""
     idx = scene.splits["train"]
-    return RayBatcher(scene.images[idx], scene.poses[idx], scene.focal, batch_size=batch_size,
+    store = getattr(scene.images, "uint8", None)  # an ImageSet gives its stored form
+    return RayBatcher(store(idx) if store else scene.images[idx], scene.poses[idx], scene.focal, batch_size=batch_size,
                       seed=train_cfg.seed, precrop_iters=train_cfg.precrop_iters,
                       precrop_frac=train_cfg.precrop_frac,
                       ndc_near=1.0 if scene.ndc else None)

@@ -18,6 +18,7 @@ from cheaper_nerf_tf.data.base import (
     require_dir,
     require_file,
 )
+from cheaper_nerf_tf.data.images import ImageSet, check_sizes
 from cheaper_nerf_tf.errors import DataError
 from cheaper_nerf_tf.rendering import rays
 
@@ -69,40 +70,38 @@ def load_blender(root: str, *, white_bkgd: bool = True, downscale: int = 1,
       testskip: keep every testskip-th frame of val and test (train keeps all).
 
     Returns:
-      A Scene with near=2, far=6 (the reference's bounds for these scenes).
+      A Scene with near=2, far=6 (the reference's bounds for these scenes); its images
+      are an ImageSet: the training split is read now, val and test when first used.
     """
     require_dir(root, "scene folder",
                 "download it as data/README.md says, or point --data_dir / DATA_DIR at it")
-    images, poses, splits, sizes = [], [], {}, {}
+    paths, poses, splits = [], [], {}
     camera_angle_x = None
-    count = 0
     for split in SPLITS:
         meta, frames = _read_split(root, split)
         camera_angle_x = float(meta["camera_angle_x"])
         skip = 1 if split == "train" else testskip
-        start = count
+        start = len(paths)
         for frame in frames[::skip]:
             rel = frame["file_path"]
             path = os.path.normpath(os.path.join(root, rel))
             if not os.path.splitext(path)[1]:
                 path += ".png"
-            img = read_image(path)
-            sizes.setdefault(img.shape[:2], path)
-            if len(sizes) > 1:
-                (s0, p0), (s1, p1) = list(sizes.items())[:2]
-                raise DataError(f"{p1} is {s1[0]}x{s1[1]} but {p0} is {s0[0]}x{s0[1]}: all "
-                                "images of a scene must have one size")
             pose = finite_matrix(frame["transform_matrix"], (4, 4),
                                  f"the transform_matrix of {rel} in transforms_{split}.json")
-            images.append(composite(area_downscale(img, downscale),
-                                    1.0 if white_bkgd else 0.0, path))
+            paths.append(path)
             poses.append(pose.astype(np.float32))
-            count += 1
-        splits[split] = np.arange(start, count)
-    images = np.stack(images).astype(np.float32)
-    h, w = images.shape[1:3]
+        splits[split] = np.arange(start, len(paths))
+    h, w = check_sizes(paths, downscale)  # headers only: the pixels are read on first use
+    bg = 1.0 if white_bkgd else 0.0
+
+    def read(i: int) -> np.ndarray:
+        return composite(area_downscale(read_image(paths[i]), downscale), bg, paths[i])
+
+    images = ImageSet(len(paths), h, w, read)
+    images.uint8(splits["train"])  # every run trains: read (and check) those now
     focal = 0.5 * w / np.tan(0.5 * camera_angle_x)
-    background = np.ones(3, np.float32) if white_bkgd else np.zeros(3, np.float32)
+    background = np.full(3, bg, np.float32)
     render_poses = np.stack([rays.orbit_pose(theta, -30.0, 4.0)
                              for theta in np.linspace(-180, 180, 40, endpoint=False)])
     return Scene(images=images, poses=np.stack(poses), height=int(h), width=int(w),

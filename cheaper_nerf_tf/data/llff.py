@@ -13,6 +13,7 @@ from cheaper_nerf_tf.data.base import (
     require_dir,
     require_file,
 )
+from cheaper_nerf_tf.data.images import ImageSet, check_sizes
 from cheaper_nerf_tf.errors import DataError, first_line
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
@@ -133,19 +134,14 @@ def load_llff(root: str, *, factor: int = 8, llffhold: int = 8, do_spherify: boo
     if len(files) != arr.shape[0]:
         raise DataError(f"{img_dir} has {len(files)} images but {pb_path} has {arr.shape[0]} "
                         "poses: they must match one to one")
-    images, first = [], None
-    for f in files:
+    paths = [os.path.join(img_dir, f) for f in files]
+    h, w = check_sizes(paths)  # headers only: the pixels are read on first use
+
+    def read(i: int) -> np.ndarray:
         # LLFF scenes composite over black; an opaque alpha channel changes nothing
-        img = composite(read_image(os.path.join(img_dir, f)), 0.0, os.path.join(img_dir, f))
-        if first is None:
-            first = (img.shape, f)
-        elif img.shape != first[0]:
-            raise DataError(f"{os.path.join(img_dir, f)} is {img.shape[0]}x{img.shape[1]} but "
-                            f"{first[1]} is {first[0][0]}x{first[0][1]}: all images of a "
-                            "scene must have one size")
-        images.append(img)
-    images = np.stack(images).astype(np.float32)
-    h, w = images.shape[1:3]
+        return composite(read_image(paths[i]), 0.0, paths[i])
+
+    images = ImageSet(len(paths), h, w, read)
 
     poses = arr[:, :15].reshape(-1, 3, 5).astype(np.float64)
     bounds = arr[:, 15:].astype(np.float64)
@@ -176,6 +172,7 @@ def load_llff(root: str, *, factor: int = 8, llffhold: int = 8, do_spherify: boo
                         "held out)")
     test = np.arange(n)[::llffhold]
     train = np.array([i for i in range(n) if i not in set(test)])
+    images.uint8(train)  # every run trains: read (and check) those now
     use_ndc = ndc and not do_spherify
     near, far = (0.0, 1.0) if use_ndc else (float(bounds.min() * 0.9), float(bounds.max()))
     # In NDC the reference camera's frustum is [-1, 1]^3; the other training cameras' rays

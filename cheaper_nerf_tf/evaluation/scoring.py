@@ -13,17 +13,22 @@ import numpy as np
 from cheaper_nerf_tf.data import Scene
 from cheaper_nerf_tf.errors import UserError
 from cheaper_nerf_tf.evaluation import metrics
+from cheaper_nerf_tf.progress import Eta, fmt_seconds
 from cheaper_nerf_tf.rendering.images import depth_image, to_uint8
 
 
 def evaluate(render: Callable[[np.ndarray], Dict], scene: Scene, run_dir: str, step: int,
              split: str = "test", out_dir: Optional[str] = None, max_images: int = 0,
              with_lpips: bool = True, write: bool = True,
-             indices: Optional[Sequence[int]] = None, nets=("vgg", "alex")) -> Dict:
+             indices: Optional[Sequence[int]] = None, nets=("vgg", "alex"),
+             log: Optional[Callable[[str], None]] = None,
+             rays_per_second: Optional[float] = None) -> Dict:
     """Render a split with render(c2w), score it, write metrics.json and PNGs.
 
     indices: positions within the split to score (default: the first max_images, or
     all). Writes into out_dir (default <run_dir>/eval_<split>) and <run_dir>/metrics.json.
+    log: where the up-front cost (rays; seconds at rays_per_second, the run's training
+    pace, where known) and one line per view with an ETA go (default: nowhere).
     Returns the metrics.json dict; "per_image" holds each image's scores and "images"
     (not written) the rendered rgb arrays.
     """
@@ -41,6 +46,13 @@ def evaluate(render: Callable[[np.ndarray], Dict], scene: Scene, run_dir: str, s
     if write:
         os.makedirs(out_dir, exist_ok=True)
     per_image, seconds, points, kept, images = [], 0.0, 0, 0, []
+    eta = Eta(len(idx), f"{split} view", log or (lambda line: None))
+    if log:
+        rays = len(idx) * scene.height * scene.width
+        pace = (f"; at most about {fmt_seconds(rays / rays_per_second)} at training's "
+                f"{rays_per_second:.0f} rays/s" if rays_per_second else "")
+        log(f"rendering {len(idx)} {split} views at {scene.height}x{scene.width} "
+            f"({rays} rays{pace})")
     for n, i in enumerate(idx):
         t0 = time.perf_counter()
         out = render(scene.poses[i])
@@ -53,6 +65,8 @@ def evaluate(render: Callable[[np.ndarray], Dict], scene: Scene, run_dir: str, s
         per_image.append(m)
         points += out["points"]
         kept += out["kept"]
+        eta.advance(f"PSNR {m['psnr']:.2f}, {out['points'] / out['rgb'].size * 3:.0f} MLP "
+                    "points per ray")
         if write:
             iio.imwrite(os.path.join(out_dir, f"{n:03d}_rgb.png"), to_uint8(pred))
             iio.imwrite(os.path.join(out_dir, f"{n:03d}_depth.png"),

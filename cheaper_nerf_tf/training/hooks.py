@@ -129,7 +129,8 @@ class Progress(Hook):
 
 
 class HeldoutImages(Hook):
-    """The held-out view in TensorBoard every `every` steps (0: never)."""
+    """The held-out view in TensorBoard every `every` steps (0: never), rendered by
+    render(c2w, camera) at the size of `scene` (the run's scene, maybe downscaled)."""
 
     def __init__(self, writer, every: int, render, scene, depth01):
         self.writer, self.every = writer, every
@@ -137,7 +138,8 @@ class HeldoutImages(Hook):
 
     def after_step(self, info: StepInfo) -> None:
         if self.every and info.step % self.every == 0:
-            summaries.log_heldout_view(self.writer, info.step, self.render, self.scene,
+            summaries.log_heldout_view(self.writer, info.step,
+                                       lambda c2w: self.render(c2w, self.scene), self.scene,
                                        self.depth01)
 
 

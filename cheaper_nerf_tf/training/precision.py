@@ -90,7 +90,7 @@ def warmup_policy(cfg, policy: str) -> Optional[str]:
     bfloat16 here, against about 2k once the grid prunes); else None."""
     r = cfg.render
     if policy != "float32" or not r.use_grid or r.use_hash or r.render_step != 0 \
-            or r.occ_warmup <= 0:
+            or r.warmup_steps <= 0:
         return None
     per_ray = r.n_samples // r.stage_pool_factor("coarse")
     bound = r.budget_per_ray(marching=False)

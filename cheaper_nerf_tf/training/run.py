@@ -33,6 +33,9 @@ from cheaper_nerf_tf.training.builders import (
 
 Logger = Callable[[str], None]
 
+# the longer side of the views a CPU run renders for a person (--view_factor=0)
+VIEW_SIDE = 200
+
 
 def default_run_dir(cfg: Config) -> str:
     return rundir.default_run_dir(cfg.data.scene, cfg.render.method)
@@ -63,7 +66,7 @@ class Run:
             self.cfg = self.cfg.replace(train={"precision": policy})
             self.precision_choice = f"--precision=auto: {policy} ({why})"
             if self.warm_policy:
-                self.precision_choice += (f"; its {self.cfg.render.occ_warmup} warm-up steps "
+                self.precision_choice += (f"; its {self.cfg.render.warmup_steps} warm-up steps "
                                           f"(nothing pruned yet) in {self.warm_policy}")
             log(self.precision_choice)
         self.run_dir = self.cfg.train.run_dir or default_run_dir(self.cfg)
@@ -165,24 +168,44 @@ class Run:
     def make_chunk_renderer(self) -> Callable:
         return train_step.make_chunk_renderer(self.cfg, self.coarse, self.fine, self.context)
 
-    def render_image(self, c2w: np.ndarray) -> Dict[str, np.ndarray]:
-        """One whole image from pose c2w [4, 4]: see images.render_image."""
+    def render_image(self, c2w: np.ndarray, camera=None) -> Dict[str, np.ndarray]:
+        """One whole image from pose c2w [4, 4]: see images.render_image. camera: a
+        Scene-like size and focal (default the scene's; e.g. scene.downscaled(f))."""
         if self._chunk_renderer is None:
             self._chunk_renderer = self.make_chunk_renderer()
         with self.policy.using(False):  # traced (once) in the run's policy
-            return images.render_image(self._chunk_renderer, self.scene, self.cfg.render.chunk, c2w)
+            return images.render_image(self._chunk_renderer, camera or self.scene,
+                                       self.cfg.render.chunk, c2w)
+
+    # rays per second of this process's latest training steps (None before any): the
+    # evaluation's up-front estimate
+    rays_per_second: Optional[float] = None
+
+    def view_factor(self) -> int:
+        """--view_factor, with 0 resolved: full size on a GPU; on a CPU the smallest
+        factor that brings the longer side to VIEW_SIDE pixels or less."""
+        f = self.cfg.train.view_factor
+        if f:
+            return f
+        if tf.config.list_physical_devices("GPU"):
+            return 1
+        return max(1, -(-max(self.scene.height, self.scene.width) // VIEW_SIDE))
 
     def depth_image(self, depth: np.ndarray) -> np.ndarray:
         return images.depth_image(depth, self.near, self.far)
 
     def evaluate(self, split: str = "test", out_dir: Optional[str] = None,
                  max_images: int = 0, with_lpips: bool = True, write: bool = True,
-                 indices: Optional[Sequence[int]] = None, nets=("vgg", "alex")) -> Dict:
-        """Render and score a split: see scoring.evaluate."""
-        return scoring.evaluate(self.render_image, self.scene, self.run_dir, self.step_value,
-                                split=split, out_dir=out_dir, max_images=max_images,
-                                with_lpips=with_lpips, write=write, indices=indices,
-                                nets=nets)
+                 indices: Optional[Sequence[int]] = None, nets=("vgg", "alex"),
+                 factor: int = 1, log: Optional[Logger] = None) -> Dict:
+        """Render and score a split at 1/factor of its size: see scoring.evaluate (log:
+        its progress lines, default none)."""
+        scene = self.scene.downscaled(factor)
+        return scoring.evaluate(lambda c2w: self.render_image(c2w, scene), scene,
+                                self.run_dir, self.step_value, split=split, out_dir=out_dir,
+                                max_images=max_images, with_lpips=with_lpips, write=write,
+                                indices=indices, nets=nets, log=log,
+                                rays_per_second=self.rays_per_second)
 
     def grid_density(self, points: tf.Tensor) -> tf.Tensor:
         """sigma [N] at points [N, 3]: the largest over the fields (each stage is pruned

@@ -16,6 +16,7 @@ import tensorflow as tf
 
 from cheaper_nerf_tf.errors import TrainingDiverged
 from cheaper_nerf_tf.evaluation import metrics
+from cheaper_nerf_tf.progress import fmt_seconds
 
 STAGES = ("coarse", "fine")
 SCALARS = ("loss", "psnr_coarse", "psnr_fine", "kept_fraction", "kept_fraction_coarse",
@@ -198,13 +199,6 @@ def write_images(writer, step: int, rendered: Dict[str, np.ndarray], target: np.
         tf.summary.image("heldout/depth", depth01[None, ..., None])
         tf.summary.image("heldout/acc", rendered["acc"][None, ..., None])
         tf.summary.scalar("heldout/psnr", psnr)
-
-
-def fmt_seconds(s: float) -> str:
-    if not math.isfinite(s):
-        return "?"
-    s = int(s)
-    return f"{s // 3600}h{s // 60 % 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
 
 
 def log_heldout_view(writer, step: int, render: Callable[[np.ndarray], Dict], scene,

@@ -36,7 +36,7 @@ class Trainer(Run):
         self._step_warm = False  # _train_step was made for the warm-up's policy
         r = self.cfg.render
         self.grid_schedule = (None if self.grid is None else occupancy.GridSchedule(
-            self.grid, self.grid_density, warmup=r.occ_warmup, every=r.occ_update_every,
+            self.grid, self.grid_density, warmup=r.warmup_steps, every=r.occ_update_every,
             fraction=r.occ_update_fraction, seed=self.cfg.train.seed))
         self._fresh_done = False
         self._announced = False
@@ -118,7 +118,7 @@ class Trainer(Run):
         if self.grid_schedule is not None:
             out.append(hooks.GridRefresh(self.grid_schedule))
         if self.policy.warm_policy is not None:
-            out.append(hooks.WarmupPrecision(self.policy, self.cfg.render.occ_warmup,
+            out.append(hooks.WarmupPrecision(self.policy, self.cfg.render.warmup_steps,
                                              self._retrace))
         if self.cfg.render.use_hash and self.cfg.model.hash_xla:
             from cheaper_nerf_tf.fields.hash_field import bucket_of
@@ -126,7 +126,8 @@ class Trainer(Run):
             out.append(hooks.XlaShapes(bucket_of, self.log, self.xla_shapes))
         out += [hooks.StageHealth(self.health),
                 hooks.Progress(writer, t.log_every, self._log_window),
-                hooks.HeldoutImages(writer, t.image_every, self.render_image, self.scene,
+                hooks.HeldoutImages(writer, t.image_every, self.render_image,
+                                    self.scene.downscaled(self.view_factor()),
                                     self.depth_image),
                 hooks.Checkpoints(t.ckpt_every, self.save, lambda: self.step_value)]
         return out
@@ -158,7 +159,7 @@ class Trainer(Run):
         dataset = batching.train_dataset(self._batcher_for, self.strategy,
                                          t.batch_size, start, end)
         # under auto, cheaper_occ's unpruned warm-up steps may run in bfloat16 (precision.py)
-        warm = self.policy.warm_policy is not None and start < self.cfg.render.occ_warmup
+        warm = self.policy.warm_policy is not None and start < self.cfg.render.warmup_steps
         if self._writer is None:
             self._writer = (tf.summary.create_file_writer(self.run_dir) if self.is_chief
                             else tf.summary.create_noop_writer())
@@ -232,4 +233,5 @@ class Trainer(Run):
                                              self.cfg.render.use_mask, self.grid is not None,
                                              seconds_left))
         mean.update(seconds_per_step=sec_per_step, lr=lr)
+        self.rays_per_second = t.batch_size / sec_per_step
         return mean

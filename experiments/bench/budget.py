@@ -292,7 +292,7 @@ def score_final(trainers: Dict, progress: Progress, positions: List[int],
         if (run.get("final_views") or {}).get("step") == run["step"]:
             continue
         t0 = time.perf_counter()
-        res = trainer.evaluate("test", indices=positions, write=False, nets=("vgg",))
+        res = trainer.evaluate("test", indices=positions, write=False, nets=("vgg",), log=log)
         run["final_views"] = {"step": run["step"], "num_images": len(positions),
                               **{k: res[k] for k in ("psnr", "ssim", "lpips_vgg")}}
         log(f"[{m}] final state on {len(positions)} test views: PSNR {res['psnr']:.2f}, SSIM "

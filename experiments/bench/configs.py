@@ -106,7 +106,8 @@ def run_overrides(s: Settings, run_root: str, method: str) -> List[str]:
     if s.quick:
         base += ["--procedural_size=32", "--netdepth=2", "--netwidth=32", "--n_samples=16",
                  "--batch_size=128", "--multires=4", "--multires_views=2", "--chunk=1024",
-                 "--occ_resolution=16", "--occ_warmup=5", "--occ_update_every=5",
+                 "--occ_resolution=16", "--occ_warmup=5", "--hash_occ_warmup=5",
+                 "--occ_update_every=5",
                  "--hash_levels=4", "--hash_log2_size=10", "--hash_max_res=64",
                  "--hash_hidden=16"]
     base += list(METHOD_FLAGS.get(s.base_method(method), ()))

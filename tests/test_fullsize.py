@@ -1,0 +1,93 @@
+"""`make train SCENE=drums` at the NeRF synthetic release's real size (800x800, 100 train,
+100 val and 200 test images): bounded memory, progress lines, a final render that fits.
+
+drums is not available here; its layout is lego's, so the scene is lego_200 upscaled 4x
+into a temporary folder (never committed). CI trains the default method; set
+CHEAPER_NERF_FULLSIZE=1 to run every method with the final views make train renders by
+default (the README's figures).
+"""
+
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, SHARED_DATA, shared_scene
+
+LEGO_200 = os.path.join(SHARED_DATA, "nerf_synthetic", "lego_200")
+ALL = os.environ.get("CHEAPER_NERF_FULLSIZE") == "1"
+METHODS = ["vanilla", "cheaper", "cheaper_occ", "cheaper_hash"] if ALL else ["vanilla"]
+PEAK_LIMIT_GB = 3.0
+
+
+def upscale_blender(src: str, dst: str, factor: int) -> str:
+    """A copy of a Blender-layout scene with every image upscaled by factor (pixel
+    repetition; fast PNG compression)."""
+    from PIL import Image
+
+    os.makedirs(dst, exist_ok=True)
+    for split in ("train", "val", "test"):
+        with open(os.path.join(src, f"transforms_{split}.json")) as f:
+            meta = json.load(f)
+        for frame in meta["frames"]:
+            rel = frame["file_path"] + ("" if frame["file_path"].endswith(".png") else ".png")
+            img = np.asarray(Image.open(os.path.join(src, rel)))
+            big = np.repeat(np.repeat(img, factor, 0), factor, 1)
+            out = os.path.join(dst, rel)
+            os.makedirs(os.path.dirname(out), exist_ok=True)
+            Image.fromarray(big).save(out, compress_level=1)
+        with open(os.path.join(dst, f"transforms_{split}.json"), "w") as f:
+            json.dump(meta, f)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def drums_800(tmp_path_factory):
+    src = shared_scene(LEGO_200)
+    return upscale_blender(src, str(tmp_path_factory.mktemp("drums800")), 4)
+
+
+# runs a command and reports the peak RSS of the largest process under it (a fresh
+# process: no earlier child counts)
+PEAK = ("import resource, subprocess, sys; rc = subprocess.run(sys.argv[1:]).returncode; "
+        "print('peak_kb', resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, "
+        "file=sys.stderr); sys.exit(rc)")
+
+
+def run_measured(cmd, **kw):
+    """Run cmd to the end: (completed process, wall seconds, peak RSS in GB)."""
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", PEAK, *cmd], capture_output=True,
+                          text=True, **kw)
+    wall = time.perf_counter() - t0
+    peak = re.findall(r"peak_kb (\d+)", proc.stderr)
+    return proc, wall, int(peak[-1]) / 1e6 if peak else float("nan")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", METHODS)
+def test_make_train_drums_at_800(drums_800, tmp_path, method):
+    run_dir = tmp_path / "run"
+    args = f"--max_steps=20 --run_dir={run_dir}" + ("" if ALL else " --eval_max_images=1")
+    proc, wall, peak = run_measured(
+        ["make", "-s", "train", "SCENE=drums", f"METHOD={method}", f"DATA_DIR={drums_800}",
+         f"ARGS={args}"], cwd=ROOT)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out[-3000:]
+    assert "800x800" in out and "step 20/20" in out
+    # the views for a person are rendered at 200x200 on a CPU, with a line per view
+    assert re.search(r"rendering \d+ test views at 200x200 \(\d+ rays", out), out[-2000:]
+    assert re.search(r"test view 1/\d+ \(PSNR [\d.]+", out), out[-2000:]
+    views = sorted(os.listdir(run_dir / "final_views"))
+    assert "000_rgb.png" in views
+    from PIL import Image
+
+    assert Image.open(run_dir / "final_views" / "000_rgb.png").size == (200, 200)
+    print(f"\n{method}: make train at 800x800, 20 steps: {wall:.0f} s wall, peak RSS "
+          f"{peak:.2f} GB")
+    assert peak < PEAK_LIMIT_GB, f"peak RSS {peak:.2f} GB"
