@@ -66,6 +66,8 @@ flags.DEFINE_integer("eval_stride", 0, "Score every Nth test image instead (all 
 flags.DEFINE_integer("final_stride", 8, "Budget mode: score each run's final state again on "
                      "every Nth test view (all where that leaves fewer than 25): the quoted "
                      "final quality (0: off; the intermediate points use --eval_images).")
+flags.DEFINE_list("score_at", [], "Budget mode: training seconds (e.g. 300,900) at which "
+                  "each run is also scored on the --final_stride views.")
 flags.DEFINE_bool("converge", False, "The convergence study: pool 1 (vanilla_occ) against pool "
                   "4 (cheaper_occ) on the paper's network, trained side by side until both "
                   "converge or --budget (default 90m) runs out; every 8th test view; "
@@ -117,7 +119,9 @@ def settings() -> Settings:
                     variants=tuple(parse_variant(v) for v in FLAGS.variant),
                     eval_ratio=CONVERGE_RATIO if FLAGS.converge else 0.0,
                     eval_stride=FLAGS.eval_stride or (8 if FLAGS.converge else 0),
-                    final_stride=0 if FLAGS.converge or FLAGS.quick else FLAGS.final_stride)
+                    final_stride=0 if FLAGS.converge or FLAGS.quick else FLAGS.final_stride,
+                    score_at=tuple(sorted(float(budget_mode.parse_budget(t))
+                                          for t in FLAGS.score_at)))
 
 
 def raise_user(msg: str) -> None:

@@ -218,6 +218,9 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
             settings["eval_stride"] = s.eval_stride
     if s.final_stride:
         settings["final_stride"] = s.final_stride
+    if s.score_at:
+        settings["score_at"] = list(s.score_at)
+        times = sorted(set(times) | {t for t in s.score_at if t <= s.budget_seconds})
     if s.variants:
         settings["variants"] = [[label, base, list(f)] for label, base, f in s.variants]
     progress = Progress(run_root, settings, methods, log)
@@ -261,6 +264,9 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
                                  "psnr": res["psnr"], "ssim": res["ssim"],
                                  "lpips_vgg": res["lpips_vgg"], "mlp_points": mlp})
             run["eval_rounds"].append(i)
+            if t_end in s.score_at:
+                score_views(trainer, run, t_end, eval_positions(n_test, 0, s.final_stride or 8),
+                            log)
             run["done"].append(i)
             log(f"[{m}] {run['train_seconds']:.1f} s training, step {run['step']}: "
                 f"test PSNR {res['psnr']:.2f}, SSIM {res['ssim']:.4f}, "
@@ -281,6 +287,17 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
             "eval_times": times, "images": images,
             "target": first.images[first.splits["test"][eval_pos[0]]],
             "config": {m: trainers[m].cfg.to_dict() for m in methods}}
+
+
+def score_views(trainer, run: Dict, t: float, positions: List[int], log: Callable) -> None:
+    """Score the state at training time t on the test views at positions into
+    run['scored'] (the --score_at times)."""
+    res = trainer.evaluate("test", indices=positions, write=False, nets=("vgg",))
+    run.setdefault("scored", []).append({
+        "at_seconds": t, "seconds": run["train_seconds"], "step": run["step"],
+        "num_images": len(positions), **{k: res[k] for k in ("psnr", "ssim", "lpips_vgg")}})
+    log(f"[{run['method']}] at {run['train_seconds']:.0f} s on {len(positions)} test views: "
+        f"PSNR {res['psnr']:.2f}, SSIM {res['ssim']:.4f}, LPIPS {res['lpips_vgg']:.4f}")
 
 
 def score_final(trainers: Dict, progress: Progress, positions: List[int],
@@ -327,7 +344,7 @@ def summarize(run: Dict, trainer) -> Dict:
            "kept_fraction": float(np.mean([r["kept_fraction"] for r in rounds] or [1.0])),
            "final": {k: run["curve"][-1][k] for k in ("psnr", "ssim", "lpips_vgg")},
            "converged": run["stop"] == "converged", "stop": run["stop"],
-           "final_views": run.get("final_views"),
+           "final_views": run.get("final_views"), "scored": run.get("scored", []),
            "seconds_estimated": run["seconds_estimated"],
            "rounds": run["rounds"]}
     out.update(run_summary(trainer))

@@ -53,6 +53,9 @@ class Settings:
     # > 0 (budget mode): score each run's final state again on every final_stride-th test
     # view (all where that leaves fewer than 25), the figure quoted as its final quality
     final_stride: int = 0
+    # (budget mode) training seconds at which each run is also scored on the final_stride
+    # views (a target named at a time, quoted on enough views); added to the eval times
+    score_at: Tuple[float, ...] = ()
     # label -> (a method of METHODS, its own --flag=value overrides): --variant
     variants: Tuple[Tuple[str, str, Tuple[str, ...]], ...] = ()
 

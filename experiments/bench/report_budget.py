@@ -98,6 +98,15 @@ def write_markdown(out_dir: str, report: Dict) -> None:
                      f"{r['mlp_points_per_step']:.0f} | {r['seconds_per_step']:.3f} | "
                      f"{r['grid_points_per_step']:.0f} | {r['kept_fraction']:.3f} | "
                      f"{r.get('peak_memory_mb', float('nan')):.0f} |")
+    scored = [r for r in runs if r.get("scored")]
+    if scored:
+        lines += ["", "Scored on the same views at fixed training times (--score_at):", "",
+                  "| method | training s | step | PSNR | SSIM | LPIPS (VGG) |",
+                  "|---|---|---|---|---|---|"]
+        for r in scored:
+            for q in r["scored"]:
+                lines.append(f"| {r['method']} | {q['seconds']:.0f} | {q['step']} | "
+                             f"{q['psnr']:.2f} | {q['ssim']:.4f} | {q['lpips_vgg']:.4f} |")
     estimated = [r for r in runs if r["seconds_estimated"] > 0]
     if estimated:
         lines += ["", "Resumed from a checkpoint the progress file had not recorded, "
