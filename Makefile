@@ -11,6 +11,8 @@ STEPS ?=
 # HOST, which some shells set to the machine's name, is ignored on purpose)
 TB_HOST := $(if $(filter command line,$(origin HOST)),$(HOST),localhost)
 TB_PORT ?= 6006
+VIEW_HOST := $(if $(filter command line,$(origin HOST)),$(HOST),localhost)
+VIEW_PORT := $(if $(PORT),$(PORT),8080)
 FLAGFILE := experiments/configs/$(SCENE).flags
 SCENES := $(sort $(basename $(notdir $(wildcard experiments/configs/*.flags))))
 # The GPU build of TensorFlow where an NVIDIA driver answers, the CPU build elsewhere.
@@ -22,11 +24,12 @@ BENCH_ARGS = $(if $(filter command line environment,$(origin SCENE)),--scene=$(S
 
 POSES_ARGS = --images=$(IMAGES) $(if $(OUT),--out=$(OUT)) $(if $(FACTOR),--factor=$(FACTOR))
 
-.PHONY: help install train eval render mesh poses benchmark benchmark-quick tensorboard test lint clean check-scene
+.PHONY: help install train eval render view mesh poses benchmark benchmark-quick tensorboard test lint clean check-scene
 
 help:  ## list the targets
 	@echo "make train [SCENE=embedded|lego|drums|fern|...] [METHOD=vanilla|cheaper|cheaper_occ|cheaper_hash] [DATA_DIR=...] [ARGS='--max_steps=2000']"
 	@echo "make eval | make render | make mesh   (same variables: the run's latest checkpoint)"
+	@echo "make view [PORT=8080] [HOST=0.0.0.0]   the run in the browser (train with ARGS=--viewer to watch it live)"
 	@echo "make poses IMAGES=photos/ [OUT=data/nerf_llff_data/<name>]   your photos -> an LLFF scene"
 	@echo "make benchmark [SCENE=...] [STEPS=1000]   vanilla vs Cheaper-NeRF, error against time"
 	@echo "make benchmark SCENE=lego CONVERGE=1 [BUDGET=90m] [RUN_ROOT=...]   pool 1 vs 4 trained to convergence (hours; resumable)"
@@ -57,6 +60,9 @@ eval: install check-scene  ## score the test split with the latest checkpoint ->
 
 render: install check-scene  ## orbit / spiral video (mp4 + PNG frames), rgb and depth
 	$(PY) -m cheaper_nerf_tf.cli.video $(RUN_ARGS)
+
+view: install check-scene  ## the run's newest checkpoint in the browser (localhost:8080; PORT=, HOST=)
+	$(PY) -m cheaper_nerf_tf.cli.view $(RUN_ARGS) --viewer_port=$(VIEW_PORT) --viewer_host=$(VIEW_HOST)
 
 mesh: install check-scene  ## the trained density's level set -> <run_dir>/mesh.ply
 	$(PY) -m cheaper_nerf_tf.cli.mesh $(RUN_ARGS)

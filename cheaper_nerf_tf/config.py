@@ -251,6 +251,12 @@ class TrainConfig:
                                "auto, on a CPU the smallest factor that brings the longer "
                                "side to 200 px or less, full size on a GPU; 1 = full size. "
                                "make eval always scores full size.", range="[0, 64]")
+    viewer: bool = setting(False, "Serve the interactive viewer while training (renders "
+                           "from the current weights; make view serves a checkpoint).")
+    viewer_port: int = setting(8080, "The viewer's port.", range="[1, 65535]")
+    viewer_host: str = setting("localhost", "The viewer's address: localhost, or 0.0.0.0 to "
+                               "share it with the network (anyone who reaches it sees the "
+                               "scene and the training cameras' images).")
     fresh: bool = setting(False, "Start the run over: move its checkpoints aside first "
                           "(without it, a run resumes from its newest readable checkpoint).")
     stall_steps: int = setting(200, "Warn when a stage's density stays 0, or its PSNR flat "

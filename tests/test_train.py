@@ -184,3 +184,15 @@ def test_train_entry_point_trains_resumes_and_reports(tmp_path):
     assert again.returncode == 0, again.stderr[-2000:]
     assert "resumed from" in again.stdout and "at step 2" in again.stdout
     assert "step 3/3" in again.stdout
+
+
+def test_slow_steps_still_print_progress(tiny_embedded, tmp_path, monkeypatch):
+    """A line at least every QUIET_SECONDS even when log_every is far away (here 0 s:
+    every step), so a full-size run never goes silent for a minute."""
+    from cheaper_nerf_tf.training import hooks
+
+    monkeypatch.setattr(hooks, "QUIET_SECONDS", 0.0)
+    logs = []
+    Trainer(tiny_config(tiny_embedded, tmp_path / "run", max_steps=3, log_every=100,
+                        image_every=0, ckpt_every=0), log=logs.append).train()
+    assert [m.split()[1] for m in logs if m.startswith("step ")] == ["1/3", "2/3", "3/3"]

@@ -13,7 +13,20 @@ def main(argv):
     from cheaper_nerf_tf.training.trainer import Trainer
 
     trainer = Trainer(config_from_flags(), log=cli.log)
-    stats = trainer.train()
+    t = trainer.cfg.train
+    viewer = None
+    if t.viewer and trainer.is_chief:
+        from cheaper_nerf_tf.viewer.server import Viewer
+
+        # at most about 15% of the time goes to the browser's frames, none without one
+        viewer = Viewer(trainer, t.viewer_host, t.viewer_port, log=cli.log,
+                        max_share=0.15).start()
+    try:
+        stats = trainer.train()
+    finally:
+        if viewer is not None:
+            viewer.stop()
+            cli.log("the viewer stopped with training: make view serves the checkpoint")
     if stats.get("steps_run"):
         cli.log(f"trained {stats['steps_run']} steps in {stats['seconds']:.0f} s; "
                 f"checkpoints and TensorBoard logs in {trainer.run_dir}")

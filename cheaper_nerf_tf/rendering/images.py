@@ -8,7 +8,8 @@ ndc, such as a data.Scene), so they work for every method.
 
 from __future__ import annotations
 
-from typing import Callable, Dict
+import dataclasses
+from typing import Callable, Dict, Optional, Tuple
 
 import numpy as np
 import tensorflow as tf
@@ -16,6 +17,19 @@ import tensorflow as tf
 from cheaper_nerf_tf.rendering import rays
 
 RenderFn = Callable[..., Dict[str, tf.Tensor]]
+
+
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """A pinhole camera's image size and focal length in pixels (the principal point at
+    the centre). ndc: its rays are mapped to the NDC space of ndc_intrinsics (height,
+    width, focal of the scene's own cameras, which define that space; default its own)."""
+
+    height: int
+    width: int
+    focal: float
+    ndc: bool = False
+    ndc_intrinsics: Optional[Tuple[int, int, float]] = None
 
 
 def to_uint8(img: np.ndarray) -> np.ndarray:
@@ -31,6 +45,7 @@ def render_image(render_fn: RenderFn, scene, chunk: int,
                 c2w: np.ndarray) -> Dict[str, np.ndarray]:
     """Render one whole image from a camera-to-world pose [4, 4], in chunks of rays.
 
+    scene: the camera (a data.Scene or a Camera: height, width, focal, ndc).
     Returns rgb [H, W, 3], depth, disp, acc [H, W], and points / kept (totals).
     """
     s = scene
@@ -38,7 +53,8 @@ def render_image(render_fn: RenderFn, scene, chunk: int,
     o, d = tf.reshape(o, [-1, 3]), tf.reshape(d, [-1, 3])
     v = tf.math.l2_normalize(d, -1)
     if s.ndc:
-        o, d = rays.ndc_rays(s.height, s.width, s.focal, 1.0, o, d)
+        nh, nw, nf = getattr(s, "ndc_intrinsics", None) or (s.height, s.width, s.focal)
+        o, d = rays.ndc_rays(nh, nw, nf, 1.0, o, d)
     parts: Dict[str, list] = {}
     for i in range(0, int(o.shape[0]), chunk):
         res = render_fn(o[i:i + chunk], d[i:i + chunk], v[i:i + chunk])

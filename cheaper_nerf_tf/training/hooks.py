@@ -105,9 +105,15 @@ class StageHealth(Hook):
         self.health.watch(info.step, info.out)
 
 
+# the longest a training run goes without a progress line (slow steps: a full-size
+# vanilla step takes over a second, 50 of them over a minute)
+QUIET_SECONDS = 30.0
+
+
 class Progress(Hook):
-    """A progress line and the train/ scalars every log_every steps, at the last step and
-    when the time is up; `stats` keeps the last window's means."""
+    """A progress line and the train/ scalars every log_every steps, at least every
+    QUIET_SECONDS, at the last step and when the time is up; `stats` keeps the last
+    window's means."""
 
     def __init__(self, writer, every: int, line: Callable[..., Dict[str, float]]):
         self.writer, self.every, self.line = writer, every, line
@@ -118,7 +124,8 @@ class Progress(Hook):
 
     def after_step(self, info: StepInfo) -> None:
         self.window.append(info.out)
-        if info.step % self.every == 0 or info.step == info.last or info.time_up:
+        if (info.step % self.every == 0 or info.step == info.last or info.time_up
+                or time.perf_counter() - self.t0 >= QUIET_SECONDS):
             self.stats = self.line(self.writer, info.step, self.window, self.t0,
                                    self.steps, info.seconds_left)
             self.window, self.steps, self.t0 = [], 0, time.perf_counter()

@@ -172,10 +172,14 @@ class Run:
         """One whole image from pose c2w [4, 4]: see images.render_image. camera: a
         Scene-like size and focal (default the scene's; e.g. scene.downscaled(f))."""
         if self._chunk_renderer is None:
-            self._chunk_renderer = self.make_chunk_renderer()
-        with self.policy.using(False):  # traced (once) in the run's policy
-            return images.render_image(self._chunk_renderer, camera or self.scene,
-                                       self.cfg.render.chunk, c2w)
+            renderer = self.make_chunk_renderer()
+            with self.policy.using(False):  # traced once, in the run's policy
+                renderer.get_concrete_function()
+            # later calls reuse that trace and leave the policy alone: a viewer thread
+            # renders beside the training loop
+            self._chunk_renderer = renderer
+        return images.render_image(self._chunk_renderer, camera or self.scene,
+                                   self.cfg.render.chunk, c2w)
 
     # rays per second of this process's latest training steps (None before any): the
     # evaluation's up-front estimate
