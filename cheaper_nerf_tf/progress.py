@@ -17,11 +17,13 @@ def fmt_seconds(s: float) -> str:
 
 
 class Eta:
-    """Counts finished items of a job of `total` and logs one line per item:
-    "<what> 3/25 (<note>): 12 s so far, ETA 1m28s" (the ETA assumes the pace so far)."""
+    """Counts finished items of a job of `total` and logs a line per `every` items (and
+    at the last): "<what> 3/25 (<note>): 12 s so far, ETA 1m28s" (the ETA assumes the
+    pace so far)."""
 
-    def __init__(self, total: int, what: str, log: Callable[[str], None]):
+    def __init__(self, total: int, what: str, log: Callable[[str], None], every: int = 1):
         self.total, self.what, self.log = int(total), what, log
+        self.every = max(int(every), 1)
         self.done = 0
         self.t0 = time.perf_counter()
 
@@ -36,6 +38,8 @@ class Eta:
 
     def advance(self, note: str = "") -> None:
         self.done += 1
+        if self.done % self.every and self.done != self.total:
+            return
         note = f" ({note})" if note else ""
         self.log(f"{self.what} {self.done}/{self.total}{note}: {self.elapsed:.0f} s so far, "
                  f"ETA {fmt_seconds(self.eta())}")

@@ -38,7 +38,7 @@ def main(argv):
         threshold = mesh.auto_threshold(field, run.aabb)
         cli.log(f"--mesh_threshold=auto: sigma = {threshold:.4g}")
     m = mesh.extract_mesh(field, run.aabb, resolution=res, threshold=threshold,
-                          chunk=max(run.cfg.render.chunk * 16, 4096))
+                          chunk=max(run.cfg.render.chunk * 16, 4096), log=cli.log)
     path = os.path.join(run.run_dir, "mesh.ply")
     mesh.write_ply(m, path, comment=f"cheaper-nerf-tf step {run.step_value} "
                    f"sigma={threshold:g} res={res}")

@@ -21,6 +21,7 @@ import numpy as np
 import tensorflow as tf
 
 from cheaper_nerf_tf.errors import ConfigError, UserError
+from cheaper_nerf_tf.progress import Eta
 from cheaper_nerf_tf.rendering import pipeline
 
 
@@ -49,16 +50,21 @@ def field_density(field) -> Callable[[tf.Tensor], tf.Tensor]:
 
 
 def density_volume(density_fn: Callable, aabb: np.ndarray, resolution: int,
-                   chunk: int = 65536) -> np.ndarray:
+                   chunk: int = 65536, log: Optional[Callable[[str], None]] = None
+                   ) -> np.ndarray:
     """sigma on a [res, res, res] grid of vertices spanning aabb [2, 3] (ends included),
-    indexed [ix, iy, iz], evaluated chunk points at a time."""
+    indexed [ix, iy, iz], evaluated chunk points at a time (log: a line per tenth, with
+    an ETA)."""
     lo, hi = np.asarray(aabb, np.float64)
     axes = [np.linspace(lo[i], hi[i], resolution, dtype=np.float32) for i in range(3)]
     volume = np.empty((resolution,) * 3, np.float32)
     fn = tf.function(lambda p: tf.cast(density_fn(p), tf.float32),
                      input_signature=[tf.TensorSpec([None, 3], tf.float32)])
     rows = max(1, chunk // resolution)  # (ix, iy) rows of resolution points per call
-    for start in range(0, resolution * resolution, rows):
+    starts = range(0, resolution * resolution, rows)
+    eta = Eta(len(starts), f"density at {resolution}^3 vertices, chunk",
+              log or (lambda line: None), every=max(len(starts) // 10, 1))
+    for start in starts:
         ixy = np.arange(start, min(start + rows, resolution * resolution))
         ix, iy = np.divmod(ixy, resolution)
         pts = np.empty((len(ixy), resolution, 3), np.float32)
@@ -67,6 +73,7 @@ def density_volume(density_fn: Callable, aabb: np.ndarray, resolution: int,
         pts[..., 2] = axes[2][None, :]
         sigma = fn(tf.constant(pts.reshape(-1, 3))).numpy().reshape(len(ixy), resolution)
         volume[ix, iy] = sigma
+        eta.advance()
     return volume
 
 
@@ -89,7 +96,8 @@ def auto_threshold(field, aabb: np.ndarray) -> float:
 
 
 def extract_mesh(field, aabb: np.ndarray, resolution: int = 256, threshold: float = 25.0,
-                 chunk: int = 65536, with_colors: bool = True) -> Mesh:
+                 chunk: int = 65536, with_colors: bool = True,
+                 log: Optional[Callable[[str], None]] = None) -> Mesh:
     """The level set sigma = threshold of field over the box aabb [2, 3].
 
     Raises UserError when the density never crosses the threshold in the box (an
@@ -98,7 +106,7 @@ def extract_mesh(field, aabb: np.ndarray, resolution: int = 256, threshold: floa
     from skimage import measure
 
     aabb = np.asarray(aabb, np.float64).reshape(2, 3)
-    volume = density_volume(field_density(field), aabb, resolution, chunk)
+    volume = density_volume(field_density(field), aabb, resolution, chunk, log)
     lo_v, hi_v = float(volume.min()), float(volume.max())
     if not lo_v < threshold < hi_v:
         raise UserError(f"the density in the box lies in [{lo_v:.3g}, {hi_v:.3g}] and never "
