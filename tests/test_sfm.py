@@ -56,7 +56,12 @@ def test_photos_that_share_no_features_fail_with_one_line_and_write_nothing(tmp_
     assert proc.returncode == 2, proc.stderr[-2000:]
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
     assert len(errors) == 1 and "registered" in errors[0] and "of 4 photos" in errors[0]
-    assert "denser SIFT features" in proc.stdout  # it retried before giving up
+    # every rung of the ladder was tried, one line each, before giving up
+    from cheaper_nerf_tf.capture.ladder import LADDER
+
+    for rung in LADDER:
+        assert f"rung {rung.name} (" in proc.stdout
+    assert "below the floor" in errors[0] and "nothing written" in errors[0]
     assert "Traceback" not in proc.stderr
     assert not out.exists()
     assert not [p for p in os.listdir(tmp_path) if p.startswith(".out")]  # no temp folder

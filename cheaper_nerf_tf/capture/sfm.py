@@ -9,9 +9,10 @@ poses_bounds.npy follows LLFF's imgs2poses: per registered image a 3x5 matrix, c
 world with rotation columns [down, right, back] and a column [H, W, focal] of the
 photos' full size, then the near and far depth bounds: the 0.1 and 99.9 percentiles of
 the depths of the sparse points that image sees (those seen in 3 or more photos, unlike
-imgs2poses, which also takes the noisier two-view points). Photos that did not register are listed
-and left out. When too few register, one retry uses denser features (more of them, a
-lower peak threshold, domain-size pooling, affine shapes) and more initialisation trials.
+imgs2poses, which also takes the noisier two-view points). Photos that did not register
+are listed and left out. Until 90% register, the rungs of capture/ladder.py are tried in
+turn (denser features, then matching and mapping that tolerate weak overlap), keeping
+the best model; below a floor (half the photos, at least 8) nothing is written.
 
 Everything is built in a temporary folder beside OUT and renamed into place at the end,
 so a failure leaves nothing half-written in OUT.
@@ -28,6 +29,7 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
+from cheaper_nerf_tf.capture import ladder
 from cheaper_nerf_tf.errors import DataError, UserError, first_line
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
@@ -57,6 +59,9 @@ class SfMResult:
     num_points: int
     seconds: float
     attempts: List[str]
+    # the folder the registered photos are read from (the photos turned upright, in the
+    # work folder, when they carried an EXIF rotation)
+    source: str = ""
 
 
 def list_images(folder: str) -> List[str]:
@@ -94,28 +99,9 @@ def check_images(folder: str, names: Sequence[str]):
     return size[1], size[0]
 
 
-def _options(dense: bool):
-    import pycolmap
-
-    extract = pycolmap.FeatureExtractionOptions()
-    extract.use_gpu = False
-    mapping = pycolmap.IncrementalPipelineOptions()
-    mapping.random_seed = 0
-    if dense:
-        extract.sift.max_num_features = 16384
-        extract.sift.peak_threshold = 0.004  # default 0.0067: more features on low texture
-        extract.sift.domain_size_pooling = True
-        extract.sift.estimate_affine_shape = True
-        mapping.init_num_trials = 400
-        mapping.min_num_matches = 10
-        mapping.mapper.init_min_num_inliers = 50
-        mapping.mapper.abs_pose_min_num_inliers = 15
-    return extract, mapping
-
-
-def _reconstruct(folder: str, names: Sequence[str], work: str, dense: bool,
-                 camera_model: str):
-    """One attempt: the largest reconstruction (or None) of the photos."""
+def _reconstruct(folder: str, names: Sequence[str], work: str, rung: ladder.Rung,
+                 camera_model: str, log: Callable[[str], None]):
+    """One rung: the largest reconstruction (or None) of the photos."""
     import pycolmap
 
     db = os.path.join(work, "database.db")
@@ -124,14 +110,12 @@ def _reconstruct(folder: str, names: Sequence[str], work: str, dense: bool,
     sparse = os.path.join(work, "sparse")
     shutil.rmtree(sparse, ignore_errors=True)
     os.makedirs(sparse)
-    extract, mapping = _options(dense)
+    extract, matching, mapping = ladder.options(rung)
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
     pycolmap.extract_features(db, folder, image_names=list(names),
                               camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                               extraction_options=extract, device=pycolmap.Device.cpu)
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.use_gpu = False
     if len(names) <= EXHAUSTIVE_MAX:
         pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
     else:
@@ -139,6 +123,10 @@ def _reconstruct(folder: str, names: Sequence[str], work: str, dense: bool,
     recs = pycolmap.incremental_mapping(db, folder, sparse, options=mapping)
     if not recs:
         return None
+    if len(recs) > 1:
+        sizes = sorted((r.num_reg_images() for r in recs.values()), reverse=True)
+        log(f"  pycolmap made {len(recs)} separate models ({', '.join(map(str, sizes))} "
+            "photos): using the largest (they share too few matches to be joined)")
     return max(recs.values(), key=lambda r: r.num_reg_images())
 
 
@@ -152,16 +140,28 @@ def _pose(image) -> np.ndarray:
     return m
 
 
+def default_floor(n: int) -> int:
+    """The fewest registered photos a scene is written from: half, and at least 8 (all of
+    them when there are fewer)."""
+    return min(n, max(8, -(-n // 2)))
+
+
 def run_sfm(folder: str, *, camera_model: str = "SIMPLE_RADIAL",
-            log: Callable[[str], None] = print, work_dir: Optional[str] = None) -> SfMResult:
-    """Structure from motion on the photos in folder (see the module docstring)."""
+            log: Callable[[str], None] = print, work_dir: Optional[str] = None,
+            min_registered: int = -1, rungs: Sequence[ladder.Rung] = ladder.LADDER
+            ) -> SfMResult:
+    """Structure from motion on the photos in folder (see the module docstring): the
+    rungs of the ladder in turn until 90% register, keeping the best model; a DataError
+    when the best is below min_registered (-1: default_floor). The result's source is
+    where the registered photos are read from: photos with an EXIF rotation are turned
+    upright into work_dir (give one to keep them; a temporary one is removed)."""
     try:
         import pycolmap
     except ImportError:
         raise UserError("pycolmap is not installed: run make install (it is in setup.cfg)") \
             from None
     names = list_images(folder)
-    height, width = check_images(folder, names)
+    floor = default_floor(len(names)) if min_registered < 0 else min_registered
     # COLMAP's own progress is hundreds of INFO lines; the summary lines below say what
     # happened, and its warnings and errors still show
     pycolmap.logging.minloglevel = int(pycolmap.logging.Level.WARNING)
@@ -170,34 +170,69 @@ def run_sfm(folder: str, *, camera_model: str = "SIMPLE_RADIAL",
     own = work_dir is None
     work = work_dir or tempfile.mkdtemp(prefix="sfm-")
     try:
-        rec = None
-        for dense in (False, True):
+        folder = upright_photos(folder, names, os.path.join(work, "upright"), log)
+        height, width = check_images(folder, names)
+        best, best_n = None, 0
+        for rung in rungs:
+            t_rung = time.perf_counter()
             try:
-                rec = _reconstruct(folder, names, work, dense, camera_model)
+                rec = _reconstruct(folder, names, work, rung, camera_model, log)
             except Exception as e:  # COLMAP reports failures through several types
                 rec = None
-                attempts.append(f"{'dense' if dense else 'default'} features: failed "
-                                f"({first_line(e)})")
+                attempts.append(f"{rung.name}: failed ({first_line(e)})")
+                log(f"structure from motion, rung {attempts[-1]}")
                 continue
             n = 0 if rec is None else rec.num_reg_images()
-            attempts.append(f"{'dense' if dense else 'default'} features: {n} of "
-                            f"{len(names)} registered")
-            log(f"structure from motion, {attempts[-1]}")
+            attempts.append(f"{rung.name}: {n} of {len(names)}")
+            log(f"structure from motion, rung {rung.name} ({rung.describe()}): {n} of "
+                f"{len(names)} registered in {time.perf_counter() - t_rung:.0f} s")
+            if n > best_n:
+                # the result is read now: the next rung overwrites the work folder
+                best_n = n
+                best = _result(rec, names, height, width, 0.0, attempts) if n >= 3 else None
             if n >= MIN_REGISTERED_FRACTION * len(names):
                 break
-            if not dense:
-                log("fewer than 90% registered: retrying with denser SIFT features (16384 "
-                    "per image, peak threshold 0.004, domain-size pooling, affine shapes) and "
-                    "400 initialisation trials")
-        if rec is None or rec.num_reg_images() < 3:
-            raise DataError(f"structure from motion registered "
-                            f"{0 if rec is None else rec.num_reg_images()} of {len(names)} "
-                            f"photos in {folder} ({'; '.join(attempts)}): the photos share too "
-                            "few features; take more, overlapping photos of a textured scene")
-        return _result(rec, names, height, width, time.perf_counter() - t0, attempts)
+        seconds = time.perf_counter() - t0
+        log(f"structure from motion: {best_n} of {len(names)} registered, {len(attempts)} "
+            f"rung(s), {seconds:.0f} s in all")
+        if best is None or best_n < max(floor, 3):
+            raise DataError(f"structure from motion registered {best_n} of {len(names)} "
+                            f"photos in {folder} (rungs: {'; '.join(attempts)}), below the "
+                            f"floor of {max(floor, 3)} (--min_registered): nothing written; "
+                            "take photos with more overlap between neighbours, of more "
+                            "texture, or at a larger size")
+        best.seconds, best.attempts = seconds, attempts
+        best.source = folder
+        return best
     finally:
         if own:
             shutil.rmtree(work, ignore_errors=True)
+
+
+def upright_photos(folder: str, names: Sequence[str], out: str,
+                   log: Callable[[str], None]) -> str:
+    """folder itself, or (when a photo carries an EXIF rotation, as phone photos do) out
+    holding every photo turned upright: COLMAP reads the pixels as stored."""
+    from PIL import Image, ImageOps
+
+    rotated = []
+    for name in names:
+        try:
+            with Image.open(os.path.join(folder, name)) as im:
+                if im.getexif().get(0x0112, 1) not in (1, None):  # 0x0112: Orientation
+                    rotated.append(name)
+        except Exception:  # unreadable: check_images names it
+            return folder
+    if not rotated:
+        return folder
+    log(f"{len(rotated)} of {len(names)} photos carry an EXIF rotation: turning them upright")
+    os.makedirs(out, exist_ok=True)
+    for name in names:
+        with Image.open(os.path.join(folder, name)) as im:
+            up = ImageOps.exif_transpose(im)
+            jpeg = name.lower().endswith((".jpg", ".jpeg"))
+            up.save(os.path.join(out, name), **({"quality": 95} if jpeg else {}))
+    return out
 
 
 def _result(rec, names, height, width, seconds, attempts) -> SfMResult:

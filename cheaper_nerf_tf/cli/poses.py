@@ -6,6 +6,7 @@
 """
 
 import os
+import tempfile
 
 from absl import flags
 
@@ -20,6 +21,8 @@ flags.DEFINE_integer("factor", 0, "Downscale factor of images_<factor>/ (0: the 
 flags.DEFINE_enum("camera_model", "SIMPLE_RADIAL", ["SIMPLE_PINHOLE", "PINHOLE",
                                                     "SIMPLE_RADIAL", "RADIAL"],
                   "COLMAP camera model shared by all photos.")
+flags.DEFINE_integer("min_registered", -1, "Write no scene when fewer photos register "
+                     "(-1: half of them, at least 8).")
 
 
 def auto_factor(width: int) -> int:
@@ -41,15 +44,20 @@ def main(argv):
     out = f.out or os.path.join("data", "nerf_llff_data", name)
     if os.path.exists(out) and (not os.path.isdir(out) or os.listdir(out)):
         raise ConfigError(f"{out} exists already: choose another OUT=..., or remove it first")
-    res = sfm.run_sfm(f.images, camera_model=f.camera_model, log=cli.log)
-    factor = f.factor or auto_factor(res.width)
-    sfm.write_llff(res, f.images, out, factor, log=cli.log)
+    with tempfile.TemporaryDirectory(prefix="sfm-") as work:
+        res = sfm.run_sfm(f.images, camera_model=f.camera_model, log=cli.log,
+                          work_dir=work, min_registered=f.min_registered)
+        factor = f.factor or auto_factor(res.width)
+        # res.source: the photos as registered (turned upright where EXIF said so)
+        sfm.write_llff(res, res.source, out, factor, log=cli.log)
     cli.log(f"registered {len(res.names)} of {len(res.names) + len(res.unregistered)} photos "
             f"in {res.seconds:.0f} s ({res.num_points} points, mean reprojection error "
             f"{res.reprojection_error:.2f} px, focal {res.focal:.1f} px at "
             f"{res.width}x{res.height})")
     if res.unregistered:
-        cli.log(f"left out (not registered): {', '.join(res.unregistered)}")
+        total = len(res.names) + len(res.unregistered)
+        cli.log(f"left out (not registered): {', '.join(res.unregistered)}; the scene covers "
+                f"{len(res.names)} of the {total} views")
     flag = "" if factor == 8 else f" ARGS=--llff_factor={factor}"
     folders = "images/" + (f", images_{factor}/" if factor > 1 else " (at full size)")
     cli.log(f"wrote {out} (poses_bounds.npy, {folders}); train with: "

@@ -1,0 +1,78 @@
+"""How hard structure from motion tries: a ladder of pycolmap settings, cheap to dear.
+
+Each rung is tried only when the ones below it registered fewer than 90% of the photos:
+  default        COLMAP's defaults (fern registers here)
+  denser SIFT    16384 features, a lower peak threshold (more features on low texture),
+                 domain-size pooling and affine shapes; 400 initialisation trials and
+                 fewer inliers asked of the first pair and of each next image
+  densest SIFT   32768 features at half that threshold again
+  weak overlap   the densest features, guided matching (a second, geometry-guided pass
+                 that finds matches the ratio test dropped), and the mapper's inlier
+                 floors lowered once more, for photos with large baselines
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Tuple
+
+# features are found on the photo scaled to at most this many pixels on its longer side
+# (COLMAP's default is 3200): a 4000x3000 phone photo costs what a 1600x1200 one does,
+# and its keypoints are mapped back to full size
+MAX_FEATURE_IMAGE_SIZE = 1600
+
+
+@dataclasses.dataclass(frozen=True)
+class Rung:
+    name: str
+    max_features: int = 8192
+    peak_threshold: float = 0.02 / 3  # COLMAP's default
+    dsp_affine: bool = False
+    guided: bool = False
+    init_trials: int = 200
+    min_matches: int = 15
+    init_inliers: int = 100
+    abs_pose_inliers: int = 30
+
+    def describe(self) -> str:
+        if self.name == "default":
+            return "COLMAP's defaults"
+        extra = ", domain-size pooling, affine shapes" if self.dsp_affine else ""
+        extra += ", guided matching" if self.guided else ""
+        return (f"{self.max_features} SIFT features per photo, peak threshold "
+                f"{self.peak_threshold:.4g}{extra}; {self.init_trials} initialisation trials, {self.init_inliers} / "
+                f"{self.abs_pose_inliers} inliers for the first pair / each next photo")
+
+
+LADDER: Tuple[Rung, ...] = (
+    Rung("default"),
+    Rung("denser SIFT", 16384, 0.004, True, init_trials=400, min_matches=10,
+         init_inliers=50, abs_pose_inliers=15),
+    Rung("densest SIFT", 32768, 0.002, True, init_trials=400, min_matches=10,
+         init_inliers=50, abs_pose_inliers=15),
+    Rung("weak overlap", 32768, 0.002, True, guided=True, init_trials=800, min_matches=6,
+         init_inliers=25, abs_pose_inliers=10),
+)
+
+
+def options(rung: Rung):
+    """(extraction, matching, mapping) pycolmap options of one rung."""
+    import pycolmap
+
+    extract = pycolmap.FeatureExtractionOptions()
+    extract.use_gpu = False
+    extract.max_image_size = MAX_FEATURE_IMAGE_SIZE
+    extract.sift.max_num_features = rung.max_features
+    extract.sift.peak_threshold = rung.peak_threshold
+    extract.sift.domain_size_pooling = rung.dsp_affine
+    extract.sift.estimate_affine_shape = rung.dsp_affine
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.use_gpu = False
+    matching.guided_matching = rung.guided
+    mapping = pycolmap.IncrementalPipelineOptions()
+    mapping.random_seed = 0
+    mapping.init_num_trials = rung.init_trials
+    mapping.min_num_matches = rung.min_matches
+    mapping.mapper.init_min_num_inliers = rung.init_inliers
+    mapping.mapper.abs_pose_min_num_inliers = rung.abs_pose_inliers
+    return extract, matching, mapping
