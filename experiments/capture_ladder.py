@@ -1,0 +1,227 @@
+"""make poses on photo sets harder than fern, made from the data beside the project.
+
+    python -m experiments.capture_ladder [--sets=fern_half,lego360,...] [--out=DIR]
+
+Each set is written into a temporary folder (never committed) and run through
+capture.sfm.run_sfm as make poses runs it; the recovered cameras are compared with the
+set's reference poses after a similarity alignment (centre error as a fraction of the
+cameras' spread, rotation error in degrees). A set passes when at least 90% register
+within 2% and 2 degrees, or when it is refused with the floor's one-line error.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+from typing import Callable, Dict, Tuple
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+SHARED = os.environ.get("CHEAPER_NERF_SHARED_DATA",
+                        os.path.join(HERE, "..", "..", "shared", "data"))
+FERN = os.path.join(SHARED, "nerf_llff_data", "fern")
+LEGO_200 = os.path.join(SHARED, "nerf_synthetic", "lego_200")
+PHONE_SIZE = (4032, 3024)  # width, height of a 12-megapixel phone photo
+
+
+def _fern_reference() -> Tuple[list, np.ndarray]:
+    from cheaper_nerf_tf.capture import sfm
+
+    names = sorted(os.listdir(os.path.join(FERN, "images_8")))
+    poses = np.load(os.path.join(FERN, "poses_bounds.npy"))
+    return names, sfm.llff_to_opencv(poses)
+
+
+def _fern_set(out: str, transform: Callable, keep=slice(None), ext=".png"):
+    """fern's images_8 through transform(PIL image) -> PIL image; reference poses by name."""
+    from PIL import Image
+
+    names, ref = _fern_reference()
+    os.makedirs(out, exist_ok=True)
+    refs = {}
+    for name, pose in list(zip(names, ref))[keep]:
+        img = transform(Image.open(os.path.join(FERN, "images_8", name)).convert("RGB"))
+        new = os.path.splitext(name)[0] + ext
+        if isinstance(img, tuple):  # (image, save kwargs)
+            img[0].save(os.path.join(out, new), **img[1])
+        else:
+            img.save(os.path.join(out, new))
+        refs[new] = pose
+    return out, refs
+
+
+def _half(img):
+    from PIL import Image
+
+    return img.resize((img.width // 2, img.height // 2), Image.BOX)
+
+
+def _blur(img):
+    from PIL import ImageFilter
+
+    return img.filter(ImageFilter.GaussianBlur(3))
+
+
+def _low_contrast(img):
+    a = np.asarray(img, np.float32)
+    from PIL import Image
+
+    return Image.fromarray(np.clip((a - a.mean()) * 0.25 + a.mean(), 0, 255).astype(np.uint8))
+
+
+def _phone(img):
+    """Upscaled to 4032x3024, stored turned a quarter (as a phone stores a portrait
+    shot) with the EXIF orientation that turns it back, as JPEG."""
+    from PIL import Image
+
+    big = img.resize(PHONE_SIZE, Image.BICUBIC)
+    exif = Image.Exif()
+    exif[0x0112] = 6  # Orientation: rotate 90 degrees clockwise to display
+    # pixels stored so that a 90-degree clockwise turn gives the upright photo
+    return big.transpose(Image.Transpose.ROTATE_90), {"quality": 92, "exif": exif}
+
+
+def _lego360(out: str):
+    """lego_200's 100 training renders over white: an inward-facing 360-degree capture."""
+    from PIL import Image
+
+    with open(os.path.join(LEGO_200, "transforms_train.json")) as f:
+        frames = json.load(f)["frames"]
+    os.makedirs(out, exist_ok=True)
+    refs = {}
+    for i, fr in enumerate(frames):
+        rel = fr["file_path"] + ("" if fr["file_path"].endswith(".png") else ".png")
+        rgba = np.asarray(Image.open(os.path.join(LEGO_200, rel)).convert("RGBA"), np.float32)
+        rgb = rgba[..., :3] * rgba[..., 3:] / 255 + 255 * (1 - rgba[..., 3:] / 255)
+        name = f"{i:03d}.png"
+        Image.fromarray(np.clip(rgb + 0.5, 0, 255).astype(np.uint8)).save(
+            os.path.join(out, name))
+        c2w = np.asarray(fr["transform_matrix"], np.float64)[:3, :4].copy()
+        c2w[:, 1:3] *= -1  # OpenGL (y up, looking along -z) -> OpenCV (y down, along +z)
+        refs[name] = c2w
+    return out, refs
+
+
+SETS: Dict[str, Callable[[str], Tuple[str, dict]]] = {
+    "fern": lambda d: _fern_set(d, lambda im: im),
+    "fern_half": lambda d: _fern_set(d, _half),
+    "fern_blur": lambda d: _fern_set(d, _blur),
+    "fern_low_contrast": lambda d: _fern_set(d, _low_contrast),
+    "fern_every_2nd": lambda d: _fern_set(d, lambda im: im, slice(None, None, 2)),
+    "fern_every_3rd": lambda d: _fern_set(d, lambda im: im, slice(None, None, 3)),
+    "fern_phone_exif": lambda d: _fern_set(d, _phone, ext=".jpg"),
+    "lego360": _lego360,
+}
+
+
+def available(name: str) -> bool:
+    return os.path.isdir(LEGO_200 if name == "lego360" else FERN)
+
+
+def pose_errors(ours: np.ndarray, ref: np.ndarray):
+    """Centre errors as fractions of the spread (the largest distance of a reference
+    camera from their centroid) and rotation errors in degrees, after the similarity that
+    best maps our centres onto the reference's; both [N, 3, 4] OpenCV camera-to-world."""
+    from cheaper_nerf_tf.capture import sfm
+
+    s, rot, t = sfm.umeyama(ours[:, :, 3], ref[:, :, 3])
+    centres = s * ours[:, :, 3] @ rot.T + t
+    spread = np.max(np.linalg.norm(ref[:, :, 3] - ref[:, :, 3].mean(0), axis=-1))
+    centre = np.linalg.norm(centres - ref[:, :, 3], axis=-1) / spread
+    cos = [(np.trace(b[:, :3].T @ rot @ a[:, :3]) - 1) / 2 for a, b in zip(ours, ref)]
+    return centre, np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+def run_set(name: str, root: str, log: Callable[[str], None] = lambda s: None) -> Dict:
+    """Make the set under root, run make poses' SfM on it, measure; one result row."""
+    from cheaper_nerf_tf.capture import sfm
+    from cheaper_nerf_tf.errors import DataError
+
+    folder, refs = SETS[name](os.path.join(root, name))
+    row = {"set": name, "photos": len(refs)}
+    lines = []
+
+    def both(line):
+        lines.append(line)
+        log(line)
+
+    t0 = time.perf_counter()
+    try:
+        with tempfile.TemporaryDirectory(prefix="sfm-") as work:
+            res = sfm.run_sfm(folder, log=both, work_dir=work)
+    except DataError as e:
+        row.update(refused=str(e), seconds=time.perf_counter() - t0,
+                   rungs=[line for line in lines if "rung" in line])
+        return row
+    ours = sfm.llff_to_opencv(sfm.llff_poses_bounds(res))
+    ref = np.stack([refs[n] for n in res.names])
+    centre, rot = pose_errors(ours, ref)
+    row.update(registered=len(res.names), rung=res.attempts[-1].split(":")[0],
+               rungs_tried=len(res.attempts), seconds=res.seconds,
+               size=f"{res.width}x{res.height}", centre_error_max=float(centre.max()),
+               centre_error_mean=float(centre.mean()),
+               rotation_error_max_deg=float(rot.max()),
+               rotation_error_mean_deg=float(rot.mean()),
+               reprojection_px=res.reprojection_error)
+    return row
+
+
+def passes(row: Dict) -> bool:
+    """The issue's bar: >= 90% registered within 2% and 2 degrees, or refused."""
+    if "refused" in row:
+        return "below the floor" in row["refused"]
+    return (row["registered"] >= 0.9 * row["photos"] and row["centre_error_max"] < 0.02
+            and row["rotation_error_max_deg"] < 2.0)
+
+
+def markdown(rows) -> str:
+    lines = ["| photo set | photos | registered | rung that succeeded (tried) | seconds | "
+             "centre error (max / mean, of spread) | rotation error (max / mean) | "
+             "within 2% and 2 deg |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if "refused" in r:
+            lines.append(f"| {r['set']} | {r['photos']} | refused (below the floor) | - | "
+                         f"{r['seconds']:.0f} | - | - | - |")
+        else:
+            lines.append(f"| {r['set']} | {r['photos']} | {r['registered']} | {r['rung']} "
+                         f"({r['rungs_tried']}) | {r['seconds']:.0f} | "
+                         f"{100 * r['centre_error_max']:.2f}% / "
+                         f"{100 * r['centre_error_mean']:.2f}% | "
+                         f"{r['rotation_error_max_deg']:.2f} / "
+                         f"{r['rotation_error_mean_deg']:.2f} deg | "
+                         f"{'yes' if passes(r) else 'no'} |")
+    return "\n".join(lines)
+
+
+def main(argv) -> None:
+    import argparse
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sets", default=",".join(SETS))
+    p.add_argument("--out", default="")
+    a = p.parse_args(argv)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="photo-sets-") as root:
+        for name in a.sets.split(","):
+            if not available(name):
+                print(f"{name}: its source data is not in {SHARED}; skipped")
+                continue
+            rows.append(run_set(name, root, log=print))
+            print(json.dumps(rows[-1]), flush=True)
+    md = markdown(rows)
+    print(md)
+    if a.out:
+        os.makedirs(a.out, exist_ok=True)
+        cmd = "python -m experiments.capture_ladder " + " ".join(argv)
+        with open(os.path.join(a.out, "capture.json"), "w") as f:
+            json.dump({"command": cmd, "rows": rows}, f, indent=2)
+        with open(os.path.join(a.out, "capture.md"), "w") as f:
+            f.write(f"# make poses on harder photo sets\n\nCommand:\n\n    {cmd}\n\n{md}\n")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
