@@ -125,3 +125,54 @@ def test_fern_poses_match_the_published_ones(tmp_path):
     assert trainer.scene.width == 126 and trainer.scene.ndc
     assert np.isfinite(trainer.train()["loss"])
     shutil.rmtree(out)
+
+
+# --- the ladder, the floor, phone photos -------------------------------------------------
+
+def test_the_floor_is_half_the_photos_and_at_least_eight():
+    assert [sfm.default_floor(n) for n in (3, 7, 8, 16, 20, 34, 100)] == [3, 7, 8, 8, 10,
+                                                                          17, 50]
+
+
+def test_photos_with_an_exif_rotation_are_turned_upright(tmp_path):
+    from PIL import Image
+
+    folder = tmp_path / "phone"
+    folder.mkdir()
+    stored = (np.arange(6 * 4 * 3) % 251).astype(np.uint8).reshape(6, 4, 3)  # 4 wide, 6 tall
+    exif = Image.Exif()
+    exif[0x0112] = 6  # turn 90 degrees clockwise to display
+    Image.fromarray(stored).save(folder / "a.png", exif=exif)
+    Image.fromarray(stored).save(folder / "b.png")
+    logs = []
+    out = sfm.upright_photos(str(folder), ["a.png", "b.png"], str(tmp_path / "up"),
+                             logs.append)
+    assert out == str(tmp_path / "up") and "1 of 2 photos carry an EXIF rotation" in logs[0]
+    a = np.asarray(Image.open(os.path.join(out, "a.png")))
+    np.testing.assert_array_equal(a, np.rot90(stored, k=-1))  # clockwise
+    np.testing.assert_array_equal(np.asarray(Image.open(os.path.join(out, "b.png"))), stored)
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    Image.fromarray(stored).save(plain / "c.png")
+    assert sfm.upright_photos(str(plain), ["c.png"], str(tmp_path / "x"), logs.append) == \
+        str(plain)
+
+
+@pytest.mark.slow
+def test_photos_that_do_not_register_are_named_and_the_rest_kept(tmp_path):
+    """fern plus 4 photos of noise: 20 of 24 register (above the floor of 12, below 90%)."""
+    fern = shared_scene(FERN)
+    folder = tmp_path / "mixed"
+    shutil.copytree(os.path.join(fern, "images_8"), folder)
+    noise_photos(tmp_path / "noise", n=4, size=(378, 504))
+    for name in os.listdir(tmp_path / "noise"):
+        shutil.copy(tmp_path / "noise" / name, folder / f"zz_noise_{name}")
+    from cheaper_nerf_tf.capture.ladder import LADDER
+
+    logs = []
+    res = sfm.run_sfm(str(folder), log=logs.append, rungs=LADDER[:1])
+    assert len(res.names) == 20 and sorted(res.unregistered) == [
+        f"zz_noise_{i:02d}.png" for i in range(4)]
+    assert any("rung default" in line and "20 of 24 registered" in line for line in logs)
+    with pytest.raises(DataError, match="registered 20 of 24 .*below the floor of 21"):
+        sfm.run_sfm(str(folder), log=logs.append, rungs=LADDER[:1], min_registered=21)
