@@ -33,14 +33,14 @@ def main(argv):
     if not trainer.is_chief:  # evaluation, like checkpoints and logs, is the chief's
         return
     factor = trainer.view_factor()
-    size = ("full size" if factor == 1 else f"1/{factor} size (--view_factor=1: full size; "
-            "make eval scores full size)")
-    cli.log(f"the held-out test views for a person to look at, at {size}")
+    size = "full size" if factor == 1 else f"1/{factor} size"
+    cli.log(f"the held-out test views for a person to look at, at {size}" + (
+        "" if factor == 1 else " (--view_factor=1: full size; make eval scores full size)"))
     result = trainer.evaluate("test", max_images=trainer.cfg.train.eval_max_images or 4,
                               with_lpips=False, out_dir=f"{trainer.run_dir}/final_views",
                               factor=factor, log=cli.log)
     cli.log(f"held-out test views: PSNR {result['psnr']:.2f} dB, SSIM {result['ssim']:.3f} "
-            f"over {result['num_images']} images at 1/{factor} size, rendered into "
+            f"over {result['num_images']} images at {size}, rendered into "
             f"{trainer.run_dir}/final_views")
 
 
