@@ -10,6 +10,7 @@ default (the README's figures).
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -17,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import ROOT, SHARED_DATA, shared_scene
+from conftest import FERN, ROOT, SHARED_DATA, shared_scene
 
 LEGO_200 = os.path.join(SHARED_DATA, "nerf_synthetic", "lego_200")
 ALL = os.environ.get("CHEAPER_NERF_FULLSIZE") == "1"
@@ -89,5 +90,34 @@ def test_make_train_drums_at_800(drums_800, tmp_path, method):
 
     assert Image.open(run_dir / "final_views" / "000_rgb.png").size == (200, 200)
     print(f"\n{method}: make train at 800x800, 20 steps: {wall:.0f} s wall, peak RSS "
+          f"{peak:.2f} GB")
+    assert peak < PEAK_LIMIT_GB, f"peak RSS {peak:.2f} GB"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not ALL, reason="set CHEAPER_NERF_FULLSIZE=1 (writes 20 photos of "
+                    "4032x3024 and trains on them)")
+def test_make_train_fern_at_its_photos_full_size(tmp_path):
+    """LLFF at the photos' own size (--llff_factor=1): fern's images_8 upscaled to the
+    4032x3024 its poses_bounds.npy describes."""
+    from PIL import Image
+
+    fern = shared_scene(FERN)
+    root = tmp_path / "fern_full"
+    (root / "images").mkdir(parents=True)
+    shutil.copy(os.path.join(fern, "poses_bounds.npy"), root / "poses_bounds.npy")
+    for name in sorted(os.listdir(os.path.join(fern, "images_8"))):
+        img = Image.open(os.path.join(fern, "images_8", name)).convert("RGB")
+        img.resize((4032, 3024), Image.BICUBIC).save(
+            root / "images" / (os.path.splitext(name)[0] + ".png"), compress_level=1)
+    run_dir = tmp_path / "run"
+    proc, wall, peak = run_measured(
+        ["make", "-s", "train", "SCENE=fern", f"DATA_DIR={root}",
+         f"ARGS=--llff_factor=1 --max_steps=20 --run_dir={run_dir}"], cwd=ROOT)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out[-3000:]
+    assert "3024x4032" in out and "step 20/20" in out
+    assert re.search(r"rendering \d+ test views at 144x192 \(\d+ rays", out), out[-2000:]
+    print(f"\nfern at 4032x3024 (--llff_factor=1), 20 steps: {wall:.0f} s wall, peak RSS "
           f"{peak:.2f} GB")
     assert peak < PEAK_LIMIT_GB, f"peak RSS {peak:.2f} GB"
