@@ -11,8 +11,25 @@ from typing import Callable, Dict, Optional
 import numpy as np
 import tensorflow as tf
 
+from cheaper_nerf_tf.data.images import ImageSet, Split
 from cheaper_nerf_tf.errors import UserError
 from cheaper_nerf_tf.rendering.rays import ndc_rays, rays_from_pixels
+
+
+def device_pixels(images) -> tf.Tensor:
+    """Every pixel of images [N, H, W, 3] as one [N*H*W, 3] tensor: uint8 stays uint8 (a
+    quarter of float32's memory; batches convert), float32 stays float32. A data.images.
+    Split is copied in image by image into a variable, each image forgotten by the
+    ImageSet once copied: the peak is the split once plus one image."""
+    if not isinstance(images, Split):
+        images = np.asarray(images)
+        return tf.constant(images.reshape(-1, 3),
+                           tf.uint8 if images.dtype == np.uint8 else tf.float32)
+    n, h, w, _ = images.shape
+    pixels = tf.Variable(tf.zeros([n * h * w, 3], tf.uint8), trainable=False)
+    for k in range(n):
+        pixels[k * h * w:(k + 1) * h * w].assign(images.take(k).reshape(-1, 3))
+    return pixels
 
 
 class RayBatcher:
@@ -22,17 +39,14 @@ class RayBatcher:
     uninterrupted run would have seen, and nothing about the pipeline needs checkpointing.
     Pixels are drawn uniformly over all training images (with replacement); during the
     first `precrop_iters` steps only from the central `precrop_frac` of each image.
-    `images` are [N, H, W, 3], uint8 (the batch divides by 255) or float32 in [0, 1].
+    `images` are [N, H, W, 3], uint8 (the batch divides by 255) or float32 in [0, 1], or
+    a data.images.Split.
     """
 
     def __init__(self, images: np.ndarray, poses: np.ndarray, focal: float, *,
                  batch_size: int, seed: int, precrop_iters: int = 0,
                  precrop_frac: float = 0.5, ndc_near: Optional[float] = None):
-        images = np.asarray(images)
-        # uint8 stays uint8 on the device (a quarter of float32's memory) and is
-        # converted per batch
-        self.images = tf.constant(images.reshape(-1, 3),
-                                  tf.uint8 if images.dtype == np.uint8 else tf.float32)
+        self.images = device_pixels(images)  # [N*H*W, 3]
         self.poses = tf.constant(poses[:, :3, :4], tf.float32)
         self.n, self.h, self.w = images.shape[:3]
         self.focal = float(focal)
@@ -98,8 +112,10 @@ class RayBatcher:
 def scene_batcher(scene, train_cfg, batch_size: int) -> RayBatcher:
     """The batcher of a scene's training split (a data.Scene and a TrainConfig)."""
     idx = scene.splits["train"]
-    store = getattr(scene.images, "uint8", None)  # an ImageSet gives its stored form
-    return RayBatcher(store(idx) if store else scene.images[idx], scene.poses[idx], scene.focal, batch_size=batch_size,
+    # an ImageSet hands its training images over (they then live in the batcher only)
+    images = Split(scene.images, idx) if isinstance(scene.images, ImageSet) \
+        else scene.images[idx]
+    return RayBatcher(images, scene.poses[idx], scene.focal, batch_size=batch_size,
                       seed=train_cfg.seed, precrop_iters=train_cfg.precrop_iters,
                       precrop_frac=train_cfg.precrop_frac,
                       ndc_near=1.0 if scene.ndc else None)

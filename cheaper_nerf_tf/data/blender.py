@@ -99,7 +99,7 @@ def load_blender(root: str, *, white_bkgd: bool = True, downscale: int = 1,
         return composite(area_downscale(read_image(paths[i]), downscale), bg, paths[i])
 
     images = ImageSet(len(paths), h, w, read)
-    images.uint8(splits["train"])  # every run trains: read (and check) those now
+    images.load(splits["train"])  # every run trains: read (and check) those now
     focal = 0.5 * w / np.tan(0.5 * camera_angle_x)
     background = np.full(3, bg, np.float32)
     render_poses = np.stack([rays.orbit_pose(theta, -30.0, 4.0)

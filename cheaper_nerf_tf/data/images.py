@@ -115,6 +115,17 @@ class ImageSet:
             out[k] = self._image(i, cache)
         return out
 
+    def load(self, indices) -> None:
+        """Read the images at indices into memory now (and check them)."""
+        for i in self._indices(indices):
+            self._image(i)
+
+    def release(self, indices) -> None:
+        """Forget the images at indices (read again from disk when next used): for a
+        split that now lives elsewhere, such as the training images in the batcher."""
+        for i in self._indices(indices):
+            self._cache.pop(i, None)
+
     @property
     def resident_bytes(self) -> int:
         """Bytes of images held in memory now."""
@@ -146,5 +157,22 @@ class ImageSet:
                             f"{(self._h, self._w, 3)}: all images of a scene must have one size")
         if cache:
             self._cache[i] = img
+        return img
+
+
+class Split:
+    """Some images of an ImageSet, handed over one at a time: take(k) gives the k-th as
+    uint8 [H, W, 3] and forgets it in the ImageSet, so a copy made image by image (the
+    batcher's) never holds the split twice."""
+
+    def __init__(self, images: ImageSet, indices):
+        self.images, self.indices = images, images._indices(indices)
+        self.shape = (len(self.indices),) + images.shape[1:]
+        self.dtype = np.dtype(np.uint8)
+
+    def take(self, k: int) -> np.ndarray:
+        i = self.indices[k]
+        img = self.images._image(i, cache=False)
+        self.images.release([i])
         return img
 

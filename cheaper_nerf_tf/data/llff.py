@@ -172,7 +172,7 @@ def load_llff(root: str, *, factor: int = 8, llffhold: int = 8, do_spherify: boo
                         "held out)")
     test = np.arange(n)[::llffhold]
     train = np.array([i for i in range(n) if i not in set(test)])
-    images.uint8(train)  # every run trains: read (and check) those now
+    images.load(train)  # every run trains: read (and check) those now
     use_ndc = ndc and not do_spherify
     near, far = (0.0, 1.0) if use_ndc else (float(bounds.min() * 0.9), float(bounds.max()))
     # In NDC the reference camera's frustum is [-1, 1]^3; the other training cameras' rays
