@@ -25,6 +25,7 @@ SUPERSEDED = {
     "lego-budget-warmup-5m": "lego-budget-warmup-bf16-5m",
     "lego": "the budget runs (made before the learning rate decayed over the run)",
     "lego-mixed_bfloat16": "docs/precision.md (the encoding has since moved to float32)",
+    "lego-converge-partial": "lego-converge-3840 (the same study, further on)",
 }
 
 
@@ -47,11 +48,31 @@ def headline(report: Dict) -> str:
     return ", ".join(parts) + f" ({n} test views)"
 
 
+def other_study(name: str) -> List[str]:
+    """The row of a folder written by another experiment script (its <stem>.json holds
+    the command, its <stem>.md the tables), if it has one."""
+    folder = os.path.join(RESULTS, name)
+    if not os.path.isdir(folder):
+        return []
+    for fn in sorted(os.listdir(folder)):
+        stem, ext = os.path.splitext(fn)
+        md = os.path.join(folder, stem + ".md")
+        if ext != ".json" or not os.path.isfile(md):
+            continue
+        with open(os.path.join(folder, fn)) as f:
+            report = json.load(f)
+        if "command" in report:
+            return [f"| [{name}]({name}/{stem}.md) | {added_in(folder)} | "
+                    f"`{report['command']}` | - | tables in {stem}.md |"]
+    return []
+
+
 def rows() -> List[str]:
     out = []
     for name in sorted(os.listdir(RESULTS)):
         path = os.path.join(RESULTS, name, "benchmark.json")
         if not os.path.isfile(path):
+            out += other_study(name)
             continue
         with open(path) as f:
             report = json.load(f)
@@ -66,7 +87,8 @@ def rows() -> List[str]:
 def main() -> None:
     lines = ["# Results", "",
              "Every folder here was written by `experiments/benchmark.py` (its benchmark.md "
-             "holds the figure, the tables and the exact command); this index is written by "
+             "holds the figure, the tables and the exact command) or by another script of "
+             "`experiments/` (named in its command); this index is written by "
              "`python -m experiments.bench.index`. Date and commit: the commit that added the "
              "folder. Speed: vanilla NeRF's median seconds per step that day, a measure of how "
              "fast the shared machine ran (compare runs only through ratios inside one run).",
