@@ -162,6 +162,10 @@ class RenderConfig:
                                  "samples, kept where the grid is occupied (marching.py; "
                                  "-1: the box diagonal / 1024; 0: --n_samples per ray, "
                                  "pruned).", range="[-1, 1000]")
+    hash_render_step: float = setting(-1.0, "cheaper_hash: its --render_step (-1: the grid-"
+                                      "following marcher at the box diagonal / 1024, measured "
+                                      "better than 64 samples per ray; 0: --n_samples per "
+                                      "ray; docs/hash-field.md).", range="[-1, 1000]")
     points_per_ray: int = setting(-1, "cheaper_occ: bound on MLP points per ray in a training "
                                   "batch, kept by pooling more than --pool_factor: marching, "
                                   "at every step; with --n_samples, until the grid's first "
@@ -200,9 +204,14 @@ class RenderConfig:
         --occ_warmup."""
         return self.hash_occ_warmup if self.use_hash else self.occ_warmup
 
+    @property
+    def sample_step(self) -> float:
+        """The method's --render_step: --hash_render_step for cheaper_hash."""
+        return self.hash_render_step if self.use_hash else self.render_step
+
     def marches(self, aabb) -> bool:
         """Whether samples follow the grid (marching.march) instead of n_samples per ray."""
-        return self.use_grid and self.render_step != 0 and aabb is not None
+        return self.use_grid and self.sample_step != 0 and aabb is not None
 
     def budget_per_ray(self, marching: bool) -> int:
         """--points_per_ray, or its default for the sampler (-1)."""
@@ -312,16 +321,18 @@ class Config:
                 raise ConfigError(
                     f"{flag}={n} is not divisible by --pool_factor={k} ({stage} stage): "
                     f"choose sample counts that are multiples of {k}")
-        if r.render_step < 0 and r.render_step != -1:
-            raise ConfigError(f"--render_step={r.render_step} must be a step in world units "
-                              "(> 0), 0 (n_samples per ray) or -1 (the box diagonal / 1024)")
+        for name in ("render_step", "hash_render_step"):
+            v = getattr(r, name)
+            if v < 0 and v != -1:
+                raise ConfigError(f"--{name}={v} must be a step in world units (> 0), 0 "
+                                  "(n_samples per ray) or -1 (the box diagonal / 1024)")
         if r.use_hash and r.n_importance > 0:
             raise ConfigError("--method=cheaper_hash has one field and no fine stage: set "
                               "--n_importance=0")
         if m.hash_max_res < m.hash_min_res:
             raise ConfigError(f"--hash_max_res={m.hash_max_res} is below --hash_min_res="
                               f"{m.hash_min_res}: the finest level must be at least as fine")
-        if r.use_grid and r.render_step != 0 and r.n_importance > 0:
+        if r.use_grid and r.sample_step != 0 and r.n_importance > 0:
             raise ConfigError(f"--method={r.method} samples along the grid (--render_step), "
                               "which has no fine stage: set --n_importance=0, or "
                               "--render_step=0 for n_samples per ray with a fine stage")

@@ -130,9 +130,10 @@ def segments_of(order: tf.Tensor, num_segments: int) -> tf.Tensor:
 
 
 def step_for(cfg, aabb) -> float:
-    """The marching step in world units of a RenderConfig: --render_step, or the box
-    diagonal / 1024 (-1)."""
-    return cfg.render_step if cfg.render_step > 0 else auto_step(aabb)
+    """The marching step in world units of a RenderConfig: its sample_step
+    (--render_step, --hash_render_step for cheaper_hash), or the box diagonal / 1024 (-1)."""
+    step = cfg.sample_step
+    return step if step > 0 else auto_step(aabb)
 
 
 def auto_step(aabb, divisions: int = 1024) -> float:

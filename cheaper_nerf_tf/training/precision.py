@@ -55,7 +55,7 @@ def chip_bf16() -> Optional[str]:
 def expected_points(cfg) -> float:
     """MLP points per train step that the config will evaluate (coarse + fine)."""
     r, b = cfg.render, cfg.train.batch_size
-    if r.use_grid and r.render_step != 0:
+    if r.use_grid and r.sample_step != 0:
         bound = r.budget_per_ray(True)
         coarse = b * bound if bound else b * r.n_samples
     else:
@@ -89,7 +89,7 @@ def warmup_policy(cfg, policy: str) -> Optional[str]:
     at least MIN_POINTS MLP points: 16384 for a 1024-ray lego batch, 1.85x faster in
     bfloat16 here, against about 2k once the grid prunes); else None."""
     r = cfg.render
-    if policy != "float32" or not r.use_grid or r.use_hash or r.render_step != 0 \
+    if policy != "float32" or not r.use_grid or r.use_hash or r.sample_step != 0 \
             or r.warmup_steps <= 0:
         return None
     per_ray = r.n_samples // r.stage_pool_factor("coarse")
