@@ -37,6 +37,8 @@ def config_of(run_dir: str):
 
     with open(os.path.join(run_dir, "config.json")) as f:
         saved = json.load(f)
+    # runs made before --hash_render_step: --render_step was cheaper_hash's too
+    saved["render"].setdefault("hash_render_step", saved["render"].get("render_step", 0.0))
     cfg = Config.from_dict({k: saved[k] for k in ("data", "model", "render", "train")})
     return cfg.replace(train={"run_dir": run_dir})
 
