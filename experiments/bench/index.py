@@ -26,6 +26,7 @@ SUPERSEDED = {
     "lego": "the budget runs (made before the learning rate decayed over the run)",
     "lego-mixed_bfloat16": "docs/precision.md (the encoding has since moved to float32)",
     "lego-converge-partial": "lego-converge-3840 (the same study, further on)",
+    "lego-budget-15m": "lego-budget-15m-hash (the same budget with the hash field beside)",
 }
 
 
