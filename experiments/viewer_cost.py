@@ -28,6 +28,7 @@ flags.DEFINE_string("train_run", "", "A run folder to continue training in the t
 flags.DEFINE_integer("window", 200, "Training steps per throughput window.")
 flags.DEFINE_integer("repeats", 5, "Frames per latency figure.")
 flags.DEFINE_string("out", "experiments/results/viewer", "Output folder.")
+flags.DEFINE_integer("port", 8099, "The throughput windows' viewer port.")
 FLAGS = flags.FLAGS
 CHROMIUM = "/usr/bin/chromium"
 
@@ -83,13 +84,14 @@ def throughput(run_dir: str, window: int):
         return float(np.mean(trainer.step_times[t0:]))
 
     rows = [("no viewer", timed())]
-    viewer = Viewer(trainer, "127.0.0.1", 8099, max_share=0.15, log=lambda s: None).start()
+    viewer = Viewer(trainer, "127.0.0.1", FLAGS.port, max_share=0.15,
+                    log=lambda s: None).start()
     rows.append(("viewer, no client", timed()))
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=[
             "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox"])
         page = browser.new_page(viewport={"width": 600, "height": 400})
-        page.goto("http://127.0.0.1:8099")
+        page.goto(f"http://127.0.0.1:{FLAGS.port}")
         while viewer.frames < 2:
             time.sleep(0.2)
         done = threading.Event()
