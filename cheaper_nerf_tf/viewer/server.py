@@ -3,7 +3,9 @@ the run's own renderer (Run.render_image, the path make eval and make render use
 
 One thread renders for every client in turn, newest camera first: a frame at a low
 resolution while the camera moves, refined at full resolution once it has stood still
-for SETTLE_SECONDS; a frame whose camera moved again while it rendered is dropped. The
+for SETTLE_SECONDS; a refined frame whose camera moved while it rendered is dropped (a
+preview is shown, and the newest camera rendered next: the camera keeps moving on
+screen while it is dragged). The
 thread sleeps while no client is connected, and beside a training loop it limits itself
 to a share of the time (`max_share`: it waits after each frame in proportion to the
 frame's cost). Rendering only reads the fields' and the grid's variables.
@@ -241,8 +243,10 @@ class Viewer:
             return  # nothing new, or not settled yet: the loop's timeout comes back
         frame, info = self.render_frame(key, height, state.mode)
         if self._camera_key(client, state) != key:
-            self._wake.set()  # the camera moved while this frame rendered: drop it
-            return
+            self._wake.set()  # the camera moved while this frame rendered
+            if height == self.full_height:
+                return  # a stale refinement is dropped; a stale preview still shows motion
+            key = None  # (and the next pass renders the newest camera)
         client.scene.set_background_image(frame, format="jpeg", jpeg_quality=90)
         state.key, state.frame = key, frame
         state.refined = height == self.full_height
