@@ -13,12 +13,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from cheaper_nerf_tf.errors import DataError, first_line
-
-
-def quantize(img: np.ndarray) -> np.ndarray:
-    """float in [0, 1] [..., 3] -> uint8, to the nearest level (8-bit sources are exact;
-    composited or downscaled pixels move by at most 1/510)."""
-    return np.clip(np.rint(np.asarray(img, np.float32) * 255.0), 0, 255).astype(np.uint8)
+from cheaper_nerf_tf.rendering.images import to_uint8
 
 
 def header_size(path: str) -> Tuple[int, int]:
@@ -58,7 +53,9 @@ def check_sizes(paths: Sequence[str], factor: int = 1) -> Tuple[int, int]:
 class ImageSet:
     """N images of one size, indexed like a float32 array [N, H, W, 3] in [0, 1].
 
-    Each image is held as uint8 [H, W, 3] once read; `read(i)` makes image i (float in
+    Each image is held as uint8 [H, W, 3] once read (images.to_uint8: the nearest of 256
+    levels; 8-bit sources are exact, composited or downscaled pixels move by at most
+    1/510); `read(i)` makes image i (float in
     [0, 1], [H, W, 3]) the first time it is needed. `uint8(indices)` gives the stored
     form for the training batcher, which converts per batch.
     """
@@ -73,7 +70,7 @@ class ImageSet:
     def from_array(cls, images: np.ndarray) -> "ImageSet":
         """An ImageSet of images already in memory ([N, H, W, 3], uint8 or float in [0, 1])."""
         images = np.asarray(images)
-        data = images if images.dtype == np.uint8 else quantize(images)
+        data = images if images.dtype == np.uint8 else to_uint8(images)
         out = cls(data.shape[0], data.shape[1], data.shape[2], lambda i: data[i])
         out._cache = {i: data[i] for i in range(data.shape[0])}
         return out
@@ -151,7 +148,7 @@ class ImageSet:
         if i in self._cache:
             return self._cache[i]
         img = np.asarray(self._read(i))
-        img = img if img.dtype == np.uint8 else quantize(img)
+        img = img if img.dtype == np.uint8 else to_uint8(img)
         if img.shape != (self._h, self._w, 3):
             raise DataError(f"image {i} reads as {img.shape}, expected "
                             f"{(self._h, self._w, 3)}: all images of a scene must have one size")
