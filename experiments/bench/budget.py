@@ -289,15 +289,21 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
             "config": {m: trainers[m].cfg.to_dict() for m in methods}}
 
 
+def scored(trainer, run: Dict, positions: List[int], log: Optional[Callable] = None) -> Dict:
+    """The run's current state scored on the test views at positions: step, num_images,
+    psnr, ssim, lpips_vgg (log: the evaluation's progress lines)."""
+    res = trainer.evaluate("test", indices=positions, write=False, nets=("vgg",), log=log)
+    return {"step": run["step"], "num_images": len(positions),
+            **{k: res[k] for k in ("psnr", "ssim", "lpips_vgg")}}
+
+
 def score_views(trainer, run: Dict, t: float, positions: List[int], log: Callable) -> None:
     """Score the state at training time t on the test views at positions into
     run['scored'] (the --score_at times)."""
-    res = trainer.evaluate("test", indices=positions, write=False, nets=("vgg",))
-    run.setdefault("scored", []).append({
-        "at_seconds": t, "seconds": run["train_seconds"], "step": run["step"],
-        "num_images": len(positions), **{k: res[k] for k in ("psnr", "ssim", "lpips_vgg")}})
+    q = {"at_seconds": t, "seconds": run["train_seconds"], **scored(trainer, run, positions)}
+    run.setdefault("scored", []).append(q)
     log(f"[{run['method']}] at {run['train_seconds']:.0f} s on {len(positions)} test views: "
-        f"PSNR {res['psnr']:.2f}, SSIM {res['ssim']:.4f}, LPIPS {res['lpips_vgg']:.4f}")
+        f"PSNR {q['psnr']:.2f}, SSIM {q['ssim']:.4f}, LPIPS {q['lpips_vgg']:.4f}")
 
 
 def score_final(trainers: Dict, progress: Progress, positions: List[int],
@@ -309,9 +315,7 @@ def score_final(trainers: Dict, progress: Progress, positions: List[int],
         if (run.get("final_views") or {}).get("step") == run["step"]:
             continue
         t0 = time.perf_counter()
-        res = trainer.evaluate("test", indices=positions, write=False, nets=("vgg",), log=log)
-        run["final_views"] = {"step": run["step"], "num_images": len(positions),
-                              **{k: res[k] for k in ("psnr", "ssim", "lpips_vgg")}}
+        res = run["final_views"] = scored(trainer, run, positions, log)
         log(f"[{m}] final state on {len(positions)} test views: PSNR {res['psnr']:.2f}, SSIM "
             f"{res['ssim']:.4f}, LPIPS {res['lpips_vgg']:.4f} "
             f"({time.perf_counter() - t0:.0f} s)")
