@@ -22,7 +22,8 @@ import tensorflow as tf
 
 from cheaper_nerf_tf.rendering import rays
 
-GENERATOR_VERSION = 1
+# 2: 200 test views (was 8), so that every 8th gives the 25 that quality is quoted on
+GENERATOR_VERSION = 2
 CAMERA_ANGLE_X = 0.6911112070083618  # the NeRF synthetic scenes' field of view
 NEAR, FAR = 2.0, 6.0
 AABB = np.array([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]], np.float32)
@@ -217,7 +218,7 @@ def camera_poses(n: int, seed: int, random: bool) -> np.ndarray:
 
 
 def write_scene(root: str, size: int = 64, n_train: int = 100, n_val: int = 8,
-                n_test: int = 8, scene: AnalyticScene | None = None) -> None:
+                n_test: int = 200, scene: AnalyticScene | None = None) -> None:
     """Render the analytic scene exactly into a Blender-layout folder (RGBA PNGs)."""
     import imageio.v3 as iio
 
