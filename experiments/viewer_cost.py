@@ -9,6 +9,7 @@
    --window steps (mean), in turn with no viewer, a viewer without clients, and a viewer
    with headless Chromium dragging the camera without pause (the worst case: every frame
    is new), then no viewer again (the drift of the machine). Needs Debian's chromium.
+   Pin the process with taskset and give the browser other cores with --browser_cpus.
 Writes viewer.json and viewer.md into --out.
 """
 
@@ -29,6 +30,9 @@ flags.DEFINE_integer("window", 200, "Training steps per throughput window.")
 flags.DEFINE_integer("repeats", 5, "Frames per latency figure.")
 flags.DEFINE_string("out", "experiments/results/viewer", "Output folder.")
 flags.DEFINE_integer("port", 8099, "The throughput windows' viewer port.")
+flags.DEFINE_string("browser_cpus", "", "Run Chromium on these CPUs (taskset's list, "
+                    "e.g. 0) instead of the training's own: the viewer's cost without the "
+                    "browser's software WebGL competing with training for a core.")
 FLAGS = flags.FLAGS
 CHROMIUM = "/usr/bin/chromium"
 
@@ -66,6 +70,15 @@ def latency(run_dir: str, repeats: int):
     return out
 
 
+def cpu_list(text: str) -> set:
+    """taskset's list syntax ("0", "0,2", "1-3") as a set of CPU numbers."""
+    cpus = set()
+    for part in filter(None, text.split(",")):
+        lo, _, hi = part.partition("-")
+        cpus.update(range(int(lo), int(hi or lo) + 1))
+    return cpus
+
+
 def throughput(run_dir: str, window: int):
     from playwright.sync_api import sync_playwright
 
@@ -87,6 +100,9 @@ def throughput(run_dir: str, window: int):
     viewer = Viewer(trainer, "127.0.0.1", FLAGS.port, max_share=0.15,
                     log=lambda s: None).start()
     rows.append(("viewer, no client", timed()))
+    train_cpus = os.sched_getaffinity(0)
+    if FLAGS.browser_cpus:  # this thread, so the playwright driver, Chromium and the
+        os.sched_setaffinity(0, cpu_list(FLAGS.browser_cpus))  # mouse loop run there
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=[
             "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox"])
@@ -98,10 +114,11 @@ def throughput(run_dir: str, window: int):
         result = {}
 
         def train():
+            os.sched_setaffinity(0, train_cpus)  # (a new thread inherits its parent's)
             result["s"] = timed()
             done.set()
 
-        frames0 = viewer.frames
+        frames0, render0 = viewer.frames, viewer.render_seconds
         worker = threading.Thread(target=train)
         worker.start()
         x = 0
@@ -111,10 +128,14 @@ def throughput(run_dir: str, window: int):
             page.mouse.move(260 + x % 200, 210, steps=4)
             page.mouse.up()
             x += 37
+            time.sleep(0.05)  # a hand's pace: still a new camera before each render ends
         worker.join()
-        rows.append((f"viewer, Chromium dragging ({viewer.frames - frames0} frames)",
+        where = f"on CPUs {FLAGS.browser_cpus}" if FLAGS.browser_cpus else "same CPUs"
+        rows.append((f"viewer, Chromium ({where}) dragging: {viewer.frames - frames0} "
+                     f"frames, {viewer.render_seconds - render0:.1f} s rendering",
                      result["s"]))
         browser.close()
+    os.sched_setaffinity(0, train_cpus)
     viewer.stop()
     rows.append(("no viewer, again", timed()))
     return [{"condition": c, "seconds_per_step": s} for c, s in rows]
@@ -125,20 +146,22 @@ def main(argv):
 
     os.makedirs(FLAGS.out, exist_ok=True)
     report = {"command": "python -m experiments.viewer_cost " + " ".join(sys.argv[1:]),
+              "cpus": sorted(os.sched_getaffinity(0)),
               "latency": [latency(r, FLAGS.repeats) for r in FLAGS.runs]}
     if FLAGS.train_run:
         report["throughput"] = throughput(FLAGS.train_run, FLAGS.window)
     with open(os.path.join(FLAGS.out, "viewer.json"), "w") as f:
         json.dump(report, f, indent=2)
-    lines = ["# Viewer cost", "", "Command:", "", f"    {report['command']}", "",
-             "| method | step | 100x100 frame s | 400x400 frame s |", "|---|---|---|---|"]
+    lines = ["# Viewer cost", "", "Command:", "", f"    {report['command']}", ""]
+    if report["latency"]:
+        lines += ["| method | step | 100x100 frame s | 400x400 frame s |", "|---|---|---|---|"]
     for r in report["latency"]:
         lines.append(f"| {r['method']} | {r['step']} | {r['seconds_100']:.3f} | "
                      f"{r['seconds_400']:.3f} |")
     if "throughput" in report:
         base = report["throughput"][0]["seconds_per_step"]
         lines += ["", f"Training beside the viewer ({FLAGS.window} steps per window, mean "
-                  "s/step):", "", "| condition | s/step | vs no viewer |", "|---|---|---|"]
+                  f"s/step; the process on CPUs {report['cpus']}):", "", "| condition | s/step | vs no viewer |", "|---|---|---|"]
         for r in report["throughput"]:
             lines.append(f"| {r['condition']} | {r['seconds_per_step']:.4f} | "
                          f"{r['seconds_per_step'] / base:.2f}x |")

@@ -169,6 +169,14 @@ def screenshot(page) -> np.ndarray:
 
 
 @pytest.mark.slow
+def ticked(page) -> list:
+    """The checked state of the page's overlay checkboxes, in order."""
+    # viser's own settings are Mantine inputs (ids "mantine-..."); ours have the ids of
+    # their handles
+    return page.locator("input[type=checkbox]:not([id^=mantine])").evaluate_all(
+        "els => els.map(e => e.checked)")
+
+
 def test_headless_chromium_sees_the_scene_and_follows_the_mouse(trained, tmp_path):
     if not os.path.exists(CHROMIUM):
         pytest.skip("chromium is not installed (.ci/run installs it: apt-get install chromium)")
@@ -207,8 +215,11 @@ def test_headless_chromium_sees_the_scene_and_follows_the_mouse(trained, tmp_pat
                 "no new frame after the drag"
             time.sleep(1.0)
             second = screenshot(page)
+            assert ticked(page) == [False] * 3, "the panel's checkboxes are not cleared"
             for overlay in viewer.overlays:  # the cameras, box and grid back, for a picture
                 viewer.show(overlay, True)
+            assert wait_for(lambda: ticked(page) == [True] * 3, timeout=10), \
+                f"the checkboxes do not follow the server: {ticked(page)}"
             time.sleep(1.0)
             page.screenshot(path=os.environ.get("CHEAPER_NERF_VIEWER_SHOT",
                                                 str(tmp_path / "viewer.png")))

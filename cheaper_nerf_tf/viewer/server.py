@@ -83,6 +83,7 @@ class Viewer:
         self._grid_drawn = 0.0
         self.overlays = {"cameras": True, "box": True, "grid": True}
         self._handles: Dict[str, list] = {k: [] for k in self.overlays}
+        self._boxes: Dict[int, dict] = {}  # client id -> {overlay: its checkbox}
         self.server = None
 
     # --- life cycle -----------------------------------------------------------------------
@@ -165,10 +166,18 @@ class Viewer:
         self._grid_drawn = time.perf_counter()
 
     def show(self, overlay: str, visible: bool) -> None:
-        """Show or hide an overlay ('cameras', 'box' or 'grid') for every client."""
-        self.overlays[overlay] = bool(visible)
+        """Show or hide an overlay ('cameras', 'box' or 'grid') for every client, and tick
+        or clear its checkbox on every client's panel."""
+        visible = bool(visible)
+        if self.overlays[overlay] == visible:
+            return  # already so (this also ends the echo of the checkboxes' callbacks)
+        self.overlays[overlay] = visible
         for handle in self._handles[overlay]:
-            handle.visible = bool(visible)
+            handle.visible = visible
+        with self._lock:
+            boxes = [b[overlay] for b in self._boxes.values()]
+        for box in boxes:
+            box.value = visible
 
     # --- clients --------------------------------------------------------------------------
     def _connect(self, client) -> None:
@@ -186,8 +195,10 @@ class Viewer:
             state.mode = mode.value
             self._wake.set()
 
+        boxes = {}
         for name in self.overlays:
-            box = client.gui.add_checkbox(name, initial_value=self.overlays[name])
+            box = boxes[name] = client.gui.add_checkbox(name,
+                                                        initial_value=self.overlays[name])
             box.on_update(lambda _e, name=name, box=box: self.show(name, box.value))
 
         @client.camera.on_update
@@ -196,11 +207,13 @@ class Viewer:
 
         with self._lock:
             self.clients[client.client_id] = state
+            self._boxes[client.client_id] = boxes
         self._wake.set()
 
     def _disconnect(self, client) -> None:
         with self._lock:
             self.clients.pop(client.client_id, None)
+            self._boxes.pop(client.client_id, None)
 
     # --- rendering ------------------------------------------------------------------------
     def _loop(self) -> None:
