@@ -4,8 +4,9 @@
 
 Each set is written into a temporary folder (never committed) and run through
 capture.sfm.run_sfm as make poses runs it; the recovered cameras are compared with the
-set's reference poses after a similarity alignment (centre error as a fraction of the
-cameras' spread, rotation error in degrees). A set passes when at least 90% register
+set's reference poses after alignment (centre error as a fraction of the cameras'
+spread after a similarity fitted on the centres, rotation error in degrees after a
+rotation fitted on the orientations; see pose_errors). A set passes when at least 90% register
 within 2% and 2 degrees, or when it is refused with the floor's one-line error.
 """
 
@@ -122,18 +123,42 @@ def available(name: str) -> bool:
     return os.path.isdir(LEGO_200 if name == "lego360" else FERN)
 
 
+def angle_deg(rot: np.ndarray) -> float:
+    """The angle of a rotation matrix [3, 3], in degrees."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(rot) - 1) / 2, -1, 1))))
+
+
 def pose_errors(ours: np.ndarray, ref: np.ndarray):
-    """Centre errors as fractions of the spread (the largest distance of a reference
-    camera from their centroid) and rotation errors in degrees, after the similarity that
-    best maps our centres onto the reference's; both [N, 3, 4] OpenCV camera-to-world."""
+    """Per camera: the centre error as a fraction of the spread (the largest distance of
+    a reference camera from their centroid) after the similarity that best maps our
+    centres onto the reference's, and the rotation error in degrees after the rotation
+    that best maps our orientations onto the reference's (their chordal mean). Both
+    [N, 3, 4] OpenCV camera-to-world.
+
+    The rotation is fitted on the orientations because the centres' similarity leaves it
+    ill-determined when the cameras lie near a plane, as a forward-facing capture's do:
+    on fern at half size it tilted every camera by about 3 degrees that the relative
+    rotations between cameras (free of any alignment) did not have.
+    """
     from cheaper_nerf_tf.capture import sfm
 
     s, rot, t = sfm.umeyama(ours[:, :, 3], ref[:, :, 3])
     centres = s * ours[:, :, 3] @ rot.T + t
     spread = np.max(np.linalg.norm(ref[:, :, 3] - ref[:, :, 3].mean(0), axis=-1))
     centre = np.linalg.norm(centres - ref[:, :, 3], axis=-1) / spread
-    cos = [(np.trace(b[:, :3].T @ rot @ a[:, :3]) - 1) / 2 for a, b in zip(ours, ref)]
-    return centre, np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    u, _, vt = np.linalg.svd(sum(b[:, :3] @ a[:, :3].T for a, b in zip(ours, ref)))
+    align = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    rotation = np.array([angle_deg(b[:, :3].T @ align @ a[:, :3]) for a, b in zip(ours, ref)])
+    return centre, rotation
+
+
+def relative_rotation_errors(ours: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Degrees between our and the reference's rotation from camera i to camera j, every
+    pair i < j: no alignment involved."""
+    n = len(ours)
+    return np.array([angle_deg((ours[i][:, :3].T @ ours[j][:, :3]).T
+                               @ (ref[i][:, :3].T @ ref[j][:, :3]))
+                     for i in range(n) for j in range(i + 1, n)])
 
 
 def run_set(name: str, root: str, log: Callable[[str], None] = lambda s: None) -> Dict:
@@ -160,12 +185,14 @@ def run_set(name: str, root: str, log: Callable[[str], None] = lambda s: None) -
     ours = sfm.llff_to_opencv(sfm.llff_poses_bounds(res))
     ref = np.stack([refs[n] for n in res.names])
     centre, rot = pose_errors(ours, ref)
+    relative = relative_rotation_errors(ours, ref)
     row.update(registered=len(res.names), rung=res.attempts[-1].split(":")[0],
                rungs_tried=len(res.attempts), seconds=res.seconds,
                size=f"{res.width}x{res.height}", centre_error_max=float(centre.max()),
                centre_error_mean=float(centre.mean()),
                rotation_error_max_deg=float(rot.max()),
                rotation_error_mean_deg=float(rot.mean()),
+               relative_rotation_error_max_deg=float(relative.max()),
                reprojection_px=res.reprojection_error)
     return row
 
@@ -181,11 +208,12 @@ def passes(row: Dict) -> bool:
 def markdown(rows) -> str:
     lines = ["| photo set | photos | registered | rung that succeeded (tried) | seconds | "
              "centre error (max / mean, of spread) | rotation error (max / mean) | "
-             "within 2% and 2 deg |", "|---|---|---|---|---|---|---|---|"]
+             "relative rotation error (max) | within 2% and 2 deg |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if "refused" in r:
             lines.append(f"| {r['set']} | {r['photos']} | refused (below the floor) | - | "
-                         f"{r['seconds']:.0f} | - | - | - |")
+                         f"{r['seconds']:.0f} | - | - | - | - |")
         else:
             lines.append(f"| {r['set']} | {r['photos']} | {r['registered']} | {r['rung']} "
                          f"({r['rungs_tried']}) | {r['seconds']:.0f} | "
@@ -193,6 +221,7 @@ def markdown(rows) -> str:
                          f"{100 * r['centre_error_mean']:.2f}% | "
                          f"{r['rotation_error_max_deg']:.2f} / "
                          f"{r['rotation_error_mean_deg']:.2f} deg | "
+                         f"{r['relative_rotation_error_max_deg']:.2f} deg | "
                          f"{'yes' if passes(r) else 'no'} |")
     return "\n".join(lines)
 

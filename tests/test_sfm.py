@@ -78,6 +78,39 @@ def test_umeyama_recovers_a_similarity():
     assert s == pytest.approx(2.5) and np.allclose(r, rot) and np.allclose(t, [1, -2, 3])
 
 
+def _rotation(axis, degrees):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    a = np.radians(degrees)
+    return np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k
+
+
+def test_pose_errors_align_orientations_and_find_the_one_bad_camera():
+    from experiments.capture_ladder import pose_errors, relative_rotation_errors
+
+    rng = np.random.default_rng(0)
+    # a forward-facing rig: centres near the plane z = 0, looking along +z
+    n = 12
+    ref = np.zeros((n, 3, 4))
+    for i in range(n):
+        ref[i, :, :3] = _rotation(rng.normal(size=3), rng.uniform(0, 10))
+        ref[i, :, 3] = [rng.uniform(-1, 1), rng.uniform(-1, 1), rng.normal(scale=0.01)]
+    # ours: the same cameras in another frame (scale 0.3, a rotation, a shift)
+    rot, scale, shift = _rotation([1, 2, 3], 40), 0.3, np.array([5.0, -1.0, 2.0])
+    ours = np.zeros_like(ref)
+    ours[:, :, :3] = rot.T @ ref[:, :, :3]
+    ours[:, :, 3] = (ref[:, :, 3] - shift) @ rot / scale
+    centre, rotation = pose_errors(ours, ref)
+    assert centre.max() < 1e-9 and rotation.max() < 1e-5
+    assert relative_rotation_errors(ours, ref).max() < 1e-5
+    # one camera turned by 3 degrees: it, and only it, is off by about that much
+    ours[4, :, :3] = ours[4, :, :3] @ _rotation([0, 1, 0], 3.0)
+    centre, rotation = pose_errors(ours, ref)
+    assert rotation[4] == pytest.approx(3.0, abs=0.4) and np.delete(rotation, 4).max() < 0.4
+    relative = relative_rotation_errors(ours, ref)
+    assert relative.max() == pytest.approx(3.0, abs=1e-4) and np.median(relative) < 1e-4
+
+
 @pytest.mark.slow
 def test_fern_poses_match_the_published_ones(tmp_path):
     """20 photos, no poses given: about 30 s of SfM on 2 cores (25.7 s measured)."""

@@ -20,6 +20,11 @@ from typing import Tuple
 # (COLMAP's default is 3200): a 4000x3000 phone photo costs what a 1600x1200 one does,
 # and its keypoints are mapped back to full size
 MAX_FEATURE_IMAGE_SIZE = 1600
+# the reprojection error (in pixels of the image the features were found on) beyond which
+# the mapper drops an observation and does not triangulate: COLMAP's 4 px is meant for
+# multi-megapixel photos; on fern at 252 pixels wide it let the camera centres drift by
+# 4% of their spread, 1.6% with 1 px (docs/lab-notebook.md)
+MAX_ERROR_PX = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,8 +60,9 @@ LADDER: Tuple[Rung, ...] = (
 )
 
 
-def options(rung: Rung):
-    """(extraction, matching, mapping) pycolmap options of one rung."""
+def options(rung: Rung, long_side: int = MAX_FEATURE_IMAGE_SIZE):
+    """(extraction, matching, mapping) pycolmap options of one rung, for photos whose
+    longer side is long_side pixels (the mapper's errors are in the photos' pixels)."""
     import pycolmap
 
     extract = pycolmap.FeatureExtractionOptions()
@@ -75,4 +81,8 @@ def options(rung: Rung):
     mapping.min_num_matches = rung.min_matches
     mapping.mapper.init_min_num_inliers = rung.init_inliers
     mapping.mapper.abs_pose_min_num_inliers = rung.abs_pose_inliers
+    max_error = MAX_ERROR_PX * max(1.0, long_side / MAX_FEATURE_IMAGE_SIZE)
+    mapping.mapper.filter_max_reproj_error = max_error
+    mapping.triangulation.complete_max_reproj_error = max_error
+    mapping.triangulation.merge_max_reproj_error = max_error
     return extract, matching, mapping

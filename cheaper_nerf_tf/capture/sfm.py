@@ -100,7 +100,7 @@ def check_images(folder: str, names: Sequence[str]):
 
 
 def _reconstruct(folder: str, names: Sequence[str], work: str, rung: ladder.Rung,
-                 camera_model: str, log: Callable[[str], None]):
+                 camera_model: str, log: Callable[[str], None], long_side: int):
     """One rung: the largest reconstruction (or None) of the photos."""
     import pycolmap
 
@@ -110,7 +110,7 @@ def _reconstruct(folder: str, names: Sequence[str], work: str, rung: ladder.Rung
     sparse = os.path.join(work, "sparse")
     shutil.rmtree(sparse, ignore_errors=True)
     os.makedirs(sparse)
-    extract, matching, mapping = ladder.options(rung)
+    extract, matching, mapping = ladder.options(rung, long_side)
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
     pycolmap.extract_features(db, folder, image_names=list(names),
@@ -176,7 +176,8 @@ def run_sfm(folder: str, *, camera_model: str = "SIMPLE_RADIAL",
         for rung in rungs:
             t_rung = time.perf_counter()
             try:
-                rec = _reconstruct(folder, names, work, rung, camera_model, log)
+                rec = _reconstruct(folder, names, work, rung, camera_model, log,
+                                   max(height, width))
             except Exception as e:  # COLMAP reports failures through several types
                 rec = None
                 attempts.append(f"{rung.name}: failed ({first_line(e)})")

@@ -27,6 +27,7 @@ SUPERSEDED = {
     "lego-mixed_bfloat16": "docs/precision.md (the encoding has since moved to float32)",
     "lego-converge-partial": "lego-converge-3840 (the same study, further on)",
     "lego-budget-15m": "lego-budget-15m-hash (the same budget with the hash field beside)",
+    "lego-converge-3840": "lego-converge (the same study, to its end at 6096 s)",
 }
 
 
