@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 from absl import app, flags  # noqa: E402
 
 from experiments.bench import budget as budget_mode  # noqa: E402
-from experiments.bench import report_budget, report_steps, steps  # noqa: E402
+from experiments.bench import curves, report_budget, report_steps, steps  # noqa: E402
 from experiments.bench.configs import (  # noqa: E402
     BUDGET_METHODS,
     CONVERGE_METHODS,
@@ -243,7 +243,7 @@ def run_budget(s: Settings, methods, out_dir: str, command: str) -> dict:
     levels = [float(x) for x in FLAGS.psnr_levels]
     # an open-ended schedule trains to its first evaluation at or past the budget
     budget = cmp["eval_times"][-1] if s.eval_ratio > 0 else s.budget_seconds
-    report.update(budget_mode.analyse(cmp["runs"], budget, cmp["eval_times"], levels))
+    report.update(curves.analyse(cmp["runs"], budget, cmp["eval_times"], levels))
     if FLAGS.converge:
         from experiments.bench import converge
 

@@ -10,7 +10,7 @@ import pytest
 
 from cheaper_nerf_tf.errors import UserError
 from conftest import ROOT
-from experiments.bench import budget
+from experiments.bench import budget, curves
 
 
 @pytest.mark.parametrize("text,seconds", [("15m", 900), ("900s", 900), ("900", 900),
@@ -66,7 +66,7 @@ def run(method, points, stop="budget"):
 def test_analysis_time_to_quality_envelope_and_the_paper_comparison():
     runs = [run("vanilla", [(10, 12), (100, 20), (1000, 26)]),
             run("cheaper_occ", [(10, 16), (100, 23), (1000, 24)])]
-    out = budget.analyse(runs, 1000, [10, 100, 1000], [20, 24, 26, 30])
+    out = curves.analyse(runs, 1000, [10, 100, 1000], [20, 24, 26, 30])
     assert out["time_to_psnr"]["vanilla"] == {"20": 100, "24": 1000, "26": 1000, "30": None}
     assert out["time_to_psnr"]["cheaper_occ"] == {"20": 100, "24": 1000, "26": None,
                                                   "30": None}
@@ -77,7 +77,7 @@ def test_analysis_time_to_quality_envelope_and_the_paper_comparison():
     assert q["psnr_delta_db"] == pytest.approx(-2.0) and q["equal_seconds"] == 1000
     # a run that stopped early (converged) is compared at its own end time
     runs[1] = run("cheaper_occ", [(10, 16), (100, 23)], stop="converged")
-    q = budget.analyse(runs, 1000, [10, 100, 1000], [20])["paper_comparison"]["cheaper_occ"]
+    q = curves.analyse(runs, 1000, [10, 100, 1000], [20])["paper_comparison"]["cheaper_occ"]
     assert q["equal_seconds"] == 100 and q["psnr_delta_db"] == pytest.approx(3.0)
     assert q["equal_psnr_db"] == 23 and q["seconds"] == 100 and q["vanilla_seconds"] == 1000
     assert q["time_ratio"] == pytest.approx(0.1)
@@ -85,8 +85,8 @@ def test_analysis_time_to_quality_envelope_and_the_paper_comparison():
 
 def test_value_at_takes_a_round_that_overshot_its_time_by_one_step():
     c = curve([(10, 15), (20.1, 17)])
-    assert budget.value_at(c, 20) == 17 and budget.value_at(c, 19) == 15
-    assert budget.value_at(c, 5) is None
+    assert curves.value_at(c, 20) == 17 and curves.value_at(c, 19) == 15
+    assert curves.value_at(c, 5) is None
 
 
 class FakeTrainer:

@@ -85,19 +85,6 @@ def has_converged(curve: List[Dict], converge_db: float, min_points: int = 4) ->
     return flat(curve) and flat(curve[:-1])
 
 
-def value_at(curve: List[Dict], seconds: float, key: str = "psnr",
-             slack: float = 0.01) -> Optional[float]:
-    """What the run had at a training time: its latest evaluation at or before it (within
-    `slack` of it: a round ends after the step that crosses its time)."""
-    done = [p[key] for p in curve if p["seconds"] <= seconds * (1 + slack)]
-    return done[-1] if done else None
-
-
-def time_to(curve: List[Dict], level: float) -> Optional[float]:
-    """Training seconds of the first evaluation at or above a PSNR level (None: never)."""
-    return next((p["seconds"] for p in curve if p["psnr"] >= level), None)
-
-
 class Progress:
     """run_root/progress.json: the settings it belongs to and each run's state."""
 
@@ -357,37 +344,6 @@ def summarize(run: Dict, trainer) -> Dict:
     for k in ("all_masked_steps", "bad_steps"):
         out[k] = sum(r.get(k, 0) for r in rounds)
     return out
-
-
-def analyse(runs: List[Dict], budget: float, times: List[float], levels: List[float]) -> Dict:
-    """time_to_psnr, the best method at each evaluation time (the lower envelope of error
-    against time) and the paper's comparison restated from the curves."""
-    by = {r["method"]: r for r in runs}
-    time_to_psnr = {m: {f"{lv:g}": time_to(r["curve"], lv) for lv in levels}
-                    for m, r in by.items()}
-    envelope = []
-    for t in times:
-        have = {m: value_at(r["curve"], t) for m, r in by.items()}
-        have = {m: v for m, v in have.items() if v is not None}
-        if not have:
-            continue
-        best = max(have, key=have.get)
-        envelope.append({"seconds": t, "method": best, "psnr": have[best]})
-    paper = {}
-    v = by.get("vanilla")
-    for m, r in by.items():
-        if v is None or m == "vanilla":
-            continue
-        level = min(r["final"]["psnr"], v["final"]["psnr"])
-        t_m, t_v = time_to(r["curve"], level), time_to(v["curve"], level)
-        common = min(r["curve"][-1]["seconds"], v["curve"][-1]["seconds"])
-        a, b = value_at(r["curve"], common), value_at(v["curve"], common)
-        paper[m] = {"equal_psnr_db": level, "seconds": t_m, "vanilla_seconds": t_v,
-                    "time_ratio": (None if t_m is None or not t_v else t_m / t_v),
-                    "equal_seconds": common, "psnr": a, "vanilla_psnr": b,
-                    "psnr_delta_db": None if a is None or b is None else a - b}
-    return {"budget_seconds": budget, "time_to_psnr": time_to_psnr, "envelope": envelope,
-            "paper_comparison": paper}
 
 
 def run_root_default(root: str, out_dir: str) -> str:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from typing import Dict, List, Optional
 
-from experiments.bench.budget import value_at
+from experiments.bench.curves import value_at
 from experiments.bench.report_steps import plot_quality
 
 
