@@ -209,3 +209,30 @@ def test_photos_that_do_not_register_are_named_and_the_rest_kept(tmp_path):
     assert any("rung default" in line and "20 of 24 registered" in line for line in logs)
     with pytest.raises(DataError, match="registered 20 of 24 .*below the floor of 21"):
         sfm.run_sfm(str(folder), log=logs.append, rungs=LADDER[:1], min_registered=21)
+
+
+def test_small_photos_get_a_finer_octave_above_the_default_rung():
+    from cheaper_nerf_tf.capture.ladder import FINE_OCTAVE_BELOW, LADDER, options
+
+    for rung in LADDER:
+        small = options(rung, FINE_OCTAVE_BELOW - 1)[0].sift
+        large = options(rung, FINE_OCTAVE_BELOW)[0].sift
+        assert (large.first_octave, large.num_octaves) == (-1, 4)  # COLMAP's pyramid
+        want = (-1, 4) if rung.name == "default" else (-2, 5)
+        assert (small.first_octave, small.num_octaves) == want, rung.name
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["lego360", "fern_every_3rd"])
+def test_harder_photo_sets_register_within_2_percent_and_2_degrees(tmp_path, name):
+    """The issue's bar on photo sets made from the shared data: lego_200's 100 training
+    renders as a 360-degree capture (2.1-2.9% on its worst camera before small photos got
+    the finer octave) and fern with a third of its photos (wider baselines)."""
+    from experiments import capture_ladder
+
+    if not capture_ladder.available(name):
+        pytest.skip(f"{name}'s source data is not in {capture_ladder.SHARED}")
+    row = capture_ladder.run_set(name, str(tmp_path))
+    assert "refused" not in row, row
+    assert row["registered"] >= 0.9 * row["photos"], row
+    assert row["centre_error_max"] < 0.02 and row["rotation_error_max_deg"] < 2.0, row

@@ -3,8 +3,9 @@
 Each rung is tried only when the ones below it registered fewer than 90% of the photos:
   default        COLMAP's defaults (fern registers here)
   denser SIFT    16384 features, a lower peak threshold (more features on low texture),
-                 domain-size pooling and affine shapes; 400 initialisation trials and
-                 fewer inliers asked of the first pair and of each next image
+                 domain-size pooling and affine shapes, and on small photos a finer
+                 octave; 400 initialisation trials and fewer inliers asked of the first
+                 pair and of each next image
   densest SIFT   32768 features at half that threshold again
   weak overlap   the densest features, guided matching (a second, geometry-guided pass
                  that finds matches the ratio test dropped), and the mapper's inlier
@@ -25,6 +26,12 @@ MAX_FEATURE_IMAGE_SIZE = 1600
 # multi-megapixel photos; on fern at 252 pixels wide it let the camera centres drift by
 # 4% of their spread, 1.6% with 1 px (docs/lab-notebook.md)
 MAX_ERROR_PX = 1.0
+# photos smaller than this on their longer side get one more octave, at 4x, on the rungs
+# above the default (COLMAP's first octave is at 2x): on lego_200's renders at 200 px it
+# doubled the points and cut the worst camera's centre error from 2.1-2.9% of the spread
+# to 0.7% (docs/lab-notebook.md); at the default rung it cost fern at 252 px its first
+# pair, so the default keeps COLMAP's pyramid
+FINE_OCTAVE_BELOW = 400
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,12 +45,14 @@ class Rung:
     min_matches: int = 15
     init_inliers: int = 100
     abs_pose_inliers: int = 30
+    fine_octave: bool = False  # one more octave on photos under FINE_OCTAVE_BELOW px
 
     def describe(self) -> str:
         if self.name == "default":
             return "COLMAP's defaults"
         extra = ", domain-size pooling, affine shapes" if self.dsp_affine else ""
         extra += ", guided matching" if self.guided else ""
+        extra += f", a finer octave under {FINE_OCTAVE_BELOW} px" if self.fine_octave else ""
         return (f"{self.max_features} SIFT features per photo, peak threshold "
                 f"{self.peak_threshold:.4g}{extra}; {self.init_trials} initialisation trials, {self.init_inliers} / "
                 f"{self.abs_pose_inliers} inliers for the first pair / each next photo")
@@ -52,11 +61,11 @@ class Rung:
 LADDER: Tuple[Rung, ...] = (
     Rung("default"),
     Rung("denser SIFT", 16384, 0.004, True, init_trials=400, min_matches=10,
-         init_inliers=50, abs_pose_inliers=15),
+         init_inliers=50, abs_pose_inliers=15, fine_octave=True),
     Rung("densest SIFT", 32768, 0.002, True, init_trials=400, min_matches=10,
-         init_inliers=50, abs_pose_inliers=15),
+         init_inliers=50, abs_pose_inliers=15, fine_octave=True),
     Rung("weak overlap", 32768, 0.002, True, guided=True, init_trials=800, min_matches=6,
-         init_inliers=25, abs_pose_inliers=10),
+         init_inliers=25, abs_pose_inliers=10, fine_octave=True),
 )
 
 
@@ -72,6 +81,10 @@ def options(rung: Rung, long_side: int = MAX_FEATURE_IMAGE_SIZE):
     extract.sift.peak_threshold = rung.peak_threshold
     extract.sift.domain_size_pooling = rung.dsp_affine
     extract.sift.estimate_affine_shape = rung.dsp_affine
+    if rung.fine_octave and long_side < FINE_OCTAVE_BELOW:
+        # the pyramid starts at 4x; one more octave keeps its coarsest at COLMAP's
+        extract.sift.first_octave = -2
+        extract.sift.num_octaves = 5
     matching = pycolmap.FeatureMatchingOptions()
     matching.use_gpu = False
     matching.guided_matching = rung.guided
