@@ -1,6 +1,6 @@
 """make poses on photo sets harder than fern, made from the data beside the project.
 
-    python -m experiments.capture_ladder [--sets=fern_half,lego360,...] [--out=DIR]
+    python -m experiments.capture_ladder [--sets=fern_half,lego360,...] [--repeats=3] [--out=DIR]
 
 Each set is written into a temporary folder (never committed) and run through
 capture.sfm.run_sfm as make poses runs it; the recovered cameras are compared with the
@@ -8,6 +8,10 @@ set's reference poses after alignment (centre error as a fraction of the cameras
 spread after a similarity fitted on the centres, rotation error in degrees after a
 rotation fitted on the orientations; see pose_errors). A set passes when at least 90% register
 within 2% and 2 degrees, or when it is refused with the floor's one-line error.
+
+pycolmap's threads make repeated runs of one set differ (on blurred fern the worst
+camera's centre error ranged over 1.4-2.8% in 12 runs), so --repeats runs each set
+again: the table gives the range over the runs and how many passed.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import os
 import sys
 import tempfile
 import time
-from typing import Callable, Dict, Tuple
+from typing import Callable, Dict, List, Tuple
 
 import numpy as np
 
@@ -205,24 +209,51 @@ def passes(row: Dict) -> bool:
             and row["rotation_error_max_deg"] < 2.0)
 
 
+def combine(runs: List[Dict]) -> Dict:
+    """One row from repeated runs of a set: the first run's fields, each run's worst
+    errors and seconds under "runs", and how many of them passed."""
+    row = dict(runs[0])
+    keys = ("registered", "rung", "seconds", "centre_error_max", "rotation_error_max_deg",
+            "refused")
+    row["runs"] = [{k: r[k] for k in keys if k in r} for r in runs]
+    row["passed"] = sum(passes(r) for r in runs)
+    return row
+
+
+def _span(values, fmt: str) -> str:
+    lo, hi = min(values), max(values)
+    return fmt.format(lo) if fmt.format(lo) == fmt.format(hi) else \
+        fmt.format(lo) + "-" + fmt.format(hi)
+
+
 def markdown(rows) -> str:
+    """The table: one row per set; with repeated runs, the worst camera's errors, the
+    registered count and the seconds as ranges over the runs (the means and the
+    relative rotation error from the first run)."""
     lines = ["| photo set | photos | registered | rung that succeeded (tried) | seconds | "
              "centre error (max / mean, of spread) | rotation error (max / mean) | "
              "relative rotation error (max) | within 2% and 2 deg |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        if "refused" in r:
+        runs = r.get("runs", [r])
+        ok = [x for x in runs if "refused" not in x]
+        verdict = "yes" if passes(r) else "no"
+        if len(runs) > 1:
+            verdict = f"{r['passed']} of {len(runs)} runs"
+        secs = _span([x["seconds"] for x in runs], "{:.0f}")
+        if not ok:
             lines.append(f"| {r['set']} | {r['photos']} | refused (below the floor) | - | "
-                         f"{r['seconds']:.0f} | - | - | - | - |")
-        else:
-            lines.append(f"| {r['set']} | {r['photos']} | {r['registered']} | {r['rung']} "
-                         f"({r['rungs_tried']}) | {r['seconds']:.0f} | "
-                         f"{100 * r['centre_error_max']:.2f}% / "
-                         f"{100 * r['centre_error_mean']:.2f}% | "
-                         f"{r['rotation_error_max_deg']:.2f} / "
-                         f"{r['rotation_error_mean_deg']:.2f} deg | "
-                         f"{r['relative_rotation_error_max_deg']:.2f} deg | "
-                         f"{'yes' if passes(r) else 'no'} |")
+                         f"{secs} | - | - | - | {verdict} |")
+            continue
+        rungs = sorted({x["rung"] for x in ok})
+        lines.append(f"| {r['set']} | {r['photos']} | "
+                     f"{_span([x['registered'] for x in ok], '{}')} | {', '.join(rungs)} "
+                     f"({r.get('rungs_tried', '-')}) | {secs} | "
+                     f"{_span([100 * x['centre_error_max'] for x in ok], '{:.2f}')}% / "
+                     f"{100 * r['centre_error_mean']:.2f}% | "
+                     f"{_span([x['rotation_error_max_deg'] for x in ok], '{:.2f}')} / "
+                     f"{r['rotation_error_mean_deg']:.2f} deg | "
+                     f"{r['relative_rotation_error_max_deg']:.2f} deg | {verdict} |")
     return "\n".join(lines)
 
 
@@ -231,6 +262,8 @@ def main(argv) -> None:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sets", default=",".join(SETS))
+    p.add_argument("--repeats", type=int, default=1,
+                   help="runs of each set (pycolmap's threads make them differ)")
     p.add_argument("--out", default="")
     a = p.parse_args(argv)
     rows = []
@@ -239,8 +272,11 @@ def main(argv) -> None:
             if not available(name):
                 print(f"{name}: its source data is not in {SHARED}; skipped")
                 continue
-            rows.append(run_set(name, root, log=print))
-            print(json.dumps(rows[-1]), flush=True)
+            runs = []
+            for _ in range(max(1, a.repeats)):
+                runs.append(run_set(name, root, log=print))
+                print(json.dumps(runs[-1]), flush=True)
+            rows.append(combine(runs))
     md = markdown(rows)
     print(md)
     if a.out:
