@@ -10,7 +10,7 @@ rotation fitted on the orientations; see pose_errors). A set passes when at leas
 within 2% and 2 degrees, or when it is refused with the floor's one-line error.
 
 pycolmap's threads make repeated runs of one set differ (on blurred fern the worst
-camera's centre error ranged over 1.4-2.8% in 12 runs), so --repeats runs each set
+camera's centre error ranged over 1.56-2.75% in 30 runs), so --repeats runs each set
 again: the table gives the range over the runs and how many passed.
 """
 
@@ -210,9 +210,10 @@ def passes(row: Dict) -> bool:
 
 
 def combine(runs: List[Dict]) -> Dict:
-    """One row from repeated runs of a set: the first run's fields, each run's worst
-    errors and seconds under "runs", and how many of them passed."""
-    row = dict(runs[0])
+    """One row from repeated runs of a set: the fields of the first run that registered
+    (of the first, when all were refused), each run's worst errors and seconds under
+    "runs", and how many of them passed."""
+    row = dict(next((r for r in runs if "refused" not in r), runs[0]))
     keys = ("registered", "rung", "seconds", "centre_error_max", "rotation_error_max_deg",
             "refused")
     row["runs"] = [{k: r[k] for k in keys if k in r} for r in runs]
@@ -229,7 +230,7 @@ def _span(values, fmt: str) -> str:
 def markdown(rows) -> str:
     """The table: one row per set; with repeated runs, the worst camera's errors, the
     registered count and the seconds as ranges over the runs (the means and the
-    relative rotation error from the first run)."""
+    relative rotation error from the first run that was not refused)."""
     lines = ["| photo set | photos | registered | rung that succeeded (tried) | seconds | "
              "centre error (max / mean, of spread) | rotation error (max / mean) | "
              "relative rotation error (max) | within 2% and 2 deg |",
@@ -248,7 +249,7 @@ def markdown(rows) -> str:
         rungs = sorted({x["rung"] for x in ok})
         lines.append(f"| {r['set']} | {r['photos']} | "
                      f"{_span([x['registered'] for x in ok], '{}')} | {', '.join(rungs)} "
-                     f"({r.get('rungs_tried', '-')}) | {secs} | "
+                     f"({r['rungs_tried']}) | {secs} | "
                      f"{_span([100 * x['centre_error_max'] for x in ok], '{:.2f}')}% / "
                      f"{100 * r['centre_error_mean']:.2f}% | "
                      f"{_span([x['rotation_error_max_deg'] for x in ok], '{:.2f}')} / "

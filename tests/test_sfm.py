@@ -242,3 +242,21 @@ def test_harder_photo_sets_register_and_pose_close_to_the_reference(tmp_path, na
         assert row["centre_error_mean"] < 0.004 and row["centre_error_max"] < 0.03, row
     else:
         assert row["centre_error_max"] < 0.02 and row["rotation_error_max_deg"] < 2.0, row
+
+
+def test_repeated_runs_of_a_set_are_one_row_with_ranges_and_a_count():
+    from experiments.capture_ladder import combine, markdown
+
+    run = {"set": "s", "photos": 20, "registered": 20, "rung": "default", "rungs_tried": 1,
+           "seconds": 5.2, "centre_error_max": 0.0189, "centre_error_mean": 0.009,
+           "rotation_error_max_deg": 0.7, "rotation_error_mean_deg": 0.3,
+           "relative_rotation_error_max_deg": 1.0}
+    worse = dict(run, centre_error_max=0.0211, seconds=6.4, centre_error_mean=0.5)
+    refused = {"set": "s", "photos": 20, "seconds": 3.0,
+               "refused": "registered 4 of 20 ... below the floor of 10"}
+    row = combine([refused, run, worse])
+    assert row["passed"] == 2 and len(row["runs"]) == 3  # refused below the floor counts
+    line = markdown([row]).splitlines()[-1]
+    assert "| 3-6 |" in line and "1.89-2.11% / 0.90%" in line and "2 of 3 runs" in line
+    assert markdown([run]).splitlines()[-1].endswith("| yes |")
+    assert "refused (below the floor)" in markdown([combine([refused])])
