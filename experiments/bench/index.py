@@ -28,6 +28,8 @@ SUPERSEDED = {
     "lego-converge-partial": "lego-converge-3840 (the same study, further on)",
     "lego-budget-15m": "lego-budget-15m-hash (the same budget with the hash field beside)",
     "lego-converge-3840": "lego-converge (the same study, to its end at 6096 s)",
+    "embedded-converge-3048": "embedded-converge (the same budget on both cores: 20424 "
+                              "steps for pool 1 where this had 13154)",
 }
 
 
