@@ -228,8 +228,8 @@ def test_harder_photo_sets_register_and_pose_close_to_the_reference(tmp_path, na
     """Photo sets made from the shared data: fern with a third of its photos (wider
     baselines; its worst camera 0.92-0.94% of the spread in repeated runs) within the
     issue's 2% and 2 degrees; lego_200's 100 training renders as a 360-degree capture,
-    whose worst camera moves with pycolmap's threads (0.67-2.11% since small photos get
-    the finer octave, 2.1-2.9% before), so it is held to its mean camera (0.25-0.30%,
+    whose worst camera moves with pycolmap's threads (0.60-2.11% since small photos get
+    the finer octave, 2.1-2.9% before), so it is held to its mean camera (0.25-0.29%,
     0.46-0.49% before) and a worst camera under 3%."""
     from experiments import capture_ladder
 
