@@ -22,7 +22,7 @@ RUN_ARGS = --flagfile=$(FLAGFILE) --method=$(METHOD) $(if $(DATA_DIR),--data_dir
 # without SCENE on the command line the benchmark picks lego_100 when ../shared has it
 BENCH_ARGS = $(if $(filter command line environment,$(origin SCENE)),--scene=$(SCENE)) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(if $(STEPS),--steps=$(STEPS)) $(if $(BUDGET),--budget=$(BUDGET)) $(if $(CONVERGE),--converge) $(if $(RUN_ROOT),--run_root=$(RUN_ROOT)) $(ARGS)
 
-POSES_ARGS = --images=$(IMAGES) $(if $(OUT),--out=$(OUT)) $(if $(FACTOR),--factor=$(FACTOR))
+POSES_ARGS = --images=$(IMAGES) $(if $(OUT),--out=$(OUT)) $(if $(FACTOR),--factor=$(FACTOR)) $(ARGS)
 
 .PHONY: help install train eval render view mesh poses benchmark benchmark-quick tensorboard test lint clean check-scene
 

@@ -1,6 +1,7 @@
 """make poses on photo sets harder than fern, made from the data beside the project.
 
-    python -m experiments.capture_ladder [--sets=fern_half,lego360,...] [--repeats=3] [--out=DIR]
+    python -m experiments.capture_ladder [--sets=fern_half,lego360,...] [--repeats=3]
+        [--threads=1] [--out=DIR]
 
 Each set is written into a temporary folder (never committed) and run through
 capture.sfm.run_sfm as make poses runs it; the recovered cameras are compared with the
@@ -9,7 +10,8 @@ spread after a similarity fitted on the centres, rotation error in degrees after
 rotation fitted on the orientations; see pose_errors). A set passes when at least 90% register
 within 2% and 2 degrees, or when it is refused with the floor's one-line error.
 
-pycolmap's threads make repeated runs of one set differ (on blurred fern the worst
+make poses runs pycolmap on one thread, which makes a run repeatable; with more
+(--threads=-1: all cores) repeated runs of one set differ (on blurred fern the worst
 camera's centre error ranged over 1.56-2.75% in 30 runs), so --repeats runs each set
 again: the table gives the range over the runs and how many passed.
 """
@@ -165,7 +167,8 @@ def relative_rotation_errors(ours: np.ndarray, ref: np.ndarray) -> np.ndarray:
                      for i in range(n) for j in range(i + 1, n)])
 
 
-def run_set(name: str, root: str, log: Callable[[str], None] = lambda s: None) -> Dict:
+def run_set(name: str, root: str, log: Callable[[str], None] = lambda s: None,
+            threads: int = 1) -> Dict:
     """Make the set under root, run make poses' SfM on it, measure; one result row."""
     from cheaper_nerf_tf.capture import sfm
     from cheaper_nerf_tf.errors import DataError
@@ -181,7 +184,7 @@ def run_set(name: str, root: str, log: Callable[[str], None] = lambda s: None) -
     t0 = time.perf_counter()
     try:
         with tempfile.TemporaryDirectory(prefix="sfm-") as work:
-            res = sfm.run_sfm(folder, log=both, work_dir=work)
+            res = sfm.run_sfm(folder, log=both, work_dir=work, threads=threads)
     except DataError as e:
         row.update(refused=str(e), seconds=time.perf_counter() - t0,
                    rungs=[line for line in lines if "rung" in line])
@@ -264,7 +267,8 @@ def main(argv) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sets", default=",".join(SETS))
     p.add_argument("--repeats", type=int, default=1,
-                   help="runs of each set (pycolmap's threads make them differ)")
+                   help="runs of each set (with more than one thread they differ)")
+    p.add_argument("--threads", type=int, default=1, help="pycolmap's (-1: all cores)")
     p.add_argument("--out", default="")
     a = p.parse_args(argv)
     rows = []
@@ -275,7 +279,7 @@ def main(argv) -> None:
                 continue
             runs = []
             for _ in range(max(1, a.repeats)):
-                runs.append(run_set(name, root, log=print))
+                runs.append(run_set(name, root, log=print, threads=a.threads))
                 print(json.dumps(runs[-1]), flush=True)
             rows.append(combine(runs))
     md = markdown(rows)

@@ -260,3 +260,27 @@ def test_repeated_runs_of_a_set_are_one_row_with_ranges_and_a_count():
     assert "| 3-6 |" in line and "1.89-2.11% / 0.90%" in line and "2 of 3 runs" in line
     assert markdown([run]).splitlines()[-1].endswith("| yes |")
     assert "refused (below the floor)" in markdown([combine([refused])])
+
+
+@pytest.mark.slow
+def test_one_thread_makes_a_run_repeatable(tmp_path):
+    """Blurred fern, whose worst camera moved over 1.56-2.75% of the spread in 30 runs on
+    all cores: on one thread (make poses' default) two runs give the same poses."""
+    from experiments import capture_ladder
+
+    if not capture_ladder.available("fern_blur"):
+        pytest.skip(f"fern is not in {capture_ladder.SHARED}")
+    folder, _ = capture_ladder.SETS["fern_blur"](str(tmp_path / "set"))
+    runs = [sfm.run_sfm(folder, log=lambda s: None, rungs=sfm.ladder.LADDER[:1])
+            for _ in range(2)]
+    assert runs[0].names == runs[1].names and len(runs[0].names) == 20
+    np.testing.assert_array_equal(runs[0].c2w, runs[1].c2w)
+    assert runs[0].focal == runs[1].focal and runs[0].num_points == runs[1].num_points
+
+
+def test_a_thread_count_of_zero_is_refused_in_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "cheaper_nerf_tf.cli.poses",
+                           f"--images={tmp_path}", "--threads=0"], capture_output=True,
+                          text=True, cwd=ROOT, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == "error: --threads=0: give a positive count, or -1 for all cores"

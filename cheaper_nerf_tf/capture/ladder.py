@@ -69,12 +69,21 @@ LADDER: Tuple[Rung, ...] = (
 )
 
 
-def options(rung: Rung, long_side: int = MAX_FEATURE_IMAGE_SIZE):
+def options(rung: Rung, long_side: int = MAX_FEATURE_IMAGE_SIZE, threads: int = 1):
     """(extraction, matching, mapping) pycolmap options of one rung, for photos whose
-    longer side is long_side pixels (the mapper's errors are in the photos' pixels)."""
+    longer side is long_side pixels (the mapper's errors are in the photos' pixels), on
+    threads threads (-1: all cores).
+
+    One thread makes a run repeatable: with several, the order in which threads finish
+    changes the verified matches and the bundle adjustments' sums, and the same photos
+    give other poses (on blurred fern the worst camera moved over 1.56-2.75% of the
+    spread in 30 runs). One thread in all three stages is needed; in any one alone,
+    runs still differ (docs/lab-notebook.md).
+    """
     import pycolmap
 
     extract = pycolmap.FeatureExtractionOptions()
+    extract.num_threads = threads
     extract.use_gpu = False
     extract.max_image_size = MAX_FEATURE_IMAGE_SIZE
     extract.sift.max_num_features = rung.max_features
@@ -88,8 +97,11 @@ def options(rung: Rung, long_side: int = MAX_FEATURE_IMAGE_SIZE):
     matching = pycolmap.FeatureMatchingOptions()
     matching.use_gpu = False
     matching.guided_matching = rung.guided
+    matching.num_threads = threads
     mapping = pycolmap.IncrementalPipelineOptions()
     mapping.random_seed = 0
+    mapping.num_threads = threads
+    mapping.mapper.num_threads = threads
     mapping.init_num_trials = rung.init_trials
     mapping.min_num_matches = rung.min_matches
     mapping.mapper.init_min_num_inliers = rung.init_inliers
