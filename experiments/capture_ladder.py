@@ -1,7 +1,6 @@
 """make poses on photo sets harder than fern, made from the data beside the project.
 
-    python -m experiments.capture_ladder [--sets=fern_half,lego360,...] [--repeats=3]
-        [--threads=1] [--out=DIR]
+    python -m experiments.capture_ladder [--sets=fern_half,lego360,...] [--seeds=5] [--out=DIR]
 
 Each set is written into a temporary folder (never committed) and run through
 capture.sfm.run_sfm as make poses runs it; the recovered cameras are compared with the
@@ -10,10 +9,11 @@ spread after a similarity fitted on the centres, rotation error in degrees after
 rotation fitted on the orientations; see pose_errors). A set passes when at least 90% register
 within 2% and 2 degrees, or when it is refused with the floor's one-line error.
 
-make poses runs pycolmap on one thread, which makes a run repeatable; with more
-(--threads=-1: all cores) repeated runs of one set differ (on blurred fern the worst
-camera's centre error ranged over 1.56-2.75% in 30 runs), so --repeats runs each set
-again: the table gives the range over the runs and how many passed.
+A run of make poses is repeatable (its random choices are seeded, seed 0 by default),
+but the seed is arbitrary, and on a hard set another draws poses of other accuracy (on
+blurred fern the worst camera's centre error ranged over 1.56-2.75% in 30 unseeded
+runs), so --seeds runs each set with seeds 0, 1, ...: the table gives seed 0's
+verdict, the range over the seeds and how many passed.
 """
 
 from __future__ import annotations
@@ -168,13 +168,13 @@ def relative_rotation_errors(ours: np.ndarray, ref: np.ndarray) -> np.ndarray:
 
 
 def run_set(name: str, root: str, log: Callable[[str], None] = lambda s: None,
-            threads: int = 1) -> Dict:
+            seed: int = 0) -> Dict:
     """Make the set under root, run make poses' SfM on it, measure; one result row."""
     from cheaper_nerf_tf.capture import sfm
     from cheaper_nerf_tf.errors import DataError
 
     folder, refs = SETS[name](os.path.join(root, name))
-    row = {"set": name, "photos": len(refs)}
+    row = {"set": name, "photos": len(refs), "seed": seed}
     lines = []
 
     def both(line):
@@ -184,7 +184,7 @@ def run_set(name: str, root: str, log: Callable[[str], None] = lambda s: None,
     t0 = time.perf_counter()
     try:
         with tempfile.TemporaryDirectory(prefix="sfm-") as work:
-            res = sfm.run_sfm(folder, log=both, work_dir=work, threads=threads)
+            res = sfm.run_sfm(folder, log=both, work_dir=work, seed=seed)
     except DataError as e:
         row.update(refused=str(e), seconds=time.perf_counter() - t0,
                    rungs=[line for line in lines if "rung" in line])
@@ -213,12 +213,11 @@ def passes(row: Dict) -> bool:
 
 
 def combine(runs: List[Dict]) -> Dict:
-    """One row from repeated runs of a set: the fields of the first run that registered
-    (of the first, when all were refused), each run's worst errors and seconds under
-    "runs", and how many of them passed."""
-    row = dict(next((r for r in runs if "refused" not in r), runs[0]))
-    keys = ("registered", "rung", "seconds", "centre_error_max", "rotation_error_max_deg",
-            "refused")
+    """One row from runs of a set with seeds 0, 1, ...: seed 0's fields (what make poses
+    gives), each run's worst errors and seconds under "runs", and how many passed."""
+    row = dict(runs[0])
+    keys = ("seed", "registered", "rung", "seconds", "centre_error_max",
+            "rotation_error_max_deg", "refused")
     row["runs"] = [{k: r[k] for k in keys if k in r} for r in runs]
     row["passed"] = sum(passes(r) for r in runs)
     return row
@@ -231,33 +230,32 @@ def _span(values, fmt: str) -> str:
 
 
 def markdown(rows) -> str:
-    """The table: one row per set; with repeated runs, the worst camera's errors, the
-    registered count and the seconds as ranges over the runs (the means and the
-    relative rotation error from the first run that was not refused)."""
+    """The table: one row per set, seed 0's registered count, rung, errors and verdict
+    (what make poses gives), then over all seeds run: the seconds, the worst camera's
+    errors as ranges and how many seeds passed."""
     lines = ["| photo set | photos | registered | rung that succeeded (tried) | seconds | "
              "centre error (max / mean, of spread) | rotation error (max / mean) | "
-             "relative rotation error (max) | within 2% and 2 deg |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "within 2% and 2 deg | over the seeds: worst centre / rotation | seeds "
+             "passing |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         runs = r.get("runs", [r])
         ok = [x for x in runs if "refused" not in x]
-        verdict = "yes" if passes(r) else "no"
-        if len(runs) > 1:
-            verdict = f"{r['passed']} of {len(runs)} runs"
         secs = _span([x["seconds"] for x in runs], "{:.0f}")
-        if not ok:
+        spread = "-" if not ok else (
+            f"{_span([100 * x['centre_error_max'] for x in ok], '{:.2f}')}% / "
+            f"{_span([x['rotation_error_max_deg'] for x in ok], '{:.2f}')} deg")
+        passing = f"{r.get('passed', int(passes(r)))} of {len(runs)}"
+        verdict = "yes" if passes(r) else "no"
+        if "refused" in r:
             lines.append(f"| {r['set']} | {r['photos']} | refused (below the floor) | - | "
-                         f"{secs} | - | - | - | {verdict} |")
+                         f"{secs} | - | - | {verdict} | {spread} | {passing} |")
             continue
-        rungs = sorted({x["rung"] for x in ok})
-        lines.append(f"| {r['set']} | {r['photos']} | "
-                     f"{_span([x['registered'] for x in ok], '{}')} | {', '.join(rungs)} "
+        lines.append(f"| {r['set']} | {r['photos']} | {r['registered']} | {r['rung']} "
                      f"({r['rungs_tried']}) | {secs} | "
-                     f"{_span([100 * x['centre_error_max'] for x in ok], '{:.2f}')}% / "
-                     f"{100 * r['centre_error_mean']:.2f}% | "
-                     f"{_span([x['rotation_error_max_deg'] for x in ok], '{:.2f}')} / "
-                     f"{r['rotation_error_mean_deg']:.2f} deg | "
-                     f"{r['relative_rotation_error_max_deg']:.2f} deg | {verdict} |")
+                     f"{100 * r['centre_error_max']:.2f}% / {100 * r['centre_error_mean']:.2f}% | "
+                     f"{r['rotation_error_max_deg']:.2f} / {r['rotation_error_mean_deg']:.2f} deg | "
+                     f"{verdict} | {spread} | {passing} |")
     return "\n".join(lines)
 
 
@@ -266,9 +264,7 @@ def main(argv) -> None:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sets", default=",".join(SETS))
-    p.add_argument("--repeats", type=int, default=1,
-                   help="runs of each set (with more than one thread they differ)")
-    p.add_argument("--threads", type=int, default=1, help="pycolmap's (-1: all cores)")
+    p.add_argument("--seeds", type=int, default=1, help="runs of each set, seeds 0, 1, ...")
     p.add_argument("--out", default="")
     a = p.parse_args(argv)
     rows = []
@@ -278,8 +274,8 @@ def main(argv) -> None:
                 print(f"{name}: its source data is not in {SHARED}; skipped")
                 continue
             runs = []
-            for _ in range(max(1, a.repeats)):
-                runs.append(run_set(name, root, log=print, threads=a.threads))
+            for seed in range(max(1, a.seeds)):
+                runs.append(run_set(name, root, log=print, seed=seed))
                 print(json.dumps(runs[-1]), flush=True)
             rows.append(combine(runs))
     md = markdown(rows)

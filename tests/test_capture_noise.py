@@ -68,11 +68,12 @@ def test_blurred_photos_read_as_noisier_than_sharp_ones(tmp_path):
                 img = img.filter(ImageFilter.GaussianBlur(3))
             img.save(folder / name)
         db = str(tmp_path / f"{kind}.db")
-        extract, matching, _ = ladder.options(ladder.LADDER[0], 504)
+        extract, matching, verify, _ = ladder.options(ladder.LADDER[0], 504)
         pycolmap.extract_features(db, str(folder), extraction_options=extract,
                                   camera_mode=pycolmap.CameraMode.SINGLE,
                                   device=pycolmap.Device.cpu)
-        pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verify,
+                                  device=pycolmap.Device.cpu)
         sigmas[kind], used = noise.keypoint_sigma(db)
         assert used > 1000
     # 0.30 and 0.70 px over all twenty photos (docs/lab-notebook.md)

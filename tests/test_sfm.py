@@ -226,10 +226,11 @@ def test_small_photos_get_a_finer_octave_above_the_default_rung():
 @pytest.mark.parametrize("name", ["lego360", "fern_every_3rd"])
 def test_harder_photo_sets_register_and_pose_close_to_the_reference(tmp_path, name):
     """Photo sets made from the shared data: fern with a third of its photos (wider
-    baselines; its worst camera 0.92-0.94% of the spread in repeated runs) within the
-    issue's 2% and 2 degrees; lego_200's 100 training renders as a 360-degree capture,
-    whose worst camera moves with pycolmap's threads (0.60-2.11% since small photos get
-    the finer octave, 2.1-2.9% before), so it is held to its mean camera (0.25-0.29%,
+    baselines; its worst camera 0.93% of the spread on one thread) within the issue's
+    2% and 2 degrees; lego_200's 100 training renders as a 360-degree capture, whose
+    worst camera is 0.78% on one thread here but moved over 0.60-2.11% with pycolmap's
+    threads (2.1-2.9% before small photos got the finer octave): another CPU's floating
+    point can draw another of those, so it is held to its mean camera (0.25-0.29%,
     0.46-0.49% before) and a worst camera under 3%."""
     from experiments import capture_ladder
 
@@ -244,43 +245,51 @@ def test_harder_photo_sets_register_and_pose_close_to_the_reference(tmp_path, na
         assert row["centre_error_max"] < 0.02 and row["rotation_error_max_deg"] < 2.0, row
 
 
-def test_repeated_runs_of_a_set_are_one_row_with_ranges_and_a_count():
+def test_runs_over_seeds_are_one_row_with_seed_0_and_the_spread():
     from experiments.capture_ladder import combine, markdown
 
-    run = {"set": "s", "photos": 20, "registered": 20, "rung": "default", "rungs_tried": 1,
-           "seconds": 5.2, "centre_error_max": 0.0189, "centre_error_mean": 0.009,
-           "rotation_error_max_deg": 0.7, "rotation_error_mean_deg": 0.3,
-           "relative_rotation_error_max_deg": 1.0}
-    worse = dict(run, centre_error_max=0.0211, seconds=6.4, centre_error_mean=0.5)
-    refused = {"set": "s", "photos": 20, "seconds": 3.0,
+    run = {"set": "s", "photos": 20, "seed": 0, "registered": 20, "rung": "default",
+           "rungs_tried": 1, "seconds": 5.2, "centre_error_max": 0.0211,
+           "centre_error_mean": 0.009, "rotation_error_max_deg": 0.7,
+           "rotation_error_mean_deg": 0.3, "relative_rotation_error_max_deg": 1.0}
+    better = dict(run, seed=1, centre_error_max=0.0189, seconds=6.4, centre_error_mean=0.5)
+    refused = {"set": "s", "photos": 20, "seed": 2, "seconds": 3.0,
                "refused": "registered 4 of 20 ... below the floor of 10"}
-    row = combine([refused, run, worse])
+    row = combine([run, better, refused])
     assert row["passed"] == 2 and len(row["runs"]) == 3  # refused below the floor counts
     line = markdown([row]).splitlines()[-1]
-    assert "| 3-6 |" in line and "1.89-2.11% / 0.90%" in line and "2 of 3 runs" in line
-    assert markdown([run]).splitlines()[-1].endswith("| yes |")
+    # seed 0's errors and verdict, then the seeds' spread and count
+    assert "| 3-6 | 2.11% / 0.90% | 0.70 / 0.30 deg | no | 1.89-2.11% / 0.70 deg | 2 of 3 |" \
+        in line
+    assert markdown([better]).splitlines()[-1].endswith("| yes | 1.89% / 0.70 deg | 1 of 1 |")
     assert "refused (below the floor)" in markdown([combine([refused])])
 
 
 @pytest.mark.slow
-def test_one_thread_makes_a_run_repeatable(tmp_path):
-    """Blurred fern, whose worst camera moved over 1.56-2.75% of the spread in 30 runs on
-    all cores: on one thread (make poses' default) two runs give the same poses."""
+def test_a_run_is_repeatable_on_any_number_of_threads_and_the_seed_draws_it(tmp_path):
+    """Blurred fern, whose worst camera moved over 1.56-2.75% of the spread in 30 runs
+    before the photos were numbered in name order and RANSAC seeded: the same poses on
+    one thread and on all cores, other poses from another seed."""
     from experiments import capture_ladder
 
     if not capture_ladder.available("fern_blur"):
         pytest.skip(f"fern is not in {capture_ladder.SHARED}")
     folder, _ = capture_ladder.SETS["fern_blur"](str(tmp_path / "set"))
-    runs = [sfm.run_sfm(folder, log=lambda s: None, rungs=sfm.ladder.LADDER[:1])
-            for _ in range(2)]
-    assert runs[0].names == runs[1].names and len(runs[0].names) == 20
-    np.testing.assert_array_equal(runs[0].c2w, runs[1].c2w)
-    assert runs[0].focal == runs[1].focal and runs[0].num_points == runs[1].num_points
+
+    def run(**kw):
+        return sfm.run_sfm(folder, log=lambda s: None, rungs=sfm.ladder.LADDER[:1], **kw)
+
+    one, every, again = run(threads=1), run(threads=-1), run(threads=-1)
+    for other in (every, again):
+        assert other.names == one.names and len(one.names) == 20
+        np.testing.assert_array_equal(other.c2w, one.c2w)
+        assert other.focal == one.focal and other.num_points == one.num_points
+    assert np.abs(run(seed=1).c2w - one.c2w).max() > 1e-3
 
 
-def test_a_thread_count_of_zero_is_refused_in_one_line(tmp_path):
+def test_a_negative_seed_is_refused_in_one_line(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "cheaper_nerf_tf.cli.poses",
-                           f"--images={tmp_path}", "--threads=0"], capture_output=True,
+                           f"--images={tmp_path}", "--seed=-1"], capture_output=True,
                           text=True, cwd=ROOT, timeout=120)
     assert proc.returncode == 2
-    assert proc.stderr.strip() == "error: --threads=0: give a positive count, or -1 for all cores"
+    assert proc.stderr.strip().startswith("error: --seed=-1: give 0 or more")

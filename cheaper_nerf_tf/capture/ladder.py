@@ -69,16 +69,18 @@ LADDER: Tuple[Rung, ...] = (
 )
 
 
-def options(rung: Rung, long_side: int = MAX_FEATURE_IMAGE_SIZE, threads: int = 1):
-    """(extraction, matching, mapping) pycolmap options of one rung, for photos whose
-    longer side is long_side pixels (the mapper's errors are in the photos' pixels), on
-    threads threads (-1: all cores).
+def options(rung: Rung, long_side: int = MAX_FEATURE_IMAGE_SIZE, seed: int = 0,
+            threads: int = -1):
+    """(extraction, matching, verification, mapping) pycolmap options of one rung, for
+    photos whose longer side is long_side pixels (the mapper's errors are in the photos'
+    pixels), with RANSAC's and the mapper's random choices drawn from seed, on threads
+    threads (-1: all cores).
 
-    One thread makes a run repeatable: with several, the order in which threads finish
-    changes the verified matches and the bundle adjustments' sums, and the same photos
-    give other poses (on blurred fern the worst camera moved over 1.56-2.75% of the
-    spread in 30 runs). One thread in all three stages is needed; in any one alone,
-    runs still differ (docs/lab-notebook.md).
+    With the seed given and the photos numbered in name order (capture/sfm.py), a run
+    is repeatable on any number of threads: COLMAP's verification draws from an
+    unseeded generator, and its extractor numbers photos as its threads finish them,
+    so the same photos gave other poses each run (on blurred fern the worst camera
+    moved over 1.56-2.75% of the spread in 30 runs; docs/lab-notebook.md).
     """
     import pycolmap
 
@@ -98,8 +100,10 @@ def options(rung: Rung, long_side: int = MAX_FEATURE_IMAGE_SIZE, threads: int = 
     matching.use_gpu = False
     matching.guided_matching = rung.guided
     matching.num_threads = threads
+    verify = pycolmap.TwoViewGeometryOptions()
+    verify.ransac.random_seed = seed
     mapping = pycolmap.IncrementalPipelineOptions()
-    mapping.random_seed = 0
+    mapping.random_seed = seed
     mapping.num_threads = threads
     mapping.mapper.num_threads = threads
     mapping.init_num_trials = rung.init_trials
@@ -110,4 +114,4 @@ def options(rung: Rung, long_side: int = MAX_FEATURE_IMAGE_SIZE, threads: int = 
     mapping.mapper.filter_max_reproj_error = max_error
     mapping.triangulation.complete_max_reproj_error = max_error
     mapping.triangulation.merge_max_reproj_error = max_error
-    return extract, matching, mapping
+    return extract, matching, verify, mapping

@@ -13,9 +13,10 @@ imgs2poses, which also takes the noisier two-view points). Photos that did not r
 are listed and left out. Until 90% register, the rungs of capture/ladder.py are tried in
 turn (denser features, then matching and mapping that tolerate weak overlap), keeping
 the best model; below a floor (half the photos, at least 8) nothing is written.
-pycolmap runs on one thread unless told otherwise, so the same photos give the same
-poses (capture/ladder.py's options say why), and each rung logs the keypoints' noise
-(capture/noise.py): blurred photos give less accurate poses.
+Every random choice is seeded and the photos are numbered in name order, so the same
+photos give the same poses on any number of threads (capture/ladder.py's options say
+why), and each rung logs the keypoints' noise (capture/noise.py): blurred photos give
+less accurate poses.
 
 Everything is built in a temporary folder beside OUT and renamed into place at the end,
 so a failure leaves nothing half-written in OUT.
@@ -103,7 +104,8 @@ def check_images(folder: str, names: Sequence[str]):
 
 
 def _reconstruct(folder: str, names: Sequence[str], work: str, rung: ladder.Rung,
-                 camera_model: str, log: Callable[[str], None], long_side: int, threads: int):
+                 camera_model: str, log: Callable[[str], None], long_side: int, seed: int,
+                 threads: int):
     """One rung: the largest reconstruction (or None) of the photos."""
     import pycolmap
 
@@ -113,16 +115,21 @@ def _reconstruct(folder: str, names: Sequence[str], work: str, rung: ladder.Rung
     sparse = os.path.join(work, "sparse")
     shutil.rmtree(sparse, ignore_errors=True)
     os.makedirs(sparse)
-    extract, matching, mapping = ladder.options(rung, long_side, threads)
+    extract, matching, verify, mapping = ladder.options(rung, long_side, seed, threads)
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
+    # the photos enter the database in name order first: the extractor's threads would
+    # otherwise number them in the order they finish
+    pycolmap.Database.open(db).close()  # creates it
+    pycolmap.import_images(db, folder, camera_mode=pycolmap.CameraMode.SINGLE,
+                           image_names=list(names), options=reader)
     pycolmap.extract_features(db, folder, image_names=list(names),
                               camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                               extraction_options=extract, device=pycolmap.Device.cpu)
-    if len(names) <= EXHAUSTIVE_MAX:
-        pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
-    else:
-        pycolmap.match_sequential(db, matching_options=matching, device=pycolmap.Device.cpu)
+    match = pycolmap.match_exhaustive if len(names) <= EXHAUSTIVE_MAX else \
+        pycolmap.match_sequential
+    match(db, matching_options=matching, verification_options=verify,
+          device=pycolmap.Device.cpu)
     sigma, used = noise.keypoint_sigma(db)
     sigma /= max(1.0, long_side / ladder.MAX_FEATURE_IMAGE_SIZE)  # in the features' pixels
     log(f"  keypoint noise {sigma:.2f} px, from {used} verified matches (fern's sharp "
@@ -156,11 +163,12 @@ def default_floor(n: int) -> int:
 def run_sfm(folder: str, *, camera_model: str = "SIMPLE_RADIAL",
             log: Callable[[str], None] = print, work_dir: Optional[str] = None,
             min_registered: int = -1, rungs: Sequence[ladder.Rung] = ladder.LADDER,
-            threads: int = 1) -> SfMResult:
+            seed: int = 0, threads: int = -1) -> SfMResult:
     """Structure from motion on the photos in folder (see the module docstring): the
     rungs of the ladder in turn until 90% register, keeping the best model; a DataError
-    when the best is below min_registered (-1: default_floor). threads: pycolmap's
-    (-1: all cores; one makes runs repeatable, see ladder.options). The result's source is
+    when the best is below min_registered (-1: default_floor). seed: RANSAC's and the
+    mapper's (the same photos and seed give the same poses on any number of threads,
+    -1: all cores; see ladder.options). The result's source is
     where the registered photos are read from: photos with an EXIF rotation are turned
     upright into work_dir (give one to keep them; a temporary one is removed)."""
     try:
@@ -185,7 +193,7 @@ def run_sfm(folder: str, *, camera_model: str = "SIMPLE_RADIAL",
             t_rung = time.perf_counter()
             try:
                 rec = _reconstruct(folder, names, work, rung, camera_model, log,
-                                   max(height, width), threads)
+                                   max(height, width), seed, threads)
             except Exception as e:  # COLMAP reports failures through several types
                 rec = None
                 attempts.append(f"{rung.name}: failed ({first_line(e)})")

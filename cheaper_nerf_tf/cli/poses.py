@@ -23,9 +23,8 @@ flags.DEFINE_enum("camera_model", "SIMPLE_RADIAL", ["SIMPLE_PINHOLE", "PINHOLE",
                   "COLMAP camera model shared by all photos.")
 flags.DEFINE_integer("min_registered", -1, "Write no scene when fewer photos register "
                      "(-1: half of them, at least 8).")
-flags.DEFINE_integer("threads", 1, "pycolmap's threads (-1: all cores). One makes a run "
-                     "repeatable: with more, the same photos give slightly different poses "
-                     "each run; faster only on many cores.")
+flags.DEFINE_integer("seed", 0, "Seed of RANSAC and the mapper: the same photos and seed "
+                     "give the same poses; another seed, another draw of them.")
 
 
 def auto_factor(width: int) -> int:
@@ -41,8 +40,9 @@ def main(argv):
     f = flags.FLAGS
     if not f.images:
         raise ConfigError("give the photo folder: make poses IMAGES=path/to/photos")
-    if f.threads == 0 or f.threads < -1:
-        raise ConfigError(f"--threads={f.threads}: give a positive count, or -1 for all cores")
+    if f.seed < 0:
+        raise ConfigError(f"--seed={f.seed}: give 0 or more (COLMAP reads a negative seed "
+                          "as unseeded, and runs would differ)")
     if f.factor < 0 or f.factor > 64:
         raise ConfigError(f"--factor={f.factor} is out of range: it must lie in [0, 64]")
     name = os.path.basename(os.path.normpath(f.images))
@@ -52,7 +52,7 @@ def main(argv):
     with tempfile.TemporaryDirectory(prefix="sfm-") as work:
         res = sfm.run_sfm(f.images, camera_model=f.camera_model, log=cli.log,
                           work_dir=work, min_registered=f.min_registered,
-                          threads=f.threads)
+                          seed=f.seed)
         factor = f.factor or auto_factor(res.width)
         # res.source: the photos as registered (turned upright where EXIF said so)
         sfm.write_llff(res, res.source, out, factor, log=cli.log)
