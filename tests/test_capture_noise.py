@@ -78,3 +78,25 @@ def test_blurred_photos_read_as_noisier_than_sharp_ones(tmp_path):
         assert used > 1000
     # 0.30 and 0.70 px over all twenty photos (docs/lab-notebook.md)
     assert 0.15 < sigmas["sharp"] < 0.45 and sigmas["blurred"] > 1.6 * sigmas["sharp"]
+
+
+def test_sharpening_keeps_names_and_sizes_and_steepens_a_blurred_edge(tmp_path):
+    from PIL import Image, ImageFilter
+
+    from cheaper_nerf_tf.capture import features
+
+    edge = np.zeros((40, 60, 3), np.uint8)
+    edge[:, 30:] = 200
+    src = tmp_path / "src"
+    src.mkdir()
+    blurred = Image.fromarray(edge).filter(ImageFilter.GaussianBlur(3))
+    blurred.save(src / "a.png")
+    blurred.save(src / "b.jpg", quality=95)
+    out = features.sharpen_photos(str(src), ["a.png", "b.jpg"], str(tmp_path / "out"), 60)
+    for name in ("a.png", "b.jpg"):
+        before = np.asarray(Image.open(src / name), np.float32)[20, :, 0]
+        after = np.asarray(Image.open(os.path.join(out, name)), np.float32)
+        assert after.shape == (40, 60, 3)
+        # the steepest step across the edge grows, and it stays where it was
+        assert np.abs(np.diff(after[20, :, 0])).max() > 1.3 * np.abs(np.diff(before)).max()
+        assert abs(np.argmax(np.diff(after[20, :, 0])) - np.argmax(np.diff(before))) <= 1

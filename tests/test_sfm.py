@@ -223,21 +223,25 @@ def test_small_photos_get_a_finer_octave_above_the_default_rung():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["lego360", "fern_every_3rd"])
+@pytest.mark.parametrize("name", ["lego360", "fern_every_3rd", "fern_blur"])
 def test_harder_photo_sets_register_and_pose_close_to_the_reference(tmp_path, name):
     """Photo sets made from the shared data: fern with a third of its photos (wider
-    baselines; its worst camera 0.93% of the spread on one thread) within the issue's
-    2% and 2 degrees; lego_200's 100 training renders as a 360-degree capture, whose
-    worst camera is 0.78% on one thread here but moved over 0.60-2.11% with pycolmap's
-    threads (2.1-2.9% before small photos got the finer octave): another CPU's floating
-    point can draw another of those, so it is held to its mean camera (0.25-0.29%,
-    0.46-0.49% before) and a worst camera under 3%."""
+    baselines; its worst camera 0.88-0.95% of the spread over five seeds) and fern
+    blurred (1.86-2.41% before its photos were sharpened for features, 0.82-1.22%
+    after) within the issue's 2% and 2 degrees; lego_200's 100 training renders as a
+    360-degree capture, whose worst camera is 0.70-0.93% over five seeds but moved over
+    0.60-2.11% in unseeded runs (2.1-2.9% before small photos got the finer octave):
+    another CPU's floating point can draw another of those, so it is held to its mean
+    camera (0.25-0.29%, 0.46-0.49% before) and a worst camera under 3%."""
     from experiments import capture_ladder
 
     if not capture_ladder.available(name):
         pytest.skip(f"{name}'s source data is not in {capture_ladder.SHARED}")
-    row = capture_ladder.run_set(name, str(tmp_path))
+    logs = []
+    row = capture_ladder.run_set(name, str(tmp_path), log=logs.append)
     assert "refused" not in row, row
+    # only the blurred set is sharpened (its keypoints read 0.70 px, the others' 0.32-0.36)
+    assert any("read as blurred" in line for line in logs) == (name == "fern_blur"), logs
     assert row["registered"] >= 0.9 * row["photos"], row
     if name == "lego360":
         assert row["centre_error_mean"] < 0.004 and row["centre_error_max"] < 0.03, row

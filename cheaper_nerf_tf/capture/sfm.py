@@ -15,8 +15,8 @@ turn (denser features, then matching and mapping that tolerate weak overlap), ke
 the best model; below a floor (half the photos, at least 8) nothing is written.
 Every random choice is seeded and the photos are numbered in name order, so the same
 photos give the same poses on any number of threads (capture/ladder.py's options say
-why), and each rung logs the keypoints' noise (capture/noise.py): blurred photos give
-less accurate poses.
+why). Each rung logs the keypoints' noise (capture/noise.py); photos that read as
+blurred have their features found again on sharpened copies (capture/features.py).
 
 Everything is built in a temporary folder beside OUT and renamed into place at the end,
 so a failure leaves nothing half-written in OUT.
@@ -33,11 +33,10 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from cheaper_nerf_tf.capture import ladder, noise
+from cheaper_nerf_tf.capture import features, ladder
 from cheaper_nerf_tf.errors import DataError, UserError, first_line
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
-EXHAUSTIVE_MAX = 100  # images; sequential matching beyond (a video-like capture)
 MIN_REGISTERED_FRACTION = 0.9
 
 
@@ -105,43 +104,36 @@ def check_images(folder: str, names: Sequence[str]):
 
 def _reconstruct(folder: str, names: Sequence[str], work: str, rung: ladder.Rung,
                  camera_model: str, log: Callable[[str], None], long_side: int, seed: int,
-                 threads: int):
-    """One rung: the largest reconstruction (or None) of the photos."""
+                 threads: int, features_from: str):
+    """One rung: (the largest reconstruction or None, the folder the features were
+    found in: features_from, or the photos sharpened when their keypoints read as
+    blurred there)."""
     import pycolmap
 
     db = os.path.join(work, "database.db")
-    if os.path.exists(db):
-        os.remove(db)
     sparse = os.path.join(work, "sparse")
     shutil.rmtree(sparse, ignore_errors=True)
     os.makedirs(sparse)
-    extract, matching, verify, mapping = ladder.options(rung, long_side, seed, threads)
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = camera_model
-    # the photos enter the database in name order first: the extractor's threads would
-    # otherwise number them in the order they finish
-    pycolmap.Database.open(db).close()  # creates it
-    pycolmap.import_images(db, folder, camera_mode=pycolmap.CameraMode.SINGLE,
-                           image_names=list(names), options=reader)
-    pycolmap.extract_features(db, folder, image_names=list(names),
-                              camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                              extraction_options=extract, device=pycolmap.Device.cpu)
-    match = pycolmap.match_exhaustive if len(names) <= EXHAUSTIVE_MAX else \
-        pycolmap.match_sequential
-    match(db, matching_options=matching, verification_options=verify,
-          device=pycolmap.Device.cpu)
-    sigma, used = noise.keypoint_sigma(db)
-    sigma /= max(1.0, long_side / ladder.MAX_FEATURE_IMAGE_SIZE)  # in the features' pixels
+    args = (rung, camera_model, long_side, seed, threads)
+    sigma, used = features.match_photos(db, features_from, names, *args)
     log(f"  keypoint noise {sigma:.2f} px, from {used} verified matches (fern's sharp "
-        "photos read 0.30-0.38; blurred, 0.7, with cameras 2-3 times further off)")
+        "photos read 0.30-0.38, blurred ones 0.7)")
+    if sigma > features.BLURRED_SIGMA_PX and features_from == folder:
+        features_from = features.sharpen_photos(folder, names, os.path.join(work, "sharpened"),
+                                                long_side)
+        sigma, used = features.match_photos(db, features_from, names, *args)
+        log(f"  the photos read as blurred (over {features.BLURRED_SIGMA_PX} px): features "
+            f"found again on them through an unsharp mask, keypoint noise {sigma:.2f} px "
+            f"from {used} matches")
+    *_, mapping = ladder.options(rung, long_side, seed, threads)
     recs = pycolmap.incremental_mapping(db, folder, sparse, options=mapping)
     if not recs:
-        return None
+        return None, features_from
     if len(recs) > 1:
         sizes = sorted((r.num_reg_images() for r in recs.values()), reverse=True)
         log(f"  pycolmap made {len(recs)} separate models ({', '.join(map(str, sizes))} "
             "photos): using the largest (they share too few matches to be joined)")
-    return max(recs.values(), key=lambda r: r.num_reg_images())
+    return max(recs.values(), key=lambda r: r.num_reg_images()), features_from
 
 
 def _pose(image) -> np.ndarray:
@@ -189,11 +181,13 @@ def run_sfm(folder: str, *, camera_model: str = "SIMPLE_RADIAL",
         folder = upright_photos(folder, names, os.path.join(work, "upright"), log)
         height, width = check_images(folder, names)
         best, best_n = None, 0
+        features_from = folder  # the sharpened photos, once they read as blurred
         for rung in rungs:
             t_rung = time.perf_counter()
             try:
-                rec = _reconstruct(folder, names, work, rung, camera_model, log,
-                                   max(height, width), seed, threads)
+                rec, features_from = _reconstruct(folder, names, work, rung, camera_model,
+                                                  log, max(height, width), seed, threads,
+                                                  features_from)
             except Exception as e:  # COLMAP reports failures through several types
                 rec = None
                 attempts.append(f"{rung.name}: failed ({first_line(e)})")
