@@ -1,7 +1,7 @@
 """How precisely a photo set's keypoints are located, read from its verified matches.
 
-make poses logs it so that a user learns before mapping that the photos are blurred or
-noisy, which costs the poses accuracy: fern's sharp photos read 0.30-0.38 px, the same
+make poses logs it before mapping, and sharpens the photos for features where it says
+they are blurred (capture/features.py): fern's sharp photos read 0.30-0.38 px, the same
 blurred (sigma 3 px) 0.7, with cameras 2-3 times further off (docs/lab-notebook.md).
 Each inlier match's Sampson distance to its pair's epipolar geometry is, to first
 order, the distance of the match from a consistent one, |N(0, sigma)| for keypoint noise

@@ -159,8 +159,8 @@ def run_sfm(folder: str, *, camera_model: str = "SIMPLE_RADIAL",
     """Structure from motion on the photos in folder (see the module docstring): the
     rungs of the ladder in turn until 90% register, keeping the best model; a DataError
     when the best is below min_registered (-1: default_floor). seed: RANSAC's and the
-    mapper's (the same photos and seed give the same poses on any number of threads,
-    -1: all cores; see ladder.options). The result's source is
+    mapper's; threads: pycolmap's (-1: all cores); the same photos and seed give the
+    same poses on any number of threads (see ladder.options). The result's source is
     where the registered photos are read from: photos with an EXIF rotation are turned
     upright into work_dir (give one to keep them; a temporary one is removed)."""
     try:
