@@ -1,7 +1,7 @@
 """A rung's features and verified matches, in a pycolmap database, and what is done
 about photos whose keypoints read as blurred.
 
-    match_photos(db, folder, names, rung, ...) -> (keypoint sigma px, matches used)
+    match_photos(db, folder, names, ..., options) -> (keypoint sigma px, matches used)
     sharpen_photos(folder, names, out, long_side) -> out
 
 Blur halves what SIFT can locate: on fern blurred with a 3-px Gaussian the keypoints'
@@ -29,17 +29,15 @@ SHARPEN_RADIUS_PX = 2.0  # of the unsharp mask, in the features' pixels
 SHARPEN_PERCENT = 300
 
 
-def match_photos(db: str, folder: str, names: Sequence[str], rung: ladder.Rung,
-                 camera_model: str, long_side: int, seed: int, threads: int
-                 ) -> Tuple[float, int]:
-    """Write into a new database db the photos' SIFT features and verified matches at
-    one rung; the keypoints' noise in the features' pixels and the matches it is read
-    from (noise.keypoint_sigma)."""
+def match_photos(db: str, folder: str, names: Sequence[str], camera_model: str,
+                 long_side: int, extract, matching, verify) -> Tuple[float, int]:
+    """Write into a new database db the photos' SIFT features and verified matches with
+    a rung's pycolmap options (ladder.options); the keypoints' noise in the features'
+    pixels and the matches it is read from (noise.keypoint_sigma)."""
     import pycolmap
 
     if os.path.exists(db):
         os.remove(db)
-    extract, matching, verify, _ = ladder.options(rung, long_side, seed, threads)
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
     # the photos enter the database in name order first: the extractor's threads would

@@ -114,7 +114,8 @@ def _reconstruct(folder: str, names: Sequence[str], work: str, rung: ladder.Rung
     sparse = os.path.join(work, "sparse")
     shutil.rmtree(sparse, ignore_errors=True)
     os.makedirs(sparse)
-    args = (rung, camera_model, long_side, seed, threads)
+    extract, matching, verify, mapping = ladder.options(rung, long_side, seed, threads)
+    args = (camera_model, long_side, extract, matching, verify)
     sigma, used = features.match_photos(db, features_from, names, *args)
     log(f"  keypoint noise {sigma:.2f} px, from {used} verified matches (fern's sharp "
         "photos read 0.30-0.38, blurred ones 0.7)")
@@ -125,7 +126,6 @@ def _reconstruct(folder: str, names: Sequence[str], work: str, rung: ladder.Rung
         log(f"  the photos read as blurred (over {features.BLURRED_SIGMA_PX} px): features "
             f"found again on them through an unsharp mask, keypoint noise {sigma:.2f} px "
             f"from {used} matches")
-    *_, mapping = ladder.options(rung, long_side, seed, threads)
     recs = pycolmap.incremental_mapping(db, folder, sparse, options=mapping)
     if not recs:
         return None, features_from
