@@ -73,14 +73,17 @@ def options(rung: Rung, long_side: int = MAX_FEATURE_IMAGE_SIZE, seed: int = 0,
             threads: int = -1):
     """(extraction, matching, verification, mapping) pycolmap options of one rung, for
     photos whose longer side is long_side pixels (the mapper's errors are in the photos'
-    pixels), with RANSAC's and the mapper's random choices drawn from seed, on threads
-    threads (-1: all cores).
+    pixels), with RANSAC's and the mapper's random choices drawn from seed, extraction
+    and matching on threads threads (-1: all cores), the mapper on one.
 
     With the seed given and the photos numbered in name order (capture/sfm.py), a run
     is repeatable on any number of threads: COLMAP's verification draws from an
     unseeded generator, and its extractor numbers photos as its threads finish them,
     so the same photos gave other poses each run (on blurred fern the worst camera
-    moved over 1.56-2.75% of the spread in 30 runs; docs/lab-notebook.md).
+    moved over 1.56-2.75% of the spread in 30 runs). The mapper's threads split its
+    larger bundle adjustments, whose sums then vary: lego's 100 renders gave 5055 and
+    5057 points in three runs on both cores, three identical runs on one, in the same
+    45-48 s (docs/lab-notebook.md).
     """
     import pycolmap
 
@@ -104,8 +107,8 @@ def options(rung: Rung, long_side: int = MAX_FEATURE_IMAGE_SIZE, seed: int = 0,
     verify.ransac.random_seed = seed
     mapping = pycolmap.IncrementalPipelineOptions()
     mapping.random_seed = seed
-    mapping.num_threads = threads
-    mapping.mapper.num_threads = threads
+    mapping.num_threads = 1
+    mapping.mapper.num_threads = 1
     mapping.init_num_trials = rung.init_trials
     mapping.min_num_matches = rung.min_matches
     mapping.mapper.init_min_num_inliers = rung.init_inliers
