@@ -25,6 +25,7 @@ PRECISIONS = ("auto", "float32", "mixed_bfloat16", "mixed_float16")
 DENSITY_ACTIVATIONS = ("relu", "softplus")
 DATASET_TYPES = ("auto", "blender", "llff", "procedural")
 STRATEGIES = ("default", "mirrored", "multi_worker")
+KERNELS = ("auto", "native", "tf")
 # how a setting decides a checkpoint's variables (the `shapes` of setting()):
 #   always     its value fixes variables or shapes
 #   presence   only whether it is > 0 does (n_importance: a fine network or none)
@@ -173,6 +174,11 @@ class RenderConfig:
                                   "0: none).", range="[-1, 100000]")
     early_stop: float = setting(1e-4, "cheaper_occ: stop rays whose transmittance is below "
                                 "this (0: off).", range="[0, 1)")
+    kernels: str = setting("auto", "The CPU's hot loops, the hash encoding and the grid "
+                           "marcher: native (C++ ops, built by make install), tf "
+                           "(TensorFlow's ops: the reference), auto (native where they "
+                           "build and no GPU is visible; cheaper_nerf_tf/native).",
+                           choices=KERNELS)
     march_segments: int = setting(0, "cheaper_occ: pieces a ray is marched in for early "
                                   "stopping (0: 4 when marching with --render_step, 1 with "
                                   "--n_samples, whose pruned rays keep ~2 points).",

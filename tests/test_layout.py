@@ -16,7 +16,7 @@ import make_checkpoint_v1 as v1  # noqa: E402
 PACKAGE = os.path.join(os.path.dirname(HERE), "cheaper_nerf_tf")
 # a module may import its own package and packages of lower layers, never a higher one:
 # the method (rendering, fields) knows nothing of data on disk, training or commands
-LAYERS = {"errors": 0, "config": 0, "progress": 0, "rendering": 1, "fields": 2, "data": 2,
+LAYERS = {"errors": 0, "config": 0, "progress": 0, "native": 0, "rendering": 1, "fields": 2, "data": 2,
           "evaluation": 3, "export": 4, "capture": 4, "training": 5, "viewer": 6, "cli": 7}
 
 

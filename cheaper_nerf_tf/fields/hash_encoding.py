@@ -18,6 +18,11 @@ concatenated: [N, 3] -> [N, L F]. Indices and interpolation weights are computed
 float32 and int64 whatever the layer's policy; only the finished features are cast to
 the compute dtype. Points outside [0, 1]^3 are clamped onto it (the field zeroes their
 density, as the occupancy grid drops them).
+
+Two implementations of the lookup, chosen by `kernel`: "tf" (below, in TensorFlow ops:
+the reference, and what XLA compiles on a GPU) and "native" (the C++ ops of
+cheaper_nerf_tf/native, 10x and more faster on a CPU; tests/test_native.py holds them equal);
+"auto" takes native where it is available.
 """
 
 from __future__ import annotations
@@ -28,6 +33,8 @@ from typing import List
 import keras
 import numpy as np
 import tensorflow as tf
+
+from cheaper_nerf_tf import native
 
 PRIMES = (1, 2654435761, 805459861)
 # the 8 corners of a cell, as offsets [8, 3]
@@ -55,10 +62,12 @@ class HashEncoding(keras.layers.Layer):
     Args:
       num_levels: L; features_per_level: F; log2_table_size: log2 T (entries per level).
       min_res, max_res: N_min and N_max.
+      kernel: "auto", "native" or "tf" (the module docstring); `kernel` holds the choice.
     """
 
     def __init__(self, num_levels: int = 16, features_per_level: int = 2,
-                 log2_table_size: int = 17, min_res: int = 16, max_res: int = 1024, **kwargs):
+                 log2_table_size: int = 17, min_res: int = 16, max_res: int = 1024,
+                 kernel: str = "auto", **kwargs):
         # the table is read and the points taken in float32 under every policy (no
         # autocast): only the finished features are cast to the compute dtype
         kwargs.setdefault("autocast", False)
@@ -70,6 +79,7 @@ class HashEncoding(keras.layers.Layer):
         self.sizes = level_sizes(self.resolutions, 2 ** self.log2_table_size)
         self.offsets = np.concatenate([[0], np.cumsum(self.sizes)[:-1]]).astype(np.int64)
         self.hashed = [(n + 1) ** 3 > 2 ** self.log2_table_size for n in self.resolutions]
+        self.kernel = native.resolve(kernel)
 
     @property
     def output_dim(self) -> int:
@@ -101,6 +111,21 @@ class HashEncoding(keras.layers.Layer):
 
     def call(self, x):
         x = tf.clip_by_value(tf.cast(x, tf.float32), 0.0, 1.0)
+        out = self.lookup(x) if self.kernel == "native" else self.lookup_tf(x)
+        return tf.cast(out, self.compute_dtype)
+
+    def lookup(self, x: tf.Tensor) -> tf.Tensor:
+        """The C++ lookup: points [N, 3] in [0, 1]^3 -> float32 features [N, L F]."""
+        return native.encode(x, self.table, self.resolutions, self.offsets, self.sizes)
+
+    def lookup_grad(self, x: tf.Tensor, d_features: tf.Tensor) -> tf.Tensor:
+        """The table's gradient [rows, F] of sum(lookup(x) * d_features [N, L F])."""
+        return native.encode_grad(x, tf.cast(d_features, tf.float32), self.resolutions,
+                                  self.offsets, self.sizes, int(self.table.shape[0]))
+
+    def lookup_tf(self, x: tf.Tensor) -> tf.Tensor:
+        """The lookup in TensorFlow ops (the reference): [N, 3] in [0, 1]^3 -> float32
+        features [N, L F]."""
         res = tf.constant(self.resolutions, tf.float32)  # [L]
         pos = x[:, None, :] * res[None, :, None]  # [N, L, 3]
         # the cell below the point; the upper face x = 1 belongs to the last cell
@@ -112,8 +137,7 @@ class HashEncoding(keras.layers.Layer):
                            + (1.0 - offset) * (1.0 - frac[:, :, None, :]), -1)  # [N, L, 8]
         values = tf.gather(self.table, self.indices(corners))  # [N, L, 8, F]
         feats = tf.reduce_sum(w[..., None] * values, 2)  # [N, L, F]
-        out = tf.reshape(feats, [-1, self.output_dim])
-        return tf.cast(out, self.compute_dtype)
+        return tf.reshape(feats, [-1, self.output_dim])
 
     def compute_output_shape(self, input_shape):
         return (input_shape[0], self.output_dim)
@@ -121,7 +145,7 @@ class HashEncoding(keras.layers.Layer):
     def get_config(self):
         return {**super().get_config(), "num_levels": self.num_levels,
                 "features_per_level": self.features, "log2_table_size": self.log2_table_size,
-                "min_res": self.min_res, "max_res": self.max_res}
+                "min_res": self.min_res, "max_res": self.max_res, "kernel": self.kernel}
 
 
 # Real spherical harmonics up to degree 4 (16 terms), orthonormal on the unit sphere; the

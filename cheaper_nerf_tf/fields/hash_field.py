@@ -22,6 +22,12 @@ custom gradient that recomputes the forward): TensorFlow's own gradient of the l
 is a sparse IndexedSlices over every corner of every level, which was 2-3x slower to
 build and made Keras's Adam take its sparse path, ten times slower than a dense update
 of the table (measured on the 2-core CPU: 160 against 6 ms a step for a 2^15 table).
+
+On a CPU the encoding runs in C++ instead (HashEncoding's kernel "native",
+cheaper_nerf_tf/native): a C++ op cannot run inside an XLA program, and beside it the
+MLPs run faster as TensorFlow's own ops (oneDNN) than under XLA (one core of the Xeon,
+16384 points: 19.7 against 24.1 ms forward and backward), so that query is plain
+TensorFlow, unpadded, and the table's gradient is the op's dense scatter-add.
 """
 
 from __future__ import annotations
@@ -73,12 +79,14 @@ class HashField(keras.Model):
         the density network to the colour network.
       pool_factor: Cheaper-NeRF's k (1: every sample is an MLP point).
       xla: run the query under XLA with padded shapes.
+      kernel: the encoding's implementation ("auto", "native", "tf": HashEncoding).
     """
 
     def __init__(self, aabb: Sequence[float] = (-1.5, -1.5, -1.5, 1.5, 1.5, 1.5),
                  num_levels: int = 16, features_per_level: int = 2, log2_table_size: int = 15,
                  min_res: int = 16, max_res: int = 512, hidden: int = 64,
-                 geo_features: int = 15, pool_factor: int = 1, xla: bool = True, **kwargs):
+                 geo_features: int = 15, pool_factor: int = 1, xla: bool = True,
+                 kernel: str = "auto", **kwargs):
         super().__init__(**kwargs)
         box = np.asarray(aabb, np.float32).reshape(2, 3)
         self.lower = tf.constant(box[0])
@@ -87,7 +95,7 @@ class HashField(keras.Model):
         self.xla = bool(xla)
         policy = self.dtype_policy
         self.encoding = HashEncoding(num_levels, features_per_level, log2_table_size, min_res,
-                                     max_res, dtype=policy, name="encoding")
+                                     max_res, kernel=kernel, dtype=policy, name="encoding")
         self.density_net = [keras.layers.Dense(hidden, activation="relu", dtype=policy,
                                                name="density_0"),
                             keras.layers.Dense(1 + geo_features, dtype=policy,
@@ -101,7 +109,7 @@ class HashField(keras.Model):
                       "features_per_level": features_per_level,
                       "log2_table_size": log2_table_size, "min_res": min_res,
                       "max_res": max_res, "hidden": hidden, "geo_features": geo_features,
-                      "pool_factor": pool_factor, "xla": xla}
+                      "pool_factor": pool_factor, "xla": xla, "kernel": self.encoding.kernel}
         spec = tf.TensorSpec([None, 3], tf.float32)
         self._jit = tf.function(self._query_dense, jit_compile=True,
                                 input_signature=[spec, spec])
@@ -135,13 +143,19 @@ class HashField(keras.Model):
         -> rgb [N, 3], sigma [N] (float32)."""
         points = tf.convert_to_tensor(points, tf.float32)
         viewdirs = tf.convert_to_tensor(viewdirs, tf.float32)
-        if self.xla:
+        if self.uses_xla:
             rgb, raw = self._bucketed(points, viewdirs)
         else:
             rgb, raw = self._query_dense(points, viewdirs)
         if noise_std > 0 and noise_seed is not None:
             raw += noise_std * tf.random.stateless_normal(tf.shape(raw), seed=noise_seed)
         return rgb, self._activate(raw, points)
+
+    @property
+    def uses_xla(self) -> bool:
+        """Whether the query runs under XLA: with xla and the TF encoding (the C++ one
+        cannot run inside an XLA program, and its MLPs run faster as TF's own ops)."""
+        return self.xla and self.encoding.kernel == "tf"
 
     def density(self, points):
         """sigma [N] at flat points [N, 3], without the colour network."""
@@ -167,7 +181,15 @@ class HashField(keras.Model):
 
     def _query_dense(self, points, viewdirs):
         """rgb [N, 3] and the density logit [N] at points [N, 3] (float32 out)."""
-        raw, geo = self._density_raw(points)
+        return self._mlp(self.encoding(self._unit(points)), viewdirs)
+
+    def _mlp(self, feats, viewdirs):
+        """rgb [N, 3] and the density logit [N] (float32) from the encoding's features
+        [N, L F] (float32 or the compute dtype) and view directions [N, 3]."""
+        h = tf.cast(feats, self.density_net[0].compute_dtype)
+        for layer in self.density_net:
+            h = layer(h)
+        raw, geo = tf.cast(h[:, 0], tf.float32), h[:, 1:]
         h = tf.concat([geo, tf.cast(spherical_harmonics(viewdirs), geo.dtype)], -1)
         for layer in self.color_net:
             h = layer(h)

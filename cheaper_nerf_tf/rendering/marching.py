@@ -25,6 +25,8 @@ from typing import Optional
 
 import tensorflow as tf
 
+from cheaper_nerf_tf import native
+
 
 @dataclasses.dataclass
 class Packed:
@@ -53,7 +55,8 @@ class Packed:
 
 
 def march(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far: tf.Tensor,
-          grid, step: float, max_per_ray: int, *, seed: Optional[tf.Tensor] = None) -> Packed:
+          grid, step: float, max_per_ray: int, *, seed: Optional[tf.Tensor] = None,
+          kernel: str = "auto") -> Packed:
     """Samples every `step` world units along each ray, kept where the grid is occupied.
 
     Ray r's interval [near_r, far_r] is cut into n_r = ceil(length / dt_r) pieces of
@@ -65,6 +68,9 @@ def march(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far: tf.Te
     Args:
       origins, directions: [R, 3]; near, far: [R] (clipped to the grid's box).
       grid: an OccupancyGrid (query(points [N, 3]) -> bool [N]).
+      kernel: "native" (the C++ op, cheaper_nerf_tf/native: one pass over the
+        candidates; its jitter is a hash of (seed, ray, candidate), not TF's random
+        numbers), "tf" (below: the reference), or "auto" (native where available).
     Returns:
       the kept samples, packed.
     """
@@ -74,6 +80,10 @@ def march(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far: tf.Te
     length = tf.maximum(far - near, 0.0)
     n = tf.cast(tf.math.ceil(length / dt), tf.int32)
     n = tf.minimum(tf.where(length > 0, tf.maximum(n, 1), 0), max_per_ray)
+    if native.resolve(kernel) == "native":
+        fields = native.march(o, d, near, far, dt, n, grid.occupied, grid.lower, grid.upper,
+                              grid.cell_size, grid.resolution, seed)
+        return Packed(*fields, num_rays=num_rays)
     ray_ids = tf.repeat(tf.range(num_rays, dtype=tf.int32), n)  # [N] candidates
     first = tf.math.cumsum(n, exclusive=True)
     i = tf.range(tf.shape(ray_ids)[0], dtype=tf.int32) - tf.gather(first, ray_ids)

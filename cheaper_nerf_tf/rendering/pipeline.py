@@ -239,8 +239,8 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
                         max_per_ray: int, use_mask: bool, mask_threshold: float = 0.0,
                         jitter_seed: Optional[tf.Tensor] = None, noise_std: float = 0.0,
                         noise_seed: Optional[tf.Tensor] = None, early_stop: float = 0.0,
-                        march_segments: int = 1, points_per_ray: int = 0
-                        ) -> Dict[str, tf.Tensor]:
+                        march_segments: int = 1, points_per_ray: int = 0,
+                        kernel: str = "auto") -> Dict[str, tf.Tensor]:
     """Render rays [R] with samples that follow the grid (marching.march), pooled by the
     field's pool factor without crossing empty gaps (marching.pool).
 
@@ -254,12 +254,14 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
     later pieces (its unevaluated points keep sigma = 0, which composites exactly as if
     they were absent). Cheaper-NeRF's density mask then drops sigma <= mask_threshold.
 
+    kernel: marching.march's ("auto", "native", "tf").
+
     Returns the STAGE_KEYS (samples: the kept samples before pooling).
     """
     k = getattr(field, "pool_factor", 1)
     num_rays = tf.shape(origins)[0]
     samples = marching.march(origins, directions, near, far, grid, step, max_per_ray,
-                           seed=jitter_seed)
+                             seed=jitter_seed, kernel=kernel)
     factor = tf.constant(k, tf.int32)
     if points_per_ray > 0:
         budget = tf.maximum(num_rays * points_per_ray, 1)
@@ -322,7 +324,7 @@ def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor]
             mask_threshold=cfg.mask_threshold, jitter_seed=jitter,
             noise_std=noise_std if seed is not None else 0.0, noise_seed=seeds[1],
             early_stop=cfg.early_stop, march_segments=cfg.segments(True),
-            points_per_ray=cfg.budget_per_ray(True))}
+            points_per_ray=cfg.budget_per_ray(True), kernel=cfg.kernels)}
     z = sampling.stratified_samples(near, far, cfg.n_samples, lindisp=cfg.lindisp, seed=jitter)
     common = dict(use_mask=cfg.use_mask, mask_threshold=cfg.mask_threshold,
                   noise_std=noise_std if seed is not None else 0.0, grid=grid,

@@ -6,6 +6,7 @@ from typing import Optional
 
 import keras
 import numpy as np
+import tensorflow as tf
 
 from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.data import Scene
@@ -24,7 +25,7 @@ def build_field(cfg: Config, stage: str, policy: str, aabb=None):
         return HashField(np.asarray(aabb).reshape(-1), m.hash_levels, m.hash_features,
                          m.hash_log2_size, m.hash_min_res, m.hash_max_res, m.hash_hidden,
                          pool_factor=cfg.render.stage_pool_factor(stage), xla=m.hash_xla,
-                         dtype=policy, name=stage).build_for(n)
+                         kernel=cfg.render.kernels, dtype=policy, name=stage).build_for(n)
     field = NeRFField(depth=m.fine_depth if fine else m.netdepth,
                       width=m.fine_width if fine else m.netwidth, skips=m.skips,
                       use_viewdirs=m.use_viewdirs, multires=m.multires,
@@ -62,13 +63,38 @@ def lr_schedule(cfg: Config) -> keras.optimizers.schedules.LearningRateSchedule:
     return keras.optimizers.schedules.ExponentialDecay(t.lrate, t.decay_steps, 0.1)
 
 
+class FusedAdam(keras.optimizers.Adam):
+    """Keras's Adam with each variable's update one fused op: TensorFlow's
+    ResourceApplyAdam, the same formula (lr_t = lr sqrt(1 - b2^t) / (1 - b1^t);
+    m += (g - m)(1 - b1); v += (g^2 - v)(1 - b2); x -= lr_t m / (sqrt(v) + eps)) in one
+    pass over the variable instead of about ten ops of as many passes. For the hash
+    table's 0.9 M entries: 4.5 ms a step on one core of the Xeon, and the step's largest
+    elementwise cost after the field. Weight decay (applied before update_step) and the
+    slots are Keras's own, so checkpoints do not change. Under a strategy with several
+    replicas, and with amsgrad, it is Keras's Adam.
+    """
+
+    def update_step(self, gradient, variable, learning_rate):
+        if self.amsgrad or tf.distribute.get_strategy().num_replicas_in_sync > 1:
+            return super().update_step(gradient, variable, learning_rate)
+        dtype = variable.dtype
+        step = tf.cast(self.iterations + 1, dtype)
+        b1, b2 = tf.cast(self.beta_1, dtype), tf.cast(self.beta_2, dtype)
+        index = self._get_variable_index(variable)
+        tf.raw_ops.ResourceApplyAdam(
+            var=variable.handle, m=self._momentums[index].handle,
+            v=self._velocities[index].handle, beta1_power=tf.pow(b1, step),
+            beta2_power=tf.pow(b2, step), lr=tf.cast(learning_rate, dtype), beta1=b1,
+            beta2=b2, epsilon=tf.cast(self.epsilon, dtype), grad=tf.cast(gradient, dtype))
+
+
 def make_optimizer(cfg: Config, variables=()) -> keras.optimizers.Optimizer:
     """Adam on lr_schedule (loss-scaled under mixed_float16); for cheaper_hash, Instant-NGP's
     settings (--hash_lrate, betas 0.9 and 0.99, eps 1e-15) with --hash_weight_decay on the
     MLP kernels only (variables: the fields' trainable variables, to exclude the rest)."""
     t = cfg.train
     if cfg.render.use_hash:
-        opt = keras.optimizers.Adam(
+        opt = FusedAdam(
             learning_rate=keras.optimizers.schedules.ExponentialDecay(
                 t.hash_lrate, t.decay_steps, 0.1),
             beta_1=0.9, beta_2=0.99, epsilon=1e-15, weight_decay=t.hash_weight_decay or None)

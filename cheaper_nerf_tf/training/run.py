@@ -18,6 +18,7 @@ import keras
 import numpy as np
 import tensorflow as tf
 
+from cheaper_nerf_tf import native
 from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.data import Scene, load_scene
 from cheaper_nerf_tf.errors import CheckpointError, ConfigError, UserError
@@ -69,6 +70,14 @@ class Run:
                 self.precision_choice += (f"; its {self.cfg.render.warmup_steps} warm-up steps "
                                           f"(nothing pruned yet) in {self.warm_policy}")
             log(self.precision_choice)
+        try:
+            kernels = native.resolve(self.cfg.render.kernels)
+        except ValueError as e:
+            raise ConfigError(f"--kernels=native: {e}; use --kernels=auto or tf") from None
+        if kernels != self.cfg.render.kernels:
+            log(f"--kernels=auto: {kernels}" + ("" if kernels == "native" else
+                                                f" ({native.why_not()})"))
+            self.cfg = self.cfg.replace(render={"kernels": kernels})
         self.run_dir = self.cfg.train.run_dir or default_run_dir(self.cfg)
         self.scene = scene if scene is not None else load_scene(self.cfg.data)
         self.strategy = devices.make_strategy(self.cfg.train.strategy)

@@ -120,7 +120,7 @@ class Trainer(Run):
         if self.policy.warm_policy is not None:
             out.append(hooks.WarmupPrecision(self.policy, self.cfg.render.warmup_steps,
                                              self._retrace))
-        if self.cfg.render.use_hash and self.cfg.model.hash_xla:
+        if getattr(self.coarse, "uses_xla", False):
             from cheaper_nerf_tf.fields.hash_field import bucket_of
 
             out.append(hooks.XlaShapes(bucket_of, self.log, self.xla_shapes))

@@ -1,0 +1,215 @@
+// Grid-following samples on the CPU: rendering/marching.py's march() as one op.
+//
+//   March(origins [R, 3], directions [R, 3], near [R], far [R], dt [R], count [R] int32,
+//         occupied [C] bool, lower [3], upper [3], cell_size [3], seed [2] int64)
+//     -> ray_ids [K] int32, t_starts [K], t_ends [K], t_points [K], points [K, 3],
+//        order [K], candidate [K] int32
+//
+// Ray r's candidates are i = 0 .. count_r - 1: [t0, t1] = [near + i dt, min(t0 + dt, far)],
+// the point at t0 + (t1 - t0) u (u = 0.5, or with attr jitter a uniform draw from a
+// counter-based hash of (seed, r, i): explicit and repeatable, but not the numbers of
+// TF's stateless_uniform), kept where it lies in an occupied cell of the box and t1 > t0.
+// The float32 operations are those of the TF path, in its order (the library is built
+// with -ffp-contract=off), so that without jitter both keep the same samples
+// (tests/test_native.py). One pass over the candidates, parallel over rays, where the TF
+// path materialises a dozen [candidates] tensors.
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <map>
+#include <utility>
+#include <vector>
+
+#include "tensorflow/core/framework/op.h"
+#include "tensorflow/core/framework/op_kernel.h"
+#include "tensorflow/core/framework/shape_inference.h"
+#include "tensorflow/core/platform/mutex.h"
+#include "tensorflow/core/util/work_sharder.h"
+
+using tensorflow::DEVICE_CPU;
+using tensorflow::OpKernel;
+using tensorflow::OpKernelConstruction;
+using tensorflow::OpKernelContext;
+using tensorflow::Tensor;
+using tensorflow::TensorShape;
+namespace shape_inference = tensorflow::shape_inference;
+
+namespace {
+
+inline uint64_t SplitMix(uint64_t x) {
+  x += 0x9E3779B97F4A7C15ull;
+  x = (x ^ (x >> 30)) * 0xBF58476D1CE4E5B9ull;
+  x = (x ^ (x >> 27)) * 0x94D049BB133111EBull;
+  return x ^ (x >> 31);
+}
+
+// A uniform float in [0, 1) from (seed, ray, candidate): 24 random bits.
+inline float Uniform(uint64_t key, int64_t ray, int64_t i) {
+  const uint64_t h = SplitMix(key ^ SplitMix((static_cast<uint64_t>(ray) << 32) ^
+                                             static_cast<uint64_t>(i)));
+  return static_cast<float>(h >> 40) * (1.0f / 16777216.0f);
+}
+
+class MarchOp : public OpKernel {
+ public:
+  explicit MarchOp(OpKernelConstruction* ctx) : OpKernel(ctx) {
+    OP_REQUIRES_OK(ctx, ctx->GetAttr("resolution", &res_));
+    OP_REQUIRES_OK(ctx, ctx->GetAttr("jitter", &jitter_));
+  }
+
+  void Compute(OpKernelContext* ctx) override {
+    const Tensor& o_t = ctx->input(0);
+    const int64_t rays = o_t.dim_size(0);
+    for (int k = 1; k < 6; ++k) {
+      OP_REQUIRES(ctx, ctx->input(k).dim_size(0) == rays,
+                  tensorflow::errors::InvalidArgument("every per-ray input needs R rows"));
+    }
+    OP_REQUIRES(ctx, ctx->input(6).NumElements() == res_ * res_ * res_,
+                tensorflow::errors::InvalidArgument("occupied must hold resolution^3 cells"));
+    const float* o = o_t.flat<float>().data();
+    const float* d = ctx->input(1).flat<float>().data();
+    const float* near = ctx->input(2).flat<float>().data();
+    const float* far = ctx->input(3).flat<float>().data();
+    const float* dt = ctx->input(4).flat<float>().data();
+    const int32_t* count = ctx->input(5).flat<int32_t>().data();
+    const bool* occ = ctx->input(6).flat<bool>().data();
+    const float* lo = ctx->input(7).flat<float>().data();
+    const float* hi = ctx->input(8).flat<float>().data();
+    const float* cell = ctx->input(9).flat<float>().data();
+    const int64_t* seed = ctx->input(10).flat<int64_t>().data();
+    const uint64_t key = SplitMix(static_cast<uint64_t>(seed[0]) * 0x100000001B3ull ^
+                                  static_cast<uint64_t>(seed[1]));
+    const int res = res_;
+    const bool jitter = jitter_;
+
+    // visit(r, fn): fn(i, t0, t1, tp, p) for every kept candidate of ray r, in order.
+    // A candidate in an empty cell skips the candidates whose whole interval lies in
+    // that cell before the ray leaves it (a dt short of the exit, far beyond round-off),
+    // so those are never evaluated; every visited candidate is computed as above, so
+    // the kept set is the same as without skipping.
+    auto visit = [&](int64_t r, auto&& fn) {
+      const float* orr = o + 3 * r;
+      const float* drr = d + 3 * r;
+      for (int32_t i = 0; i < count[r]; ++i) {
+        const float t0 = near[r] + static_cast<float>(i) * dt[r];
+        const float t1 = std::min(t0 + dt[r], far[r]);
+        if (!(t1 > t0)) continue;
+        const float u = jitter ? Uniform(key, r, i) : 0.5f;
+        const float tp = t0 + (t1 - t0) * u;
+        float p[3];
+        bool inside = true;
+        int ijk[3];
+        for (int a = 0; a < 3; ++a) {
+          p[a] = orr[a] + drr[a] * tp;
+          inside &= (p[a] >= lo[a]) & (p[a] <= hi[a]);
+          // clamped as a float first: a far-off point's cell may not fit in an int
+          const float c = std::floor((p[a] - lo[a]) / cell[a]);
+          ijk[a] = static_cast<int>(std::min(std::max(c, 0.0f), static_cast<float>(res - 1)));
+        }
+        if (!inside) continue;
+        if (occ[(static_cast<int64_t>(ijk[0]) * res + ijk[1]) * res + ijk[2]]) {
+          fn(i, t0, t1, tp, p);
+          continue;
+        }
+        double t_exit = HUGE_VAL;
+        for (int a = 0; a < 3; ++a) {
+          if (drr[a] == 0.0f) continue;
+          const double face = static_cast<double>(lo[a]) +
+                              (ijk[a] + (drr[a] > 0.0f ? 1 : 0)) * static_cast<double>(cell[a]);
+          t_exit = std::min(t_exit, (face - orr[a]) / drr[a]);
+        }
+        const double next = std::floor((t_exit - near[r]) / dt[r]) - 2.0;
+        if (next > i) i = static_cast<int32_t>(std::min<double>(next, count[r])) - 1;
+      }
+    };
+
+    // one pass: each shard (a contiguous range of rays) appends its kept samples to its
+    // own buffer; the buffers, in ray order, are then copied into the outputs
+    struct Buffer {
+      std::vector<int32_t> ray, cand;
+      std::vector<float> t0, t1, tp, p, order;
+    };
+    std::map<int64_t, Buffer> shards;  // by first ray
+    tensorflow::mutex mu;
+    auto* workers = ctx->device()->tensorflow_cpu_worker_threads();
+    tensorflow::Shard(workers->num_threads, workers->workers, rays, 4000,
+                      [&](int64_t begin, int64_t end) {
+                        Buffer b;
+                        for (int64_t r = begin; r < end; ++r) {
+                          const float n = static_cast<float>(std::max(count[r], 1));
+                          visit(r, [&](int32_t i, float t0, float t1, float tp, const float* p) {
+                            b.ray.push_back(static_cast<int32_t>(r));
+                            b.cand.push_back(i);
+                            b.t0.push_back(t0);
+                            b.t1.push_back(t1);
+                            b.tp.push_back(tp);
+                            b.p.insert(b.p.end(), p, p + 3);
+                            b.order.push_back(static_cast<float>(i) / n);
+                          });
+                        }
+                        tensorflow::mutex_lock lock(mu);
+                        shards.emplace(begin, std::move(b));
+                      });
+    int64_t total = 0;
+    std::vector<std::pair<int64_t, const Buffer*>> parts;  // (output offset, buffer)
+    for (const auto& kv : shards) {
+      parts.emplace_back(total, &kv.second);
+      total += static_cast<int64_t>(kv.second.ray.size());
+    }
+
+    Tensor* out[7];
+    for (int k = 0; k < 7; ++k) {
+      TensorShape shape = k == 4 ? TensorShape({total, 3}) : TensorShape({total});
+      OP_REQUIRES_OK(ctx, ctx->allocate_output(k, shape, &out[k]));
+    }
+    for (const auto& part : parts) {
+      const int64_t j = part.first;
+      const Buffer& b = *part.second;
+      const size_t n = b.ray.size();
+      std::copy(b.ray.begin(), b.ray.end(), out[0]->flat<int32_t>().data() + j);
+      std::copy(b.t0.begin(), b.t0.end(), out[1]->flat<float>().data() + j);
+      std::copy(b.t1.begin(), b.t1.end(), out[2]->flat<float>().data() + j);
+      std::copy(b.tp.begin(), b.tp.end(), out[3]->flat<float>().data() + j);
+      std::copy(b.p.begin(), b.p.begin() + 3 * n, out[4]->flat<float>().data() + 3 * j);
+      std::copy(b.order.begin(), b.order.end(), out[5]->flat<float>().data() + j);
+      std::copy(b.cand.begin(), b.cand.end(), out[6]->flat<int32_t>().data() + j);
+    }
+  }
+
+ private:
+  int res_ = 1;
+  bool jitter_ = false;
+};
+
+}  // namespace
+
+REGISTER_OP("March")
+    .Input("origins: float")
+    .Input("directions: float")
+    .Input("near: float")
+    .Input("far: float")
+    .Input("dt: float")
+    .Input("count: int32")
+    .Input("occupied: bool")
+    .Input("lower: float")
+    .Input("upper: float")
+    .Input("cell_size: float")
+    .Input("seed: int64")
+    .Attr("resolution: int")
+    .Attr("jitter: bool")
+    .Output("ray_ids: int32")
+    .Output("t_starts: float")
+    .Output("t_ends: float")
+    .Output("t_points: float")
+    .Output("points: float")
+    .Output("order: float")
+    .Output("candidate: int32")
+    .SetShapeFn([](shape_inference::InferenceContext* c) {
+      auto k = c->UnknownDim();
+      for (int i : {0, 1, 2, 3, 5, 6}) c->set_output(i, c->Vector(k));
+      c->set_output(4, c->Matrix(k, 3));
+      return absl::OkStatus();
+    });
+
+REGISTER_KERNEL_BUILDER(Name("March").Device(DEVICE_CPU), MarchOp);

@@ -1,0 +1,309 @@
+"""The CPU's own ceilings, and a cheaper_hash training step's parts placed against them.
+
+    python -m experiments.roofline [--data_dir=.../lego_100] [--out=experiments/results/roofline]
+
+Ceilings, measured here (no datasheet figure): random gathers of 8-byte table rows from
+tables of the sizes in use (numpy's take, a plain C loop), matmul FLOP/s at the MLPs'
+shapes (XLA, float32 and bfloat16) and of a large square matmul, and memory bandwidth
+(a 256 MiB copy). The step: a cheaper_hash run on lego_100 trained past its grid's
+warm-up, then each part timed alone on that step's own inputs (median of --repeats):
+the marcher, the encoding forward and backward (each --kernels choice), the MLPs forward
+and backward, compositing forward and backward, Adam, the grid refresh (per step), and
+the whole compiled step. Each part's "ceiling" is the time the measured ceiling allows
+for its work (gathers for the encoding, FLOPs for the MLPs, bytes for the rest).
+Writes roofline.json and roofline.md into --out, with the CPU model read from lscpu.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Callable, Dict, List
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+import numpy as np  # noqa: E402
+from absl import app, flags  # noqa: E402
+
+flags.DEFINE_string("data_dir", os.path.join(os.path.dirname(__file__), "..", "..", "shared",
+                                             "data", "nerf_synthetic", "lego_100"),
+                    "A Blender-layout scene.")
+flags.DEFINE_integer("warm", 300, "Steps trained before timing (past the grid's warm-up).")
+flags.DEFINE_integer("repeats", 30, "Timed calls per part (median).")
+flags.DEFINE_integer("batch_size", 1024, "Rays per step.")
+flags.DEFINE_list("kernels", ["tf", "native"], "Hash encodings to time (fields/native.py).")
+flags.DEFINE_string("precision", "float32", "The MLPs' policy (auto: what a run picks).")
+flags.DEFINE_list("extra", [], "Further --flag=value settings of the run.")
+flags.DEFINE_string("out", "", "Output folder (default: print only).")
+FLAGS = flags.FLAGS
+
+
+def cpu_model() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        line = next(x for x in out.splitlines() if x.startswith("Model name"))
+        return line.split(":", 1)[1].strip()
+    except (OSError, StopIteration):
+        return platform.processor() or "unknown CPU"
+
+
+def median_time(fn: Callable[[], object], repeats: int) -> float:
+    fn()  # trace / compile / warm the caches
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+# --- ceilings --------------------------------------------------------------------------------
+
+def ceilings(repeats: int) -> Dict[str, float]:
+    """This machine's gather rate (rows/s), bandwidth (bytes/s) and matmul FLOP/s."""
+    import tensorflow as tf
+
+    rng = np.random.default_rng(0)
+    out: Dict[str, float] = {}
+    n = 1 << 20
+    for log2 in (15, 19):
+        table = rng.standard_normal((1 << log2, 2)).astype(np.float32)
+        idx = rng.integers(0, 1 << log2, n)
+        dst = np.empty((n, 2), np.float32)
+        out[f"gather_rows_per_s_2^{log2}"] = n / median_time(
+            lambda t=table, i=idx, o=dst: np.take(t, i, axis=0, out=o), max(repeats // 3, 3))
+    a = np.ones(1 << 26, np.float32)  # 256 MiB
+    b = np.empty_like(a)
+    out["copy_bytes_per_s"] = 2 * a.nbytes / median_time(lambda: np.copyto(b, a), 5)
+    for dtype in ("float32", "bfloat16"):
+        x = tf.ones([2048, 2048], dtype)
+        for xla in (True, False):
+            mm = tf.function(lambda a: tf.matmul(a, a), jit_compile=xla)
+            out[f"matmul_flops_{dtype}{'_xla' if xla else ''}"] = 2 * 2048 ** 3 / median_time(
+                lambda mm=mm, x=x: mm(x).numpy(), max(repeats // 3, 3))
+    return out
+
+
+# --- the step's parts ------------------------------------------------------------------------
+
+def trained(kernel: str, root: str):
+    from cheaper_nerf_tf.cli.flags import config_from_flagfile
+    from cheaper_nerf_tf.training.trainer import Trainer
+
+    cfg = config_from_flagfile("experiments/configs/lego.flags", [
+        "--method=cheaper_hash", f"--data_dir={FLAGS.data_dir}",
+        f"--batch_size={FLAGS.batch_size}", f"--run_dir={os.path.join(root, kernel)}",
+        "--image_every=0", "--ckpt_every=0", f"--precision={FLAGS.precision}",
+        "--log_every=100000", f"--kernels={kernel}", f"--max_steps={10 ** 8}",
+        *[f"--{x.lstrip('-')}" for x in FLAGS.extra]])
+    trainer = Trainer(cfg, log=lambda s: None)
+    trainer.train(until=FLAGS.warm)
+    return trainer
+
+
+def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
+    """Seconds of each part of one step (alone, on the step's own inputs) and its work."""
+    import tensorflow as tf
+
+    from cheaper_nerf_tf.data import batching
+    from cheaper_nerf_tf.rendering import compositing, marching, occupancy
+
+    cfg, field, grid = trainer.cfg, trainer.coarse, trainer.grid
+    ctx = trainer.context
+    batch = next(iter(batching.train_dataset(trainer._batcher_for, trainer.strategy,
+                                             cfg.train.batch_size, trainer.step_value,
+                                             trainer.step_value + 1)))
+    o, d, v = batch["origins"], batch["directions"], batch["viewdirs"]
+    r = tf.shape(o)[0]
+    near, far = occupancy.clip_to_box(o, d, tf.fill([r], ctx.near), tf.fill([r], ctx.far),
+                                      ctx.aabb)
+    step = marching.step_for(cfg.render, ctx.aabb)
+    per_ray = marching.max_per_ray(ctx.aabb, step)
+    seed = tf.constant([0, 7], tf.int64)
+    def fields_of(packed):
+        return {f.name: getattr(packed, f.name) for f in dataclasses.fields(packed)}
+
+    march = tf.function(lambda: fields_of(
+        marching.march(o, d, near, far, grid, step, per_ray, seed=seed)))
+    samples = marching.Packed(**march())
+    kept = int(samples.size)
+    # the step's own pooling: while the kept samples exceed --points_per_ray per ray, a
+    # larger factor (pipeline.render_stage_packed)
+    budget = cfg.train.batch_size * cfg.render.budget_per_ray(True)
+    factor = max(1, -(-kept // budget)) if budget else 1
+    samples = marching.pool(samples, factor)
+    pts, views = samples.points, tf.gather(v, samples.ray_ids)
+    k = int(samples.size)
+    candidates = int(tf.reduce_sum(tf.minimum(tf.cast(tf.math.ceil(
+        tf.maximum(far - near, 0) / (step / tf.norm(d, axis=-1))), tf.int32), per_ray)))
+    out: Dict[str, Dict[str, float]] = {}
+    out["march"] = {"seconds": median_time(lambda: march()["points"].numpy(), repeats),
+                    "candidates": candidates, "samples": kept, "pool": factor}
+
+    enc = field.encoding
+    u = tf.clip_by_value(field._unit(pts), 0.0, 1.0)
+    g_feat = tf.random.stateless_normal([k, enc.output_dim], [1, 2])
+    if enc.kernel == "native":
+        fwd = tf.function(lambda: enc.lookup(u))
+        bwd = tf.function(lambda: enc.lookup_grad(u, g_feat))
+    else:
+        fwd = tf.function(lambda: enc.lookup_tf(u), jit_compile=True)
+
+        @tf.function(jit_compile=True)
+        def bwd():
+            with tf.GradientTape() as tape:
+                total = tf.reduce_sum(enc.lookup_tf(u) * g_feat)
+            return tf.convert_to_tensor(tape.gradient(total, enc.table))
+    out["encoding_fwd"] = {"seconds": median_time(lambda: fwd().numpy(), repeats), "points": k}
+    out["encoding_bwd"] = {"seconds": median_time(lambda: bwd().numpy(), repeats), "points": k}
+
+    feats = fwd()
+    d_rgb, d_raw = tf.ones([k, 3]), tf.ones([k])
+    mlp_variables = [w for layer in field.density_net + field.color_net
+                     for w in layer.trainable_variables]
+
+    def mlp_vjp():
+        with tf.GradientTape() as tape:
+            tape.watch(feats)
+            rgb_, raw_ = field._mlp(feats, views)
+            total = tf.reduce_sum(rgb_ * d_rgb) + tf.reduce_sum(raw_ * d_raw)
+        return tape.gradient(total, mlp_variables + [feats])[-1]
+
+    # as the step runs them: under XLA beside the TF lookup, TF's ops beside the C++ one
+    mlp_fwd = tf.function(lambda: field._mlp(feats, views)[0], jit_compile=field.uses_xla)
+    mlp_vjp = tf.function(mlp_vjp, jit_compile=field.uses_xla)
+    out["mlp_fwd"] = {"seconds": median_time(lambda: mlp_fwd().numpy(), repeats), "points": k}
+    out["mlp_fwd_bwd"] = {"seconds": median_time(lambda: mlp_vjp().numpy(), repeats),
+                          "points": k}
+
+    rgb = tf.random.stateless_uniform([k, 3], [3, 4])
+    sigma = tf.random.stateless_uniform([k], [5, 6]) * 50
+    deltas = (samples.t_ends - samples.t_starts) * tf.gather(tf.norm(d, axis=-1),
+                                                             samples.ray_ids)
+
+    @tf.function
+    def composite():
+        with tf.GradientTape() as tape:
+            tape.watch([rgb, sigma])
+            res = compositing.render_packed(rgb, sigma, samples.t_points, deltas,
+                                            samples.ray_ids, r, ctx.background)
+            total = tf.reduce_sum(res["rgb"])
+        return tape.gradient(total, [rgb, sigma])
+    out["composite_fwd_bwd"] = {"seconds": median_time(lambda: composite()[0].numpy(),
+                                                       repeats), "samples": k}
+
+    opt, variables = trainer.optimizer, trainer.trainable_variables
+    grads = [tf.random.stateless_normal(var.shape, [7, i]) * 1e-6
+             for i, var in enumerate(variables)]
+    apply = tf.function(lambda: opt.apply(grads, variables))
+    params = int(sum(np.prod(var.shape) for var in variables))
+    t_adam = median_time(lambda: (apply(), variables[0].numpy()), repeats)
+    out["adam"] = {"seconds": t_adam, "params": params}
+
+    sched = trainer.grid_schedule
+    t_grid = median_time(lambda: sched.refresh(trainer.step_value), max(repeats // 3, 3))
+    out["grid_refresh_per_step"] = {"seconds": t_grid / cfg.render.occ_update_every,
+                                    "points": sched.fraction * 2 * grid.num_cells}
+
+    step_fn = trainer._train_step
+    out["train_step"] = {"seconds": median_time(lambda: step_fn(batch)["loss"].numpy(),
+                                                repeats)}
+    return out
+
+
+# --- the table -------------------------------------------------------------------------------
+
+def place(p: Dict[str, Dict[str, float]], c: Dict[str, float], field) -> Dict[str, float]:
+    """The time each part's work takes at the measured ceiling (seconds)."""
+    enc = field.encoding
+    hashed_rows = 8 * enc.num_levels  # table rows read (or written) per point
+    gather = c["gather_rows_per_s_2^15"]
+    mlp_flops = 2 * sum(int(np.prod(w.shape)) for layer in field.density_net + field.color_net
+                        for w in layer.trainable_variables
+                        if len(w.shape) == 2)  # forward FLOPs per point
+    flops = c["matmul_flops_float32_xla"]
+    bw = c["copy_bytes_per_s"]
+    return {
+        # per candidate: its t, point, cell index and bit read, and the kept sample's
+        # seven packed fields written (about 40 bytes)
+        "march": 40 * p["march"]["candidates"] / bw,
+        "encoding_fwd": p["encoding_fwd"]["points"] * hashed_rows / gather,
+        "encoding_bwd": p["encoding_bwd"]["points"] * hashed_rows / gather,
+        "mlp_fwd": p["mlp_fwd"]["points"] * mlp_flops / flops,
+        "mlp_fwd_bwd": 3 * p["mlp_fwd_bwd"]["points"] * mlp_flops / flops,
+        # about 12 float arrays of K read or written, forward and backward
+        "composite_fwd_bwd": 12 * 8 * p["composite_fwd_bwd"]["samples"] / bw,
+        # variable, gradient, m, v read; variable, m, v written (float32)
+        "adam": 7 * 4 * p["adam"]["params"] / bw,
+    }
+
+
+def markdown(results: List[Dict], c: Dict[str, float], cmd: str, model: str) -> List[str]:
+    g = 1e9
+    lines = ["# A cheaper_hash step against this CPU's ceilings", "", "Command:", "",
+             f"    {cmd}", "", f"CPU: {model}, {os.cpu_count()} cores visible, "
+             f"TensorFlow {__import__('tensorflow').__version__}.", "",
+             "## Ceilings (measured here)", "", "| ceiling | value |", "|---|---|",
+             f"| random 8-byte row gathers, 2^15-row table | "
+             f"{c['gather_rows_per_s_2^15'] / 1e6:.0f} M rows/s |",
+             f"| random 8-byte row gathers, 2^19-row table | "
+             f"{c['gather_rows_per_s_2^19'] / 1e6:.0f} M rows/s |",
+             f"| memory bandwidth (256 MiB copy, read + write) | "
+             f"{c['copy_bytes_per_s'] / g:.1f} GB/s |",
+             *[f"| matmul 2048^3 {dt}{', XLA' if x else ' (oneDNN)'} | "
+               f"{c['matmul_flops_' + dt + ('_xla' if x else '')] / g:.0f} GFLOP/s |"
+               for dt in ("float32", "bfloat16") for x in (True, False)],
+             ""]
+    for res in results:
+        p, ceil = res["parts"], res["ceiling"]
+        step = p["train_step"]["seconds"]
+        lines += [f"## Encoding kernel `{res['kernel']}`: {res['points']} MLP points per "
+                  f"step, {res['points'] / step / 1e3:.0f}k points/s through the step", "",
+                  "| part | ms per step | share of the step | at the ceiling, ms | "
+                  "x above the ceiling | work |", "|---|---|---|---|---|---|"]
+        for name, row in p.items():
+            work = ", ".join(f"{k} {v:.0f}" for k, v in row.items() if k != "seconds")
+            at = ceil.get(name)
+            lines.append(f"| {name} | {1e3 * row['seconds']:.2f} | "
+                         f"{100 * row['seconds'] / step:.0f}% | "
+                         f"{'-' if at is None else f'{1e3 * at:.2f}'} | "
+                         f"{'-' if not at else round(row['seconds'] / at)} | "
+                         f"{work} |")
+        lines.append("")
+    return lines
+
+
+def main(argv):
+    model = cpu_model()
+    print(f"CPU: {model}", flush=True)
+    c = ceilings(FLAGS.repeats)
+    print(json.dumps(c), flush=True)
+    results = []
+    with tempfile.TemporaryDirectory(prefix="roofline-") as root:
+        for kernel in FLAGS.kernels:
+            trainer = trained(kernel, root)
+            p = parts(trainer, FLAGS.repeats)
+            points = int(p["encoding_fwd"]["points"])
+            results.append({"kernel": kernel, "points": points, "parts": p,
+                            "ceiling": place(p, c, trainer.coarse)})
+            print(json.dumps(results[-1]), flush=True)
+    cmd = "python -m experiments.roofline " + " ".join(sys.argv[1:])
+    lines = markdown(results, c, cmd, model)
+    print("\n".join(lines))
+    if FLAGS.out:
+        os.makedirs(FLAGS.out, exist_ok=True)
+        with open(os.path.join(FLAGS.out, "roofline.json"), "w") as fh:
+            json.dump({"command": cmd, "cpu": model, "ceilings": c, "results": results},
+                      fh, indent=2)
+        with open(os.path.join(FLAGS.out, "roofline.md"), "w") as fh:
+            fh.write("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    app.run(main)
