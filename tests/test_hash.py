@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
+from cheaper_nerf_tf import native
 from cheaper_nerf_tf.fields.hash_encoding import (
     PRIMES,
     HashEncoding,
@@ -208,7 +209,9 @@ def test_the_density_gradient_is_truncated_and_finite_for_huge_logits():
 
 
 @pytest.mark.slow
-def test_cheaper_hash_trains_resumes_and_renders(tiny_embedded, tmp_path):
+@pytest.mark.parametrize("kernels", ["tf", pytest.param("native", marks=pytest.mark.skipif(
+    not native.available(), reason="the C++ ops are unavailable"))])
+def test_cheaper_hash_trains_resumes_and_renders(tiny_embedded, tmp_path, kernels):
     from cheaper_nerf_tf.config import Config, DataConfig, ModelConfig, RenderConfig, TrainConfig
     from cheaper_nerf_tf.training.run import load_run
     from cheaper_nerf_tf.training.trainer import Trainer
@@ -219,7 +222,8 @@ def test_cheaper_hash_trains_resumes_and_renders(tiny_embedded, tmp_path):
                       model=ModelConfig(hash_levels=4, hash_log2_size=10, hash_max_res=64,
                                         hash_hidden=16),
                       render=RenderConfig(method="cheaper_hash", n_samples=16, chunk=128,
-                                          occ_resolution=8, hash_occ_warmup=3, occ_update_every=2),
+                                          occ_resolution=8, hash_occ_warmup=3, occ_update_every=2,
+                                          kernels=kernels),
                       train=TrainConfig(run_dir=str(tmp_path / "run"), batch_size=64,
                                         max_steps=steps, log_every=1, image_every=0,
                                         ckpt_every=0, precision="auto"))
@@ -242,6 +246,8 @@ def test_cheaper_hash_trains_resumes_and_renders(tiny_embedded, tmp_path):
     np.testing.assert_allclose(view["rgb"], again["rgb"], atol=1e-6)
     more = Trainer(cfg(8), log=logs.append)
     assert more.train()["steps_run"] == 2
-    # XLA compiled a bounded set of sizes, each logged once per trainer
+    # XLA compiled a bounded set of sizes, each logged once per trainer (the C++ lookup
+    # runs beside TF's own ops, with no XLA program)
     compiled = [line for line in logs if "XLA field compiled" in line]
-    assert trainer.xla_shapes and len(compiled) == len(trainer.xla_shapes) + len(more.xla_shapes)
+    assert bool(trainer.xla_shapes) == (kernels == "tf")
+    assert len(compiled) == len(trainer.xla_shapes) + len(more.xla_shapes)

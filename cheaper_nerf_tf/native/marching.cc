@@ -83,45 +83,87 @@ class MarchOp : public OpKernel {
     const int res = res_;
     const bool jitter = jitter_;
 
-    // visit(r, fn): fn(i, t0, t1, tp, p) for every kept candidate of ray r, in order.
-    // A candidate in an empty cell skips the candidates whose whole interval lies in
-    // that cell before the ray leaves it (a dt short of the exit, far beyond round-off),
-    // so those are never evaluated; every visited candidate is computed as above, so
-    // the kept set is the same as without skipping.
-    auto visit = [&](int64_t r, auto&& fn) {
+    // try_candidate(r, i, fn): candidate i of ray r, computed as the TF path computes
+    // it; fn(i, t0, t1, tp, p) when it is kept
+    auto try_candidate = [&](int64_t r, int32_t i, auto&& fn) {
       const float* orr = o + 3 * r;
       const float* drr = d + 3 * r;
-      for (int32_t i = 0; i < count[r]; ++i) {
-        const float t0 = near[r] + static_cast<float>(i) * dt[r];
-        const float t1 = std::min(t0 + dt[r], far[r]);
-        if (!(t1 > t0)) continue;
-        const float u = jitter ? Uniform(key, r, i) : 0.5f;
-        const float tp = t0 + (t1 - t0) * u;
-        float p[3];
-        bool inside = true;
-        int ijk[3];
-        for (int a = 0; a < 3; ++a) {
-          p[a] = orr[a] + drr[a] * tp;
-          inside &= (p[a] >= lo[a]) & (p[a] <= hi[a]);
-          // clamped as a float first: a far-off point's cell may not fit in an int
-          const float c = std::floor((p[a] - lo[a]) / cell[a]);
-          ijk[a] = static_cast<int>(std::min(std::max(c, 0.0f), static_cast<float>(res - 1)));
-        }
-        if (!inside) continue;
-        if (occ[(static_cast<int64_t>(ijk[0]) * res + ijk[1]) * res + ijk[2]]) {
-          fn(i, t0, t1, tp, p);
-          continue;
-        }
-        double t_exit = HUGE_VAL;
-        for (int a = 0; a < 3; ++a) {
-          if (drr[a] == 0.0f) continue;
-          const double face = static_cast<double>(lo[a]) +
-                              (ijk[a] + (drr[a] > 0.0f ? 1 : 0)) * static_cast<double>(cell[a]);
-          t_exit = std::min(t_exit, (face - orr[a]) / drr[a]);
-        }
-        const double next = std::floor((t_exit - near[r]) / dt[r]) - 2.0;
-        if (next > i) i = static_cast<int32_t>(std::min<double>(next, count[r])) - 1;
+      const float t0 = near[r] + static_cast<float>(i) * dt[r];
+      const float t1 = std::min(t0 + dt[r], far[r]);
+      if (!(t1 > t0)) return;
+      const float u = jitter ? Uniform(key, r, i) : 0.5f;
+      const float tp = t0 + (t1 - t0) * u;
+      float p[3];
+      bool inside = true;
+      int ijk[3];
+      for (int a = 0; a < 3; ++a) {
+        p[a] = orr[a] + drr[a] * tp;
+        inside &= (p[a] >= lo[a]) & (p[a] <= hi[a]);
+        // clamped as a float first: a far-off point's cell may not fit in an int
+        const float c = std::floor((p[a] - lo[a]) / cell[a]);
+        ijk[a] = static_cast<int>(std::min(std::max(c, 0.0f), static_cast<float>(res - 1)));
       }
+      if (inside && occ[(static_cast<int64_t>(ijk[0]) * res + ijk[1]) * res + ijk[2]])
+        fn(i, t0, t1, tp, p);
+    };
+
+    // visit(r, fn): fn(...) for every kept candidate of ray r, in order. The ray's cells
+    // are walked first (Amanatides & Woo, in double); only the candidates within a step
+    // of a run of occupied cells are tried, each exactly as above, so the kept set is the
+    // TF path's (a candidate left out lies a whole step inside empty cells, far beyond
+    // round-off), at the cost of the cells crossed instead of every candidate.
+    auto visit = [&](int64_t r, auto&& fn) {
+      const int32_t n = count[r];
+      if (n <= 0) return;
+      const float* orr = o + 3 * r;
+      const float* drr = d + 3 * r;
+      const double step = dt[r], t_first = near[r];
+      const double t_end = std::min<double>(far[r], t_first + n * step);
+      int ijk[3], dir[3];
+      double t_max[3], t_delta[3];
+      bool outside = false;
+      for (int a = 0; a < 3; ++a) {
+        const double x = orr[a] + static_cast<double>(drr[a]) * t_first;
+        outside |= x < lo[a] - 1e-3 * cell[a] || x > hi[a] + 1e-3 * cell[a];
+        const double c = std::floor((x - lo[a]) / cell[a]);
+        ijk[a] = static_cast<int>(std::min(std::max(c, 0.0), static_cast<double>(res - 1)));
+        dir[a] = drr[a] > 0.0f ? 1 : (drr[a] < 0.0f ? -1 : 0);
+        if (dir[a] == 0) {
+          t_max[a] = t_delta[a] = HUGE_VAL;
+        } else {
+          const double face = lo[a] + (ijk[a] + (dir[a] > 0 ? 1 : 0)) * static_cast<double>(cell[a]);
+          t_max[a] = (face - orr[a]) / drr[a];
+          t_delta[a] = cell[a] / std::fabs(static_cast<double>(drr[a]));
+        }
+      }
+      if (outside) {  // rays not clipped to the box: every candidate
+        for (int32_t i = 0; i < n; ++i) try_candidate(r, i, fn);
+        return;
+      }
+      int32_t next = 0;  // the first candidate not yet tried
+      auto try_span = [&](double ta, double tb) {
+        const int32_t i0 = static_cast<int32_t>(
+            std::max<double>(next, std::floor((ta - t_first) / step) - 1.0));
+        const int32_t i1 = static_cast<int32_t>(
+            std::min<double>(n - 1, std::ceil((tb - t_first) / step) + 1.0));
+        for (int32_t i = i0; i <= i1; ++i) try_candidate(r, i, fn);
+        next = std::max(next, i1 + 1);
+      };
+      double t_in = t_first, span_start = 0.0;
+      bool in_span = false;
+      while (t_in < t_end) {
+        const int a = t_max[0] < t_max[1] ? (t_max[0] < t_max[2] ? 0 : 2)
+                                           : (t_max[1] < t_max[2] ? 1 : 2);
+        const bool filled = occ[(static_cast<int64_t>(ijk[0]) * res + ijk[1]) * res + ijk[2]];
+        if (filled && !in_span) span_start = t_in;
+        if (!filled && in_span) try_span(span_start, t_in);
+        in_span = filled;
+        ijk[a] += dir[a];
+        t_in = t_max[a];
+        t_max[a] += t_delta[a];
+        if (ijk[a] < 0 || ijk[a] >= res) break;  // the ray leaves the box
+      }
+      if (in_span) try_span(span_start, t_end);
     };
 
     // one pass: each shard (a contiguous range of rays) appends its kept samples to its
