@@ -181,7 +181,8 @@ class RenderConfig:
                            choices=KERNELS)
     march_segments: int = setting(0, "cheaper_occ: pieces a ray is marched in for early "
                                   "stopping (0: 4 when marching with --render_step, 1 with "
-                                  "--n_samples, whose pruned rays keep ~2 points).",
+                                  "--n_samples, whose pruned rays keep ~2 points, and 1 for "
+                                  "cheaper_hash).",
                                   range="[0, 256]")
 
     def stage_pool_factor(self, stage: str) -> int:
@@ -224,8 +225,11 @@ class RenderConfig:
         return self.points_per_ray if self.points_per_ray >= 0 else (16 if marching else 0)
 
     def segments(self, marching: bool) -> int:
-        """--march_segments, or its default for the sampler (0)."""
-        return self.march_segments or (4 if marching else 1)
+        """--march_segments, or its default for the sampler (0): 4 when marching for the
+        NeRF MLP, 1 for the hash field (its points are cheap enough that each piece's
+        call costs more than early stopping saves: 0.047 against 0.049 s a step on
+        lego_100, one core of the Xeon, for 10% more points)."""
+        return self.march_segments or (4 if marching and not self.use_hash else 1)
 
     @property
     def clips_rays(self) -> bool:

@@ -130,7 +130,8 @@ def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
         return {f.name: getattr(packed, f.name) for f in dataclasses.fields(packed)}
 
     march = tf.function(lambda: fields_of(
-        marching.march(o, d, near, far, grid, step, per_ray, seed=seed)))
+        marching.march(o, d, near, far, grid, step, per_ray, seed=seed,
+                       kernel=cfg.render.kernels)))
     samples = marching.Packed(**march())
     kept = int(samples.size)
     # the step's own pooling: while the kept samples exceed --points_per_ray per ray, a

@@ -154,6 +154,21 @@ def test_march_keeps_the_same_samples_as_the_tf_marcher():
                      "candidate"):
             np.testing.assert_array_equal(getattr(got, name).numpy(),
                                           getattr(want, name).numpy(), err_msg=name)
+    # pooled as it marches: the groups of pool() by k, or by more where a budget of
+    # points would be exceeded
+    for k, budget in ((4, 0), (1, 2000), (2, tf.constant(500))):
+        want, kept_want, factor_want = marching.march_pooled(
+            o, d, near, far, grid, step, max_per_ray, k, budget, kernel="tf")
+        got, kept, factor = marching.march_pooled(o, d, near, far, grid, step, max_per_ray,
+                                                  k, budget, kernel="native")
+        assert int(kept) == int(kept_want) and int(factor) == int(factor_want) >= k
+        assert int(got.size) == int(want.size) < int(kept)
+        for name in ("ray_ids", "t_starts", "t_ends", "order", "candidate"):
+            np.testing.assert_array_equal(getattr(got, name).numpy(),
+                                          getattr(want, name).numpy(), err_msg=name)
+        for name in ("t_points", "points"):  # means: summed in another order
+            np.testing.assert_allclose(getattr(got, name).numpy(), getattr(want, name).numpy(),
+                                       rtol=1e-6, atol=1e-6, err_msg=name)
     # jittered: a point anywhere in its interval, repeatable for a seed, another draw
     # for another seed, and about as many kept samples as the TF marcher's jitter keeps
     full = marching.max_per_ray(box, step)

@@ -2,7 +2,7 @@
 
     encode(points [N, 3] in [0, 1]^3, table [rows, F], levels) -> features [N, L F]
     encode_grad(points [N, 3], d_features [N, L F], levels, rows) -> d_table [rows, F]
-    march(rays, bounds, dt, count, grid, seed) -> the kept samples' packed fields
+    march(rays, bounds, dt, count, grid, seed, pool, budget) -> pooled packed samples
 
 hash_encoding.cc serves fields/hash_encoding.py, marching.cc rendering/marching.py; each
 caller keeps its pure-TF path as the reference these ops are tested against
@@ -161,12 +161,14 @@ def _hash_encode_grad(op, d_features):
 # --- marching -------------------------------------------------------------------------------
 
 def march(origins, directions, near, far, dt, count, occupied, lower, upper, cell_size,
-          resolution: int, seed: Optional[tf.Tensor]):
-    """marching.march's kept candidates (its docstring), as a tuple of ray_ids [K] int32,
-    t_starts, t_ends, t_points [K], points [K, 3], order [K], candidate [K] int32.
-    dt [R] and count [R] int32 are each ray's step and candidate count; seed None puts
-    every point at its interval's middle."""
+          resolution: int, seed: Optional[tf.Tensor], pool=1, budget=0):
+    """marching.march_pooled's groups (its docstring), as a tuple of ray_ids [G] int32,
+    t_starts, t_ends, t_points [G], points [G, 3], order [G], candidate [G] int32, then
+    samples [] int32 (kept before pooling) and factor [] int32. dt [R] and count [R]
+    int32 are each ray's step and candidate count; seed None puts every point at its
+    interval's middle; pool 1 with budget 0 gives the kept samples unpooled."""
     jitter = seed is not None
     seed = tf.zeros([2], tf.int64) if seed is None else tf.cast(seed, tf.int64)
     return _ops().march(origins, directions, near, far, dt, count, occupied, lower, upper,
-                        cell_size, seed, resolution=int(resolution), jitter=jitter)
+                        cell_size, seed, tf.cast(pool, tf.int32), tf.cast(budget, tf.int32),
+                        resolution=int(resolution), jitter=jitter)

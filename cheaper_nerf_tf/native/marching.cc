@@ -1,9 +1,19 @@
-// Grid-following samples on the CPU: rendering/marching.py's march() as one op.
+// Grid-following samples on the CPU: rendering/marching.py's march() and pool() as one
+// op (march_pooled).
 //
 //   March(origins [R, 3], directions [R, 3], near [R], far [R], dt [R], count [R] int32,
-//         occupied [C] bool, lower [3], upper [3], cell_size [3], seed [2] int64)
-//     -> ray_ids [K] int32, t_starts [K], t_ends [K], t_points [K], points [K, 3],
-//        order [K], candidate [K] int32
+//         occupied [C] bool, lower [3], upper [3], cell_size [3], seed [2] int64,
+//         pool [] int32, budget [] int32)
+//     -> ray_ids [G] int32, t_starts [G], t_ends [G], t_points [G], points [G, 3],
+//        order [G], candidate [G] int32 (the pooled groups, as pool() gives them),
+//        samples [] int32 (K, the kept samples before pooling), factor [] int32
+//
+// The factor is pool, or with budget > 0 pool * max(1, ceil(K / (pool budget))), as
+// march_pooled computes it; a group is `factor` consecutive kept samples of a ray that
+// never spans an empty gap, its interval [first start, last end], its point and
+// parameter the members' means (summed in order: the TF path's segment_mean may sum in
+// another order, so those two differ from it by round-off). With factor 1 the groups
+// are the kept samples themselves.
 //
 // Ray r's candidates are i = 0 .. count_r - 1: [t0, t1] = [near + i dt, min(t0 + dt, far)],
 // the point at t0 + (t1 - t0) u (u = 0.5, or with attr jitter a uniform draw from a
@@ -166,33 +176,75 @@ class MarchOp : public OpKernel {
       if (in_span) try_span(span_start, t_end);
     };
 
-    // one pass: each shard (a contiguous range of rays) appends its kept samples to its
-    // own buffer; the buffers, in ray order, are then copied into the outputs
+    // pass 1 counts the kept samples, which fix the pool factor; pass 2 pools each
+    // ray's kept samples as it finds them, so the unpooled samples are never written.
+    // Each shard (a contiguous range of rays) fills its own buffer; the buffers, in ray
+    // order, are then copied into the outputs.
+    auto* workers = ctx->device()->tensorflow_cpu_worker_threads();
+    std::vector<int64_t> kept(rays, 0);
+    tensorflow::Shard(workers->num_threads, workers->workers, rays, 2000,
+                      [&](int64_t begin, int64_t end) {
+                        for (int64_t r = begin; r < end; ++r) {
+                          int64_t n = 0;
+                          visit(r, [&](int32_t, float, float, float, const float*) { ++n; });
+                          kept[r] = n;
+                        }
+                      });
+    int64_t samples = 0;
+    for (int64_t r = 0; r < rays; ++r) samples += kept[r];
+    // marching.march_pooled's factor: k, or k m with m = ceil(K / (k budget)) >= 1
+    const int64_t k = ctx->input(11).scalar<int32_t>()();
+    const int64_t budget = ctx->input(12).scalar<int32_t>()();
+    const int64_t factor =
+        budget > 0 ? k * std::max<int64_t>(1, (samples + k * budget - 1) / (k * budget)) : k;
+
     struct Buffer {
       std::vector<int32_t> ray, cand;
       std::vector<float> t0, t1, tp, p, order;
     };
     std::map<int64_t, Buffer> shards;  // by first ray
     tensorflow::mutex mu;
-    auto* workers = ctx->device()->tensorflow_cpu_worker_threads();
-    tensorflow::Shard(workers->num_threads, workers->workers, rays, 4000,
-                      [&](int64_t begin, int64_t end) {
-                        Buffer b;
-                        for (int64_t r = begin; r < end; ++r) {
-                          const float n = static_cast<float>(std::max(count[r], 1));
-                          visit(r, [&](int32_t i, float t0, float t1, float tp, const float* p) {
-                            b.ray.push_back(static_cast<int32_t>(r));
-                            b.cand.push_back(i);
-                            b.t0.push_back(t0);
-                            b.t1.push_back(t1);
-                            b.tp.push_back(tp);
-                            b.p.insert(b.p.end(), p, p + 3);
-                            b.order.push_back(static_cast<float>(i) / n);
-                          });
-                        }
-                        tensorflow::mutex_lock lock(mu);
-                        shards.emplace(begin, std::move(b));
-                      });
+    tensorflow::Shard(
+        workers->num_threads, workers->workers, rays, 4000, [&](int64_t begin, int64_t end) {
+          Buffer b;
+          for (int64_t r = begin; r < end; ++r) {
+            const float n = static_cast<float>(std::max(count[r], 1));
+            // a group: `members` consecutive kept samples of one run (no empty gap)
+            int32_t prev = -2;
+            int64_t run_pos = 0, members = 0;
+            float sum_tp = 0.0f, sum_p[3] = {0.0f, 0.0f, 0.0f};
+            auto close = [&]() {
+              if (members == 0) return;
+              const float m = static_cast<float>(members);
+              b.tp.push_back(sum_tp / m);
+              for (int a = 0; a < 3; ++a) b.p.push_back(sum_p[a] / m);
+              members = 0;
+            };
+            visit(r, [&](int32_t i, float t0, float t1, float tp, const float* p) {
+              if (i != prev + 1) run_pos = 0;  // a new run starts a new group
+              if (run_pos % factor == 0) {
+                close();
+                b.ray.push_back(static_cast<int32_t>(r));
+                b.cand.push_back(i);
+                b.t0.push_back(t0);
+                b.order.push_back(static_cast<float>(i) / n);
+                b.t1.push_back(t1);
+                sum_tp = tp;
+                for (int a = 0; a < 3; ++a) sum_p[a] = p[a];
+              } else {
+                b.t1.back() = std::max(b.t1.back(), t1);
+                sum_tp += tp;
+                for (int a = 0; a < 3; ++a) sum_p[a] += p[a];
+              }
+              ++members;
+              ++run_pos;
+              prev = i;
+            });
+            close();
+          }
+          tensorflow::mutex_lock lock(mu);
+          shards.emplace(begin, std::move(b));
+        });
     int64_t total = 0;
     std::vector<std::pair<int64_t, const Buffer*>> parts;  // (output offset, buffer)
     for (const auto& kv : shards) {
@@ -200,11 +252,14 @@ class MarchOp : public OpKernel {
       total += static_cast<int64_t>(kv.second.ray.size());
     }
 
-    Tensor* out[7];
-    for (int k = 0; k < 7; ++k) {
-      TensorShape shape = k == 4 ? TensorShape({total, 3}) : TensorShape({total});
-      OP_REQUIRES_OK(ctx, ctx->allocate_output(k, shape, &out[k]));
+    Tensor* out[9];
+    for (int j = 0; j < 9; ++j) {
+      TensorShape shape = j == 4 ? TensorShape({total, 3})
+                                 : (j >= 7 ? TensorShape({}) : TensorShape({total}));
+      OP_REQUIRES_OK(ctx, ctx->allocate_output(j, shape, &out[j]));
     }
+    out[7]->scalar<int32_t>()() = static_cast<int32_t>(samples);
+    out[8]->scalar<int32_t>()() = static_cast<int32_t>(factor);
     for (const auto& part : parts) {
       const int64_t j = part.first;
       const Buffer& b = *part.second;
@@ -238,6 +293,8 @@ REGISTER_OP("March")
     .Input("upper: float")
     .Input("cell_size: float")
     .Input("seed: int64")
+    .Input("pool: int32")
+    .Input("budget: int32")
     .Attr("resolution: int")
     .Attr("jitter: bool")
     .Output("ray_ids: int32")
@@ -247,10 +304,14 @@ REGISTER_OP("March")
     .Output("points: float")
     .Output("order: float")
     .Output("candidate: int32")
+    .Output("samples: int32")
+    .Output("factor: int32")
     .SetShapeFn([](shape_inference::InferenceContext* c) {
       auto k = c->UnknownDim();
       for (int i : {0, 1, 2, 3, 5, 6}) c->set_output(i, c->Vector(k));
       c->set_output(4, c->Matrix(k, 3));
+      c->set_output(7, c->Scalar());
+      c->set_output(8, c->Scalar());
       return absl::OkStatus();
     });
 

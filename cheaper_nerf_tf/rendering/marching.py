@@ -81,9 +81,8 @@ def march(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far: tf.Te
     n = tf.cast(tf.math.ceil(length / dt), tf.int32)
     n = tf.minimum(tf.where(length > 0, tf.maximum(n, 1), 0), max_per_ray)
     if native.resolve(kernel) == "native":
-        fields = native.march(o, d, near, far, dt, n, grid.occupied, grid.lower, grid.upper,
-                              grid.cell_size, grid.resolution, seed)
-        return Packed(*fields, num_rays=num_rays)
+        return march_pooled(origins, directions, near, far, grid, step, max_per_ray, 1, 0,
+                            seed=seed, kernel=kernel)[0]
     ray_ids = tf.repeat(tf.range(num_rays, dtype=tf.int32), n)  # [N] candidates
     first = tf.math.cumsum(n, exclusive=True)
     i = tf.range(tf.shape(ray_ids)[0], dtype=tf.int32) - tf.gather(first, ray_ids)
@@ -102,6 +101,37 @@ def march(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far: tf.Te
                   t_ends=tf.gather(t1, idx), t_points=tf.gather(tp, idx),
                   points=tf.gather(pts, idx), order=tf.gather(order, idx),
                   candidate=tf.gather(i, idx), num_rays=num_rays)
+
+
+def march_pooled(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far: tf.Tensor,
+                 grid, step: float, max_per_ray: int, k: int, budget, *,
+                 seed: Optional[tf.Tensor] = None, kernel: str = "auto"):
+    """march() then pool() by the factor k, or by k m where budget > 0 points would be
+    exceeded: m = max(1, ceil(K / (k budget))) for the K kept samples.
+
+    Args (besides march's): k: the field's pool factor (a Python int); budget: the most
+      pooled points wanted (an int32 scalar; 0: no bound).
+    Returns:
+      (the pooled samples (Packed), K [] int32, the factor used [] int32). The native
+      kernel pools as it marches, so the K unpooled samples are never written (for fern
+      at full size, 34 M samples a view for 3.4 M points).
+    """
+    if native.resolve(kernel) == "native":
+        o, d = tf.cast(origins, tf.float32), tf.cast(directions, tf.float32)
+        dt = step / tf.maximum(tf.norm(d, axis=-1), 1e-12)
+        length = tf.maximum(far - near, 0.0)
+        n = tf.cast(tf.math.ceil(length / dt), tf.int32)
+        n = tf.minimum(tf.where(length > 0, tf.maximum(n, 1), 0), max_per_ray)
+        *fields, size, factor = native.march(o, d, near, far, dt, n, grid.occupied,
+                                             grid.lower, grid.upper, grid.cell_size,
+                                             grid.resolution, seed, k, budget)
+        return Packed(*fields, num_rays=tf.shape(o)[0]), size, factor
+    samples = march(origins, directions, near, far, grid, step, max_per_ray, seed=seed,
+                    kernel="tf")
+    factor = tf.constant(k, tf.int32)
+    if not isinstance(budget, int) or budget > 0:
+        factor = k * tf.maximum(1, -(-samples.size // (k * budget)))  # k * ceil(.)
+    return pool(samples, factor), samples.size, factor
 
 
 def pool(samples: Packed, k) -> Packed:

@@ -260,13 +260,10 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
     """
     k = getattr(field, "pool_factor", 1)
     num_rays = tf.shape(origins)[0]
-    samples = marching.march(origins, directions, near, far, grid, step, max_per_ray,
-                             seed=jitter_seed, kernel=kernel)
-    factor = tf.constant(k, tf.int32)
-    if points_per_ray > 0:
-        budget = tf.maximum(num_rays * points_per_ray, 1)
-        factor = k * tf.maximum(1, -(-samples.size // (k * budget)))  # k * ceil(.)
-    pts = marching.pool(samples, factor)
+    budget = tf.maximum(num_rays * points_per_ray, 1) if points_per_ray > 0 else 0
+    pts, kept, factor = marching.march_pooled(origins, directions, near, far, grid, step,
+                                              max_per_ray, k, budget, seed=jitter_seed,
+                                              kernel=kernel)
     deltas = (pts.t_ends - pts.t_starts) * tf.gather(tf.norm(directions, axis=-1), pts.ray_ids)
     segments = max(1, march_segments if early_stop > 0 else 1)
     rgb, sigma, count = _query_in_segments(
@@ -282,7 +279,7 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
     out["kept"] = tf.reduce_sum(tf.cast(keep, tf.int32))
     out["points"] = count
     out["live"] = tf.math.count_nonzero(sigma > 0, dtype=tf.int32)
-    out["samples"] = samples.size
+    out["samples"] = kept
     out["pool"] = factor
     return out
 
