@@ -30,6 +30,7 @@ SUPERSEDED = {
     "lego-converge-3840": "lego-converge (the same study, to its end at 6096 s)",
     "embedded-converge-3048": "embedded-converge (the same budget on both cores: 20424 "
                               "steps for pool 1 where this had 13154)",
+    "lego-hash-profile": "roofline (the same step's parts, before and after the C++ ops)",
 }
 
 
