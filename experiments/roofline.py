@@ -248,7 +248,8 @@ def place(p: Dict[str, Dict[str, float]], c: Dict[str, float], field) -> Dict[st
 def markdown(results: List[Dict], c: Dict[str, float], cmd: str, model: str) -> List[str]:
     g = 1e9
     lines = ["# A cheaper_hash step against this CPU's ceilings", "", "Command:", "",
-             f"    {cmd}", "", f"CPU: {model}, {os.cpu_count()} cores visible, "
+             f"    {cmd}", "", f"CPU: {model}, {len(os.sched_getaffinity(0))} of "
+             f"{os.cpu_count()} cores usable by this process, "
              f"TensorFlow {__import__('tensorflow').__version__}.", "",
              "## Ceilings (measured here)", "", "| ceiling | value |", "|---|---|",
              f"| random 8-byte row gathers, 2^15-row table | "

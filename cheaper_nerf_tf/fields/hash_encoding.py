@@ -62,7 +62,8 @@ class HashEncoding(keras.layers.Layer):
     Args:
       num_levels: L; features_per_level: F; log2_table_size: log2 T (entries per level).
       min_res, max_res: N_min and N_max.
-      kernel: "auto", "native" or "tf" (the module docstring); `kernel` holds the choice.
+      kernel: "auto", "native" or "tf" (the module docstring); the attribute `kernel`
+        holds what it resolved to ("native" or "tf").
     """
 
     def __init__(self, num_levels: int = 16, features_per_level: int = 2,
@@ -79,7 +80,7 @@ class HashEncoding(keras.layers.Layer):
         self.sizes = level_sizes(self.resolutions, 2 ** self.log2_table_size)
         self.offsets = np.concatenate([[0], np.cumsum(self.sizes)[:-1]]).astype(np.int64)
         self.hashed = [(n + 1) ** 3 > 2 ** self.log2_table_size for n in self.resolutions]
-        self.kernel = native.resolve(kernel)
+        self.kernel_choice, self.kernel = kernel, native.resolve(kernel)
 
     @property
     def output_dim(self) -> int:
@@ -145,7 +146,7 @@ class HashEncoding(keras.layers.Layer):
     def get_config(self):
         return {**super().get_config(), "num_levels": self.num_levels,
                 "features_per_level": self.features, "log2_table_size": self.log2_table_size,
-                "min_res": self.min_res, "max_res": self.max_res, "kernel": self.kernel}
+                "min_res": self.min_res, "max_res": self.max_res, "kernel": self.kernel_choice}
 
 
 # Real spherical harmonics up to degree 4 (16 terms), orthonormal on the unit sphere; the

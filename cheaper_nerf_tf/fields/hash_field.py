@@ -109,7 +109,7 @@ class HashField(keras.Model):
                       "features_per_level": features_per_level,
                       "log2_table_size": log2_table_size, "min_res": min_res,
                       "max_res": max_res, "hidden": hidden, "geo_features": geo_features,
-                      "pool_factor": pool_factor, "xla": xla, "kernel": self.encoding.kernel}
+                      "pool_factor": pool_factor, "xla": xla, "kernel": kernel}
         spec = tf.TensorSpec([None, 3], tf.float32)
         self._jit = tf.function(self._query_dense, jit_compile=True,
                                 input_signature=[spec, spec])

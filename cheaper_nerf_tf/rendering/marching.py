@@ -68,21 +68,19 @@ def march(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far: tf.Te
     Args:
       origins, directions: [R, 3]; near, far: [R] (clipped to the grid's box).
       grid: an OccupancyGrid (query(points [N, 3]) -> bool [N]).
-      kernel: "native" (the C++ op, cheaper_nerf_tf/native: one pass over the
-        candidates; its jitter is a hash of (seed, ray, candidate), not TF's random
-        numbers), "tf" (below: the reference), or "auto" (native where available).
+      kernel: "native" (the C++ op, cheaper_nerf_tf/native: it walks the grid's cells and
+        tries only the candidates near occupied ones; its jitter is a hash of (seed, ray,
+        candidate), not TF's random numbers), "tf" (below: the reference), or "auto"
+        (native where available).
     Returns:
       the kept samples, packed.
     """
-    o, d = tf.cast(origins, tf.float32), tf.cast(directions, tf.float32)
-    num_rays = tf.shape(o)[0]
-    dt = step / tf.maximum(tf.norm(d, axis=-1), 1e-12)  # [R]
-    length = tf.maximum(far - near, 0.0)
-    n = tf.cast(tf.math.ceil(length / dt), tf.int32)
-    n = tf.minimum(tf.where(length > 0, tf.maximum(n, 1), 0), max_per_ray)
     if native.resolve(kernel) == "native":
         return march_pooled(origins, directions, near, far, grid, step, max_per_ray, 1, 0,
                             seed=seed, kernel=kernel)[0]
+    o, d = tf.cast(origins, tf.float32), tf.cast(directions, tf.float32)
+    num_rays = tf.shape(o)[0]
+    dt, n = _candidates(d, near, far, step, max_per_ray)
     ray_ids = tf.repeat(tf.range(num_rays, dtype=tf.int32), n)  # [N] candidates
     first = tf.math.cumsum(n, exclusive=True)
     i = tf.range(tf.shape(ray_ids)[0], dtype=tf.int32) - tf.gather(first, ray_ids)
@@ -103,6 +101,15 @@ def march(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far: tf.Te
                   candidate=tf.gather(i, idx), num_rays=num_rays)
 
 
+def _candidates(d: tf.Tensor, near: tf.Tensor, far: tf.Tensor, step: float,
+                max_per_ray: int):
+    """Each ray's parameter step dt [R] and candidate count n [R] int32 (march())."""
+    dt = step / tf.maximum(tf.norm(d, axis=-1), 1e-12)
+    length = tf.maximum(far - near, 0.0)
+    n = tf.cast(tf.math.ceil(length / dt), tf.int32)
+    return dt, tf.minimum(tf.where(length > 0, tf.maximum(n, 1), 0), max_per_ray)
+
+
 def march_pooled(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far: tf.Tensor,
                  grid, step: float, max_per_ray: int, k: int, budget, *,
                  seed: Optional[tf.Tensor] = None, kernel: str = "auto"):
@@ -118,10 +125,7 @@ def march_pooled(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far
     """
     if native.resolve(kernel) == "native":
         o, d = tf.cast(origins, tf.float32), tf.cast(directions, tf.float32)
-        dt = step / tf.maximum(tf.norm(d, axis=-1), 1e-12)
-        length = tf.maximum(far - near, 0.0)
-        n = tf.cast(tf.math.ceil(length / dt), tf.int32)
-        n = tf.minimum(tf.where(length > 0, tf.maximum(n, 1), 0), max_per_ray)
+        dt, n = _candidates(d, near, far, step, max_per_ray)
         *fields, size, factor = native.march(o, d, near, far, dt, n, grid.occupied,
                                              grid.lower, grid.upper, grid.cell_size,
                                              grid.resolution, seed, k, budget)

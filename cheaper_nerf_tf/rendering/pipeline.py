@@ -241,8 +241,8 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
                         noise_seed: Optional[tf.Tensor] = None, early_stop: float = 0.0,
                         march_segments: int = 1, points_per_ray: int = 0,
                         kernel: str = "auto") -> Dict[str, tf.Tensor]:
-    """Render rays [R] with samples that follow the grid (marching.march), pooled by the
-    field's pool factor without crossing empty gaps (marching.pool).
+    """Render rays [R] with samples that follow the grid, pooled by the field's pool
+    factor without crossing empty gaps (marching.march_pooled).
 
     points_per_ray > 0 bounds the MLP's work: when the K kept samples would give more
     than R * points_per_ray points, every ray is pooled by a larger factor k m, the
@@ -254,7 +254,7 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
     later pieces (its unevaluated points keep sigma = 0, which composites exactly as if
     they were absent). Cheaper-NeRF's density mask then drops sigma <= mask_threshold.
 
-    kernel: marching.march's ("auto", "native", "tf").
+    kernel: marching.march_pooled's ("auto", "native", "tf").
 
     Returns the STAGE_KEYS (samples: the kept samples before pooling).
     """
