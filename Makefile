@@ -21,7 +21,7 @@ STAMP := $(VENV)/.installed-$(TF_EXTRA)
 # the C++ ops (cheaper_nerf_tf/native): rebuilt when a source changes; where they cannot
 # be built, runs use TensorFlow's own ops
 NATIVE_STAMP := $(VENV)/.native-built
-NATIVE_SRC := $(wildcard cheaper_nerf_tf/native/*.cc)
+NATIVE_SRC := $(wildcard cheaper_nerf_tf/native/*.cc cheaper_nerf_tf/native/*.h)
 RUN_ARGS = --flagfile=$(FLAGFILE) --method=$(METHOD) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(ARGS)
 # without SCENE on the command line the benchmark picks lego_100 when ../shared has it
 BENCH_ARGS = $(if $(filter command line environment,$(origin SCENE)),--scene=$(SCENE)) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(if $(STEPS),--steps=$(STEPS)) $(if $(BUDGET),--budget=$(BUDGET)) $(if $(CONVERGE),--converge) $(if $(RUN_ROOT),--run_root=$(RUN_ROOT)) $(ARGS)

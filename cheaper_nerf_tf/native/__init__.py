@@ -57,7 +57,7 @@ def compile_command(out: str) -> list:
 def library_path() -> str:
     """Where the library for these sources, flags and TensorFlow lives."""
     digest = hashlib.sha1()
-    for source in SOURCES:
+    for source in SOURCES + [os.path.join(HERE, "tf_op.h")]:
         with open(source, "rb") as f:
             digest.update(f.read())
     digest.update(" ".join(compile_command("")).encode())

@@ -22,18 +22,7 @@
 #include <cstring>
 #include <vector>
 
-#include "tensorflow/core/framework/op.h"
-#include "tensorflow/core/framework/op_kernel.h"
-#include "tensorflow/core/framework/shape_inference.h"
-#include "tensorflow/core/util/work_sharder.h"
-
-using tensorflow::DEVICE_CPU;
-using tensorflow::OpKernel;
-using tensorflow::OpKernelConstruction;
-using tensorflow::OpKernelContext;
-using tensorflow::Tensor;
-using tensorflow::TensorShape;
-namespace shape_inference = tensorflow::shape_inference;
+#include "tf_op.h"
 
 namespace {
 
@@ -93,10 +82,6 @@ inline void Corners(const float* p, const Level& lv, int64_t rows[8], float w[8]
     const float wz = oz ? frac[2] : 1.0f - frac[2];
     w[c] = wx * wy * wz;
   }
-}
-
-int NumThreads(OpKernelContext* ctx) {
-  return ctx->device()->tensorflow_cpu_worker_threads()->num_threads;
 }
 
 class HashEncodeOp : public OpKernel {

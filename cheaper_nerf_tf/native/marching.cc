@@ -31,19 +31,7 @@
 #include <utility>
 #include <vector>
 
-#include "tensorflow/core/framework/op.h"
-#include "tensorflow/core/framework/op_kernel.h"
-#include "tensorflow/core/framework/shape_inference.h"
-#include "tensorflow/core/platform/mutex.h"
-#include "tensorflow/core/util/work_sharder.h"
-
-using tensorflow::DEVICE_CPU;
-using tensorflow::OpKernel;
-using tensorflow::OpKernelConstruction;
-using tensorflow::OpKernelContext;
-using tensorflow::Tensor;
-using tensorflow::TensorShape;
-namespace shape_inference = tensorflow::shape_inference;
+#include "tf_op.h"
 
 namespace {
 
@@ -182,7 +170,7 @@ class MarchOp : public OpKernel {
     // order, are then copied into the outputs.
     auto* workers = ctx->device()->tensorflow_cpu_worker_threads();
     std::vector<int64_t> kept(rays, 0);
-    tensorflow::Shard(workers->num_threads, workers->workers, rays, 2000,
+    tensorflow::Shard(NumThreads(ctx), workers->workers, rays, 2000,
                       [&](int64_t begin, int64_t end) {
                         for (int64_t r = begin; r < end; ++r) {
                           int64_t n = 0;
@@ -205,7 +193,7 @@ class MarchOp : public OpKernel {
     std::map<int64_t, Buffer> shards;  // by first ray
     tensorflow::mutex mu;
     tensorflow::Shard(
-        workers->num_threads, workers->workers, rays, 4000, [&](int64_t begin, int64_t end) {
+        NumThreads(ctx), workers->workers, rays, 4000, [&](int64_t begin, int64_t end) {
           Buffer b;
           for (int64_t r = begin; r < end; ++r) {
             const float n = static_cast<float>(std::max(count[r], 1));
