@@ -174,7 +174,12 @@ class HashField(keras.Model):
         return (points - self.lower) / self.extent
 
     def _density_raw(self, points):
-        h = self.encoding(self._unit(points))
+        return self._density_net(self.encoding(self._unit(points)))
+
+    def _density_net(self, feats):
+        """The density logit [N] (float32) and geometry features from the encoding's
+        features [N, L F]."""
+        h = feats
         for layer in self.density_net:
             h = layer(h)
         return tf.cast(h[:, 0], tf.float32), h[:, 1:]
@@ -185,11 +190,8 @@ class HashField(keras.Model):
 
     def _mlp(self, feats, viewdirs):
         """rgb [N, 3] and the density logit [N] (float32) from the encoding's features
-        [N, L F] (float32 or the compute dtype) and view directions [N, 3]."""
-        h = tf.cast(feats, self.density_net[0].compute_dtype)
-        for layer in self.density_net:
-            h = layer(h)
-        raw, geo = tf.cast(h[:, 0], tf.float32), h[:, 1:]
+        [N, L F] and view directions [N, 3]."""
+        raw, geo = self._density_net(feats)
         h = tf.concat([geo, tf.cast(spherical_harmonics(viewdirs), geo.dtype)], -1)
         for layer in self.color_net:
             h = layer(h)

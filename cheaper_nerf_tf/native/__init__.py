@@ -29,6 +29,8 @@ from typing import Optional, Sequence
 
 import tensorflow as tf
 
+from cheaper_nerf_tf.config import KERNELS
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 SOURCES = [os.path.join(HERE, name) for name in ("hash_encoding.cc", "marching.cc")]
 PREFIX = "_cpu_ops-"
@@ -122,8 +124,8 @@ def why_not() -> Optional[str]:
 def resolve(choice: str) -> str:
     """"native" or "tf" for a --kernels choice: auto is native where available; native
     where it is not raises ValueError saying why."""
-    if choice not in ("auto", "native", "tf"):
-        raise ValueError(f"kernels={choice!r} is not one of auto, native, tf")
+    if choice not in KERNELS:
+        raise ValueError(f"kernels={choice!r} is not one of {', '.join(KERNELS)}")
     if choice == "auto":
         return "native" if available() else "tf"
     if choice == "native" and not available():
