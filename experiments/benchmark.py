@@ -36,6 +36,7 @@ from experiments.bench import curves, report_budget, report_steps, steps  # noqa
 from experiments.bench.configs import (  # noqa: E402
     BUDGET_METHODS,
     CONVERGE_METHODS,
+    HIERARCHICAL,
     METHODS,
     ROOT,
     STEP_METHODS,
@@ -73,6 +74,12 @@ flags.DEFINE_bool("converge", False, "The convergence study: pool 1 (vanilla_occ
                   "converge or --budget (default 90m) runs out; every 8th test view; "
                   "evaluations at 60 s x 2^(k/3) once a run's grid prunes, so a larger "
                   "--budget later resumes and extends the same study. Writes experiments/results/<scene>-converge.")
+flags.DEFINE_bool("hierarchical", False, "The hierarchical study: NeRF's two passes (64 + 128 "
+                  "samples) pooled on neither, both, the coarse or the fine pass, and the "
+                  "equal-cost controls (experiments/bench/configs.py HIERARCHICAL), --steps "
+                  "each in rounds of --eval_every, resumable in --run_root (default "
+                  "runs/benchmark/<scene>-hierarchical); the final states scored on every "
+                  "--final_stride-th test view. Writes experiments/results/<scene>-hierarchical.")
 flags.DEFINE_list("methods", [], "Runs to compare (default: " + ", ".join(STEP_METHODS) +
                   " in steps mode; "
                   + ", ".join(BUDGET_METHODS) + " in budget mode).")
@@ -108,6 +115,8 @@ def settings() -> Settings:
         raise_user("give the budget once: --budget or --budget_seconds")
     seconds = (budget_mode.parse_budget(FLAGS.budget) if FLAGS.budget
                else FLAGS.budget_seconds)
+    if FLAGS.hierarchical and (seconds or FLAGS.converge):
+        raise_user("--hierarchical is a step-count study: leave out --budget and --converge")
     if FLAGS.converge and not seconds:
         seconds = budget_mode.parse_budget(CONVERGE_BUDGET)
     if seconds < 0 or not np.isfinite(seconds):
@@ -116,7 +125,8 @@ def settings() -> Settings:
                     eval_every=FLAGS.eval_every, eval_images=FLAGS.eval_images,
                     quick=FLAGS.quick, seed=FLAGS.seed, precision=FLAGS.precision,
                     extra=tuple(FLAGS.extra), budget_seconds=seconds,
-                    variants=tuple(parse_variant(v) for v in FLAGS.variant),
+                    variants=(HIERARCHICAL if FLAGS.hierarchical else ()) + tuple(
+                        parse_variant(v) for v in FLAGS.variant),
                     eval_ratio=CONVERGE_RATIO if FLAGS.converge else 0.0,
                     eval_stride=FLAGS.eval_stride or (8 if FLAGS.converge else 0),
                     final_stride=0 if FLAGS.converge or FLAGS.quick else FLAGS.final_stride,
@@ -210,16 +220,29 @@ def report_head(s: Settings, cmp, command: str) -> dict:
                        "image_size": list(cmp["target"].shape[:2]), "runs": cmp["config"]}}
 
 
+def by_method_ratios(runs, methods) -> dict:
+    base = "h_vanilla" if FLAGS.hierarchical else "vanilla"
+    return {m: q for m in methods if m != base for q in [steps.ratios(runs, m, base)] if q}
+
+
 def run_steps(s: Settings, methods, out_dir: str, command: str) -> dict:
-    with tempfile.TemporaryDirectory() as run_root:
-        cmp = steps.compare(s, run_root, methods, log)
+    if FLAGS.run_root or FLAGS.hierarchical:  # resumable: the runs outlive the process
+        run_root = FLAGS.run_root or budget_mode.run_root_default(ROOT, out_dir)
+        if FLAGS.fresh:
+            budget_mode.move_aside(run_root, log)
+        os.makedirs(run_root, exist_ok=True)
+        cmp = steps.compare(s, run_root, methods, log, resumable=True)
+    else:
+        with tempfile.TemporaryDirectory() as run_root:
+            cmp = steps.compare(s, run_root, methods, log)
     for run in cmp["runs"]:
         run["peak_memory_mb"] = measure_memory(run["method"])
     report = report_head(s, cmp, command)
     report.update(runs=cmp["runs"], ratios=steps.ratios(cmp["runs"]),
-                  ratios_by_method={m: q for m in methods if m != "vanilla"
-                                    for q in [steps.ratios(cmp["runs"], m)] if q})
-    if FLAGS.render_study:
+                  ratios_by_method=by_method_ratios(cmp["runs"], methods))
+    if FLAGS.hierarchical:
+        report_steps.write_progression(out_dir, cmp, ("h_vanilla", "h_cheaper"))
+    if FLAGS.render_study and not FLAGS.hierarchical:
         from experiments.bench.render_study import render_study
 
         report["render_study"] = render_study(s.quick, log)
@@ -238,8 +261,7 @@ def run_budget(s: Settings, methods, out_dir: str, command: str) -> dict:
     report["config"].update(eval_times=cmp["eval_times"], run_root=run_root,
                             converge_db=FLAGS.converge_db)
     report.update(runs=cmp["runs"], ratios=steps.ratios(cmp["runs"]),
-                  ratios_by_method={m: q for m in methods if m != "vanilla"
-                                    for q in [steps.ratios(cmp["runs"], m)] if q})
+                  ratios_by_method=by_method_ratios(cmp["runs"], methods))
     levels = [float(x) for x in FLAGS.psnr_levels]
     # an open-ended schedule trains to its first evaluation at or past the budget
     budget = cmp["eval_times"][-1] if s.eval_ratio > 0 else s.budget_seconds
@@ -263,7 +285,7 @@ def main(argv):
     try:
         s = settings()
         labels = [label for label, _, _ in s.variants]
-        default = CONVERGE_METHODS if FLAGS.converge else (
+        default = () if FLAGS.hierarchical else CONVERGE_METHODS if FLAGS.converge else (
             BUDGET_METHODS if s.budget else STEP_METHODS)
         methods = list(FLAGS.methods) or list(default) + labels
         unknown = set(methods) - set(METHODS) - set(labels)
@@ -271,7 +293,8 @@ def main(argv):
             raise_user(f"unknown --methods {sorted(unknown)}: use {', '.join(METHODS)} or a "
                        "--variant's label")
         suffix = ("" if FLAGS.precision == "float32" else f"-{FLAGS.precision}") + (
-            "-converge" if FLAGS.converge else "-budget" if s.budget else "")
+            "-converge" if FLAGS.converge else "-budget" if s.budget else
+            "-hierarchical" if FLAGS.hierarchical else "")
         out_dir = FLAGS.out_dir or os.path.join(
             ROOT, "runs" if s.quick else "experiments",
             f"benchmark-quick{suffix}" if s.quick else os.path.join("results", s.scene + suffix))

@@ -41,7 +41,7 @@ def test_benchmark_quick_writes_results_with_the_schema(tmp_path):
     assert 0 < o["occupied_fraction"] <= 1 and v["occupied_fraction"] is None
     assert set(report["ratios_by_method"]) == {"cheaper", "vanilla_equal_cost", "cheaper_occ"}
     assert report["ratios_by_method"]["cheaper"] == report["ratios"]
-    assert set(report["ratios"]) == {"seconds_per_step", "train_seconds", "psnr_delta_db",
+    assert set(report["ratios"]) == {"baseline", "seconds_per_step", "train_seconds", "psnr_delta_db",
                                      "seconds_to_vanilla_final_psnr"}
     assert report["ratios"]["psnr_delta_db"] == pytest.approx(
         c["final"]["psnr"] - v["final"]["psnr"])

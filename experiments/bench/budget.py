@@ -85,6 +85,12 @@ def has_converged(curve: List[Dict], converge_db: float, min_points: int = 4) ->
     return flat(curve) and flat(curve[:-1])
 
 
+def new_run(method: str) -> Dict:
+    """A run's record in progress.json before its first round."""
+    return {"method": method, "step": 0, "train_seconds": 0.0, "seconds_estimated": 0.0,
+            "curve": [], "eval_rounds": [], "done": [], "rounds": [], "stop": None}
+
+
 class Progress:
     """run_root/progress.json: the settings it belongs to and each run's state."""
 
@@ -110,12 +116,18 @@ class Progress:
             log(f"resuming the benchmark in {run_root}: " + ", ".join(
                 f"{m} at {r['train_seconds']:.0f} s" for m, r in self.runs.items()))
         for m in methods:
-            self.runs.setdefault(m, {"method": m, "step": 0, "train_seconds": 0.0,
-                                     "seconds_estimated": 0.0, "curve": [], "eval_rounds": [],
-                                     "done": [],
-                                     "rounds": [], "stop": None})
+            self.runs.setdefault(m, new_run(m))
+
+    @classmethod
+    def in_memory(cls, settings: Dict, methods: List[str]) -> "Progress":
+        """Progress that is never written (a run root that does not outlive the process)."""
+        p = cls.__new__(cls)
+        p.path, p.settings, p.runs = None, settings, {m: new_run(m) for m in methods}
+        return p
 
     def save(self) -> None:
+        if self.path is None:
+            return
         tmp = self.path + ".tmp"
         with open(tmp, "w") as f:
             json.dump({"settings": self.settings, "runs": self.runs}, f, indent=1)

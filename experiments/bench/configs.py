@@ -26,6 +26,18 @@ METHOD_FLAGS = {"vanilla_occ": ("--pool_factor=1",)}
 # the convergence study (--converge): the paper's network, pool 1 against pool 4, both on
 # the grid so that training to convergence is affordable on a CPU
 CONVERGE_METHODS = ("vanilla_occ", "cheaper_occ")
+# the hierarchical study (--hierarchical): NeRF's two passes (64 coarse samples, 128 more
+# drawn from the coarse weights for the fine pass, which runs on all 192), pooled on
+# neither, both, or one pass, and the equal-cost controls: plain samples at the pooled
+# counts (16 + 32 for both passes; 16 + 176 for the coarse pass alone, whose fine pass
+# still sees 192 points). Pooling the fine pass alone (64 + 48 MLP points) has no plain
+# control: the fine pass always holds the coarse samples, so it cannot have fewer.
+HIERARCHICAL = (("h_vanilla", "vanilla", ("--n_importance=128",)),
+                ("h_cheaper", "cheaper", ("--n_importance=128",)),
+                ("h_pool_coarse", "cheaper", ("--n_importance=128", "--pool_fine=false")),
+                ("h_pool_fine", "cheaper", ("--n_importance=128", "--pool_coarse=false")),
+                ("h_equal_cost", "vanilla_equal_cost", ("--n_importance=128",)),
+                ("h_equal_cost_coarse", "vanilla", ("--n_samples=16", "--n_importance=176")))
 # a budget run stops on time, not on a step count
 BUDGET_MAX_STEPS = 100_000_000
 
@@ -148,8 +160,10 @@ def eval_positions(n_test: int, eval_images: int, stride: int = 0) -> List[int]:
 def run_summary(trainer) -> dict:
     """The run's fixed facts for the report (sampling, grid, mask counters)."""
     t = trainer
-    return dict(n_samples=t.cfg.render.n_samples,
-                pool_factor=t.cfg.render.stage_pool_factor("coarse"),
+    r = t.cfg.render
+    return dict(n_samples=r.n_samples, n_importance=r.n_importance,
+                pool_factor=r.stage_pool_factor("coarse"),
+                pool_factor_fine=r.stage_pool_factor("fine") if r.n_importance else None,
                 all_masked_steps=t.health.all_masked_steps, bad_steps=t.health.bad_steps,
                 grid_points_per_step=t.grid_points / max(t.step_value, 1),
                 occupied_fraction=(None if t.grid is None

@@ -105,6 +105,45 @@ def write_study_plot(out_dir: str, study) -> None:
     plt.close(fig)
 
 
+def write_progression(out_dir: str, cmp: Dict, methods) -> None:
+    """progression.png: the first scored test view after every round, for each of
+    methods (rows), with its PSNR, beside the ground truth (the paper's Figures 3-6)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cheaper_nerf_tf.evaluation import metrics
+
+    methods = [m for m in methods if m in cmp["config"]]
+    steps = [p["step"] for p in next(r for r in cmp["runs"])["curve"]]
+    if not methods or not steps:
+        return
+    fig, axes = plt.subplots(len(methods), len(steps) + 1, squeeze=False,
+                             figsize=(2.6 * (len(steps) + 1), 2.8 * len(methods)))
+    for i, m in enumerate(methods):
+        for j, step in enumerate(steps):
+            img = np.load(os.path.join(cmp["views"], f"{m}-{step}.npy"))
+            axes[i, j].imshow(np.clip(img, 0, 1))
+            axes[i, j].set_title(f"{m}, {step} it\n{metrics.psnr(img, cmp['target']):.2f} dB",
+                                 fontsize=9)
+        axes[i, -1].imshow(np.clip(cmp["target"], 0, 1))
+        axes[i, -1].set_title("ground truth", fontsize=9)
+    for ax in axes.ravel():
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "progression.png"), dpi=100)
+    plt.close(fig)
+
+
+def samples_text(run: Dict) -> str:
+    """'64 (k=4)' for one pass, '64 + 128 (k=4, 1)' for coarse + fine samples."""
+    if not run.get("n_importance"):
+        return f"{run['n_samples']} (k={run['pool_factor']})"
+    return (f"{run['n_samples']} + {run['n_importance']} "
+            f"(k={run['pool_factor']}, {run['pool_factor_fine']})")
+
+
 def write_markdown(out_dir: str, report: Dict) -> None:
     lines = [f"# Benchmark: {report['scene']}", "",
              f"Device: {report['device']}; TensorFlow {report['tensorflow']}; "
@@ -119,7 +158,7 @@ def write_markdown(out_dir: str, report: Dict) -> None:
     for r in report["runs"]:
         f = r["final"]
         grid = r.get("grid_points_per_step", 0.0)
-        lines.append(f"| {r['method']} | {r['n_samples']} (k={r['pool_factor']}) | "
+        lines.append(f"| {r['method']} | {samples_text(r)} | "
                      f"{r['mlp_points_per_step']:.0f} | {grid:.0f} | "
                      f"{r['seconds_per_step']:.3f} | "
                      f"{r['train_seconds']:.0f} | {f['psnr']:.2f} | {f['ssim']:.4f} | "
@@ -135,6 +174,15 @@ def write_markdown(out_dir: str, report: Dict) -> None:
             lines.append(f"| {r['method']} | " + " | ".join(
                 f"{p.get('mlp_points', float('nan')):.0f}" for p in r["curve"])
                 + f" | {'-' if occ is None else f'{occ:.3f}'} |")
+    finals = [r for r in report["runs"] if r.get("final_views")]
+    if finals:
+        n = finals[0]["final_views"]["num_images"]
+        lines += ["", f"The final states on {n} test views (every 8th):", "",
+                  "| method | step | PSNR | SSIM | LPIPS (VGG) |", "|---|---|---|---|---|"]
+        for r in finals:
+            f = r["final_views"]
+            lines.append(f"| {r['method']} | {f['step']} | {f['psnr']:.2f} | {f['ssim']:.4f} "
+                         f"| {f['lpips_vgg']:.4f} |")
     steps = [p["step"] for p in report["runs"][0]["curve"]]
     lines += ["", "Test PSNR (dB) by step:", "",
               "| method | " + " | ".join(str(s) for s in steps) + " |",
@@ -146,7 +194,7 @@ def write_markdown(out_dir: str, report: Dict) -> None:
         {"cheaper": report["ratios"]} if report["ratios"] else {})
     for method, q in by_method.items():
         reach = q["seconds_to_vanilla_final_psnr"]
-        lines += ["", f"{method} against vanilla NeRF:", "",
+        lines += ["", f"{method} against {q.get('baseline', 'vanilla')} NeRF:", "",
                   f"- seconds per step: {q['seconds_per_step']:.3f}x",
                   f"- training seconds: {q['train_seconds']:.3f}x",
                   f"- PSNR difference: {q['psnr_delta_db']:+.2f} dB",
@@ -164,6 +212,8 @@ def write_markdown(out_dir: str, report: Dict) -> None:
                          f"{r['rgb_mean_abs_error']:.4f} / {r['rgb_max_abs_error']:.3f} | "
                          f"{r['depth_mean_abs_error']:.4f} / {r['depth_max_abs_error']:.3f} |")
     lines += ["", "![error against time](error_vs_time.png)", "", "![samples](samples.png)"]
+    if os.path.isfile(os.path.join(out_dir, "progression.png")):
+        lines += ["", "![the first test view by iteration](progression.png)"]
     if study:
         lines += ["", "![renderer study](render_error_vs_time.png)"]
     with open(os.path.join(out_dir, "benchmark.md"), "w") as f:
