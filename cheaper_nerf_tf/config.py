@@ -101,8 +101,10 @@ class ModelConfig:
                                   "a CPU).", range="[4, 24]", shapes="hash")
     hash_min_res: int = setting(16, "cheaper_hash: the coarsest level's resolution.",
                                 range="[2, 4096]", shapes="hash")
-    hash_max_res: int = setting(512, "cheaper_hash: the finest level's resolution.",
-                                range="[2, 65536]", shapes="hash")
+    hash_max_res: int = setting(0, "cheaper_hash: the finest level's resolution (0: from "
+                                "the scene, twice the pixels the box spans in the training "
+                                "views, a power of 2, at least 512).",
+                                range="[0, 65536]", shapes="hash")
     hash_hidden: int = setting(64, "cheaper_hash: units of the tiny MLPs' hidden layers.",
                                range="[8, 1024]", shapes="hash")
     hash_xla: bool = setting(True, "cheaper_hash: compile the field's query with XLA (padded "
@@ -264,12 +266,18 @@ class TrainConfig:
     max_bad_steps: int = setting(20, "Consecutive NaN/Inf steps that stop the run.",
                                  range="[1, inf)")
     strategy: str = setting("default", "tf.distribute strategy.", choices=STRATEGIES)
-    eval_max_images: int = setting(0, "Images scored (0: all).", range="[0, inf)")
+    eval_max_images: int = setting(0, "Score only the first N test images (0: the "
+                                   "--eval_stride views).", range="[0, inf)")
+    eval_stride: int = setting(8, "make eval and the end of make train score every Nth test "
+                               "view at full size (all of them where that leaves fewer "
+                               "than 25, as for LLFF's held-out photos; 1: all).",
+                               range="[1, inf)")
     view_factor: int = setting(0, "Downscale of the views make train renders for a person "
                                "(TensorBoard's held-out view, the final test views): 0 = "
                                "auto, on a CPU the smallest factor that brings the longer "
                                "side to 200 px or less, full size on a GPU; 1 = full size. "
-                               "make eval always scores full size.", range="[0, 64]")
+                               "A view below full size is a preview: every PSNR printed or "
+                               "logged is scored at full size.", range="[0, 64]")
     viewer: bool = setting(False, "Serve the interactive viewer while training (renders "
                            "from the current weights; make view serves a checkpoint).")
     viewer_port: int = setting(8080, "The viewer's port.", range="[1, 65535]")
@@ -339,7 +347,7 @@ class Config:
         if r.use_hash and r.n_importance > 0:
             raise ConfigError("--method=cheaper_hash has one field and no fine stage: set "
                               "--n_importance=0")
-        if m.hash_max_res < m.hash_min_res:
+        if 0 < m.hash_max_res < m.hash_min_res:
             raise ConfigError(f"--hash_max_res={m.hash_max_res} is below --hash_min_res="
                               f"{m.hash_min_res}: the finest level must be at least as fine")
         if r.use_grid and r.sample_step != 0 and r.n_importance > 0:

@@ -81,9 +81,12 @@ def test_make_train_drums_at_800(drums_800, tmp_path, method):
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, out[-3000:]
     assert "800x800" in out and "step 20/20" in out
-    # the views for a person are rendered at 200x200 on a CPU, with a line per view
-    assert re.search(r"rendering \d+ test views at 200x200 \(\d+ rays", out), out[-2000:]
-    assert re.search(r"test view 1/\d+ \(PSNR [\d.]+", out), out[-2000:]
+    # scoring at full size would take too long here: the views for a person are a preview
+    # at 200x200 on a CPU, with a line per view and no PSNR (a preview is not a score)
+    assert re.search(r"rendering \d+ test views \(a preview, not a score\) at 200x200 "
+                     r"\(\d+ rays", out), out[-2000:]
+    assert re.search(r"test preview 1/\d+: ", out), out[-2000:]
+    assert "held-out test views: PSNR" not in out and "make eval prints the PSNR" in out
     views = sorted(os.listdir(run_dir / "final_views"))
     assert "000_rgb.png" in views
     from PIL import Image
@@ -117,7 +120,8 @@ def test_make_train_fern_at_its_photos_full_size(tmp_path):
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, out[-3000:]
     assert "3024x4032" in out and "step 20/20" in out
-    assert re.search(r"rendering \d+ test views at 144x192 \(\d+ rays", out), out[-2000:]
+    assert re.search(r"rendering \d+ test views \(a preview, not a score\) at 144x192 "
+                     r"\(\d+ rays", out), out[-2000:]
     print(f"\nfern at 4032x3024 (--llff_factor=1), 20 steps: {wall:.0f} s wall, peak RSS "
           f"{peak:.2f} GB")
     assert peak < PEAK_LIMIT_GB, f"peak RSS {peak:.2f} GB"

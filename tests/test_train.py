@@ -3,6 +3,7 @@
 import glob
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -184,6 +185,21 @@ def test_train_entry_point_trains_resumes_and_reports(tmp_path):
     assert again.returncode == 0, again.stderr[-2000:]
     assert "resumed from" in again.stdout and "at step 2" in again.stdout
     assert "step 3/3" in again.stdout
+    # the figure make train prints is make eval's: the same views, at full size
+    printed = re.search(r"held-out test views: PSNR ([\d.]+) dB, SSIM ([\d.]+) over (\d+) "
+                        r"views at full size \(16x16\)", again.stdout)
+    assert printed, again.stdout[-2000:]
+    ev = subprocess.run([sys.executable, "-m", "cheaper_nerf_tf.cli.evaluate", *cmd[3:-3],
+                         f"--run_dir={tmp_path / 'run'}"],
+                        capture_output=True, text=True, cwd=root, timeout=300)
+    assert ev.returncode == 0, ev.stderr[-2000:]
+    scored = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert scored["step"] == 3 and scored["size"] == [16, 16]
+    assert (f"{scored['psnr']:.2f}", f"{scored['ssim']:.3f}", scored["num_images"]) == (
+        printed.group(1), printed.group(2), int(printed.group(3)))
+    # every 8th of the embedded scene's 200 test views
+    assert scored["num_images"] == 25
+    assert set(np.diff([p["index"] for p in scored["per_image"]])) == {8}
 
 
 def test_slow_steps_still_print_progress(tiny_embedded, tmp_path, monkeypatch):
@@ -196,3 +212,38 @@ def test_slow_steps_still_print_progress(tiny_embedded, tmp_path, monkeypatch):
     Trainer(tiny_config(tiny_embedded, tmp_path / "run", max_steps=3, log_every=100,
                         image_every=0, ckpt_every=0), log=logs.append).train()
     assert [m.split()[1] for m in logs if m.startswith("step ")] == ["1/3", "2/3", "3/3"]
+
+
+def test_heldout_psnr_is_scored_at_full_size_never_on_the_preview(tiny_embedded, tmp_path):
+    from cheaper_nerf_tf.data import load_scene
+    from cheaper_nerf_tf.evaluation import metrics
+    from cheaper_nerf_tf.training import hooks, summaries
+
+    scene = load_scene(DataConfig(scene="embedded", data_dir=tiny_embedded, procedural_size=16))
+    sizes = []
+
+    def render(c2w, camera):  # a flat grey render at the camera's size
+        sizes.append(camera.height)
+        return {"rgb": np.full((camera.height, camera.width, 3), 0.5, np.float32),
+                "depth": np.zeros((camera.height, camera.width), np.float32),
+                "acc": np.ones((camera.height, camera.width), np.float32)}
+
+    writer = tf.summary.create_file_writer(str(tmp_path))
+    hook = hooks.HeldoutImages(writer, 1, render, scene, scene.downscaled(2),
+                               lambda d: d, pace=lambda: 1e12)
+    hook.since -= 1.0  # a second of training since the start: a full-size render fits
+    hook.after_step(hooks.StepInfo(1, {}, 1))
+    writer.flush()
+    assert sizes == [8, 16]  # the preview, then the same view at full size for its PSNR
+    values = [v.simple_value if v.HasField("simple_value") else float(tf.make_ndarray(v.tensor))
+              for path in glob.glob(str(tmp_path / "events*"))
+              for e in tf.compat.v1.train.summary_iterator(path)
+              for v in e.summary.value if v.tag == "heldout/psnr"]
+    full = metrics.psnr(np.full((16, 16, 3), 0.5, np.float32),
+                        scene.images[summaries.heldout_index(scene)])
+    assert values == [pytest.approx(full, abs=1e-4)]
+    # no pace known yet: the preview alone, and no PSNR at all
+    sizes.clear()
+    hooks.HeldoutImages(writer, 1, render, scene, scene.downscaled(2), lambda d: d,
+                        pace=lambda: None).after_step(hooks.StepInfo(1, {}, 1))
+    assert sizes == [8]

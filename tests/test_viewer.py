@@ -188,12 +188,18 @@ def test_headless_chromium_sees_the_scene_and_follows_the_mouse(trained, tmp_pat
     run = load_run(trained, log=lambda s: None)
     port = free_port()
     viewer = Viewer(run, "127.0.0.1", port, full_height=96, log=lambda s: None).start()
-    for overlay in viewer.overlays:  # the background alone: comparable with the frame
-        viewer.show(overlay, False)
+    # a browser opens on the render alone: the overlays wait until asked
+    assert not any(viewer.overlays.values())
+    assert 16 <= viewer.preview_height <= 96
 
     def settled(n):
         return lambda: viewer.frames >= n and all(
             c.refined for c in viewer.clients.values()) and viewer.clients
+
+    def quiet():  # settled, and no frame for a second (the browser's aspect has arrived)
+        frames = viewer.frames
+        time.sleep(1.0)
+        return settled(1)() and viewer.frames == frames
 
     try:
         with sync_playwright() as p:
@@ -201,10 +207,16 @@ def test_headless_chromium_sees_the_scene_and_follows_the_mouse(trained, tmp_pat
                 "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox"])
             page = browser.new_page(viewport={"width": 600, "height": 400})
             page.goto(f"http://127.0.0.1:{port}")
-            assert wait_for(settled(2)), "no refined frame reached the browser"
+            assert wait_for(settled(1)), "no refined frame reached the browser"
+            assert wait_for(quiet), "the frames do not settle"
             time.sleep(1.0)  # the image's upload to the canvas
             first = screenshot(page)
+            assert ticked(page) == [False] * 3, "the overlays are on at open"
             state = next(iter(viewer.clients.values()))
+            # it opened at the first training camera (nothing has moved it yet)
+            opening = run.scene.poses[run.scene.splits["train"][0]]
+            np.testing.assert_allclose(state.key[1], cameras.viewer_from_c2w(opening)[1],
+                                       atol=1e-4)
             sent = state.frame
             n = viewer.frames
             page.mouse.move(200, 250)
@@ -215,7 +227,6 @@ def test_headless_chromium_sees_the_scene_and_follows_the_mouse(trained, tmp_pat
                 "no new frame after the drag"
             time.sleep(1.0)
             second = screenshot(page)
-            assert ticked(page) == [False] * 3, "the panel's checkboxes are not cleared"
             for overlay in viewer.overlays:  # the cameras, box and grid back, for a picture
                 viewer.show(overlay, True)
             assert wait_for(lambda: ticked(page) == [True] * 3, timeout=10), \

@@ -13,9 +13,10 @@ def main(argv):
     from cheaper_nerf_tf.training.run import load_run
 
     run = load_run(config_from_flags(), log=cli.log)
-    result = run.evaluate(flags.FLAGS.split, max_images=run.cfg.train.eval_max_images,
-                          log=cli.log)
-    cli.log(f"{result['split']}: {result['num_images']} images, PSNR {result['psnr']:.2f}, "
+    result = run.score(flags.FLAGS.split, log=cli.log)
+    h, w = result["size"]
+    cli.log(f"{result['split']}: {result['num_images']} images at {h}x{w}, PSNR "
+            f"{result['psnr']:.2f}, "
             f"SSIM {result['ssim']:.4f}, LPIPS vgg {result['lpips_vgg']:.4f} alex "
             f"{result['lpips_alex']:.4f}, {result['seconds_per_image']:.2f} s/image -> "
             f"{run.run_dir}/metrics.json")

@@ -5,6 +5,7 @@
 
 from cheaper_nerf_tf import cli
 from cheaper_nerf_tf.cli.flags import config_from_flags, define_flags
+from cheaper_nerf_tf.progress import fmt_seconds
 
 define_flags()
 
@@ -32,16 +33,37 @@ def main(argv):
                 f"checkpoints and TensorBoard logs in {trainer.run_dir}")
     if not trainer.is_chief:  # evaluation, like checkpoints and logs, is the chief's
         return
+    final_views(trainer, stats)
+
+
+# the end of make train scores at full size when that costs at most this many seconds, or
+# FINAL_SHARE of the training time if more; otherwise it renders a preview (unscored)
+FINAL_SECONDS, FINAL_SHARE = 120.0, 0.25
+
+
+def final_views(trainer, stats) -> None:
+    """The test views make eval scores, at full size, when affordable (their PSNR is
+    make eval's); else a smaller preview for a person, with no PSNR."""
+    scene, out_dir = trainer.scene, f"{trainer.run_dir}/final_views"
+    positions = trainer.score_positions("test")
+    n = len(positions) if positions is not None else min(
+        trainer.cfg.train.eval_max_images, len(scene.splits["test"]))
+    pace = trainer.rays_per_second
+    cost = n * scene.height * scene.width / pace if pace else None
+    allowed = max(FINAL_SECONDS, FINAL_SHARE * stats.get("seconds", 0.0))
+    if trainer.view_factor() == 1 or (cost is not None and cost <= allowed):
+        result = trainer.score("test", out_dir=out_dir, with_lpips=False, log=cli.log)
+        cli.log(f"held-out test views: PSNR {result['psnr']:.2f} dB, SSIM "
+                f"{result['ssim']:.3f} over {result['num_images']} views at full size "
+                f"({scene.height}x{scene.width}), make eval's views; rendered into {out_dir}")
+        return
     factor = trainer.view_factor()
-    size = "full size" if factor == 1 else f"1/{factor} size"
-    cli.log(f"the held-out test views for a person to look at, at {size}" + (
-        "" if factor == 1 else " (--view_factor=1: full size; make eval scores full size)"))
-    result = trainer.evaluate("test", max_images=trainer.cfg.train.eval_max_images or 4,
-                              with_lpips=False, out_dir=f"{trainer.run_dir}/final_views",
-                              factor=factor, log=cli.log)
-    cli.log(f"held-out test views: PSNR {result['psnr']:.2f} dB, SSIM {result['ssim']:.3f} "
-            f"over {result['num_images']} images at {size}, rendered into "
-            f"{trainer.run_dir}/final_views")
+    cli.log(f"scoring {n} test views at full size ({scene.height}x{scene.width}) would take "
+            f"about {'?' if cost is None else fmt_seconds(cost)}: make eval scores them; "
+            f"here, a preview at 1/{factor} size")
+    count = trainer.preview(out_dir, factor, max_images=4, log=cli.log)
+    cli.log(f"{count} test views at 1/{factor} size in {out_dir}: a preview, not a score "
+            "(make eval prints the PSNR)")
 
 
 def run():

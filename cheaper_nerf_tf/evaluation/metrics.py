@@ -190,21 +190,27 @@ def _lpips_net(net: str) -> _LPIPSNet:
     return _LPIPSNet(net)
 
 
+# the smallest side LPIPS's networks take (their pooling stages)
+LPIPS_MIN_SIDE = 32
+
+
 def lpips(img0, img1, net: str = "vgg") -> float:
     """LPIPS v0.1 distance between two [H, W, 3] images in [0, 1] (0 for identical)."""
     if net not in ("vgg", "alex"):
         raise ValueError(f"net must be 'vgg' or 'alex', got {net!r}")
     a, b = _check_pair(img0, img1)
-    if min(a.shape[:2]) < 32:
+    if min(a.shape[:2]) < LPIPS_MIN_SIDE:
         raise ValueError(f"LPIPS needs images of at least 32x32, got {a.shape[0]}x{a.shape[1]}")
     d = _lpips_net(net).distance(tf.constant(a[None]), tf.constant(b[None]))
     return float(d[0])
 
 
 def image_metrics(pred, target, *, with_lpips: bool = True, nets=("vgg", "alex")) -> dict:
-    """{'psnr', 'ssim', 'lpips_vgg', 'lpips_alex'} for one pair of images."""
+    """{'psnr', 'ssim', 'lpips_vgg', 'lpips_alex'} for one pair of images (LPIPS is NaN
+    for images under 32 pixels a side, which its networks cannot take)."""
     out = {"psnr": psnr(pred, target), "ssim": ssim(pred, target)}
     if with_lpips:
+        small = min(np.shape(pred)[:2]) < LPIPS_MIN_SIDE
         for net in nets:
-            out[f"lpips_{net}"] = lpips(pred, target, net)
+            out[f"lpips_{net}"] = float("nan") if small else lpips(pred, target, net)
     return out

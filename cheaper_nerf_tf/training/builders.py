@@ -42,6 +42,30 @@ def scene_box(cfg: Config, scene: Scene) -> Optional[np.ndarray]:
     return None if scene.aabb is None else np.asarray(scene.aabb, np.float32).reshape(2, 3)
 
 
+# the finest hash level resolves half a pixel of the training views, and never less than
+# this (the thumbnail scenes' tuned value: lego_100 spans ~100 pixels, lego_200 ~210)
+HASH_MIN_FINEST = 512
+
+
+def pixels_across(scene: Scene, box: np.ndarray) -> float:
+    """How many pixels of a training view the box's widest side spans: in NDC, where the
+    image spans [-1, 1], side * W / 2; otherwise side * focal / the mean distance from
+    the training cameras to the box's centre."""
+    lo, hi = np.asarray(box, np.float64).reshape(2, 3)
+    if scene.ndc:
+        return float(max((hi[0] - lo[0]) * scene.width, (hi[1] - lo[1]) * scene.height) / 2)
+    centres = scene.poses[scene.splits["train"], :3, 3]
+    dist = float(np.linalg.norm(centres - (lo + hi) / 2, axis=-1).mean())
+    return float((hi - lo).max() * scene.focal / max(dist, 1e-6))
+
+
+def scene_hash_max_res(scene: Scene, box: np.ndarray) -> int:
+    """--hash_max_res=0: the power of 2 at or above twice pixels_across (at least
+    HASH_MIN_FINEST)."""
+    need = 2.0 * pixels_across(scene, box)
+    return int(max(HASH_MIN_FINEST, 2 ** int(np.ceil(np.log2(max(need, 1.0))))))
+
+
 def build_grid(cfg: Config, scene: Scene, box: np.ndarray) -> occupancy.OccupancyGrid:
     """The occupancy grid of cheaper_occ over box [2, 3].
 

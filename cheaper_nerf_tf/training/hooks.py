@@ -137,17 +137,42 @@ class Progress(Hook):
 
 class HeldoutImages(Hook):
     """The held-out view in TensorBoard every `every` steps (0: never), rendered by
-    render(c2w, camera) at the size of `scene` (the run's scene, maybe downscaled)."""
+    render(c2w, camera) at the size of `preview` (the run's scene, maybe downscaled).
 
-    def __init__(self, writer, every: int, render, scene, depth01):
+    Its PSNR ('heldout/psnr') is always scored at the full size of `scene`: on the view
+    itself where the preview is full size; else on a full-size render of the same view,
+    whenever that costs at most `share` of the wall time since the last one (the first
+    cost estimated at pace() rays/s, training's pace, which rendering exceeds; none
+    before a pace is known), so a downscaled preview never passes for a score.
+    """
+
+    def __init__(self, writer, every: int, render, scene, preview, depth01,
+                 pace: Callable[[], Optional[float]], share: float = 0.1):
         self.writer, self.every = writer, every
-        self.render, self.scene, self.depth01 = render, scene, depth01
+        self.render, self.scene, self.preview, self.depth01 = render, scene, preview, depth01
+        self.pace, self.share = pace, share
+        self.full = (preview.height, preview.width) == (scene.height, scene.width)
+        self.cost: Optional[float] = None  # seconds of the last full-size render
+        self.since = time.perf_counter()
 
     def after_step(self, info: StepInfo) -> None:
-        if self.every and info.step % self.every == 0:
-            summaries.log_heldout_view(self.writer, info.step,
-                                       lambda c2w: self.render(c2w, self.scene), self.scene,
-                                       self.depth01)
+        if not (self.every and info.step % self.every == 0):
+            return
+        summaries.log_heldout_view(self.writer, info.step,
+                                   lambda c2w: self.render(c2w, self.preview), self.preview,
+                                   self.depth01, score=self.full)
+        if self.full:
+            return
+        pace = self.pace()
+        cost = self.cost if self.cost is not None else (
+            self.scene.height * self.scene.width / pace if pace else None)
+        if cost is None or cost > self.share * (time.perf_counter() - self.since):
+            return
+        t0 = time.perf_counter()
+        summaries.log_heldout_psnr(self.writer, info.step,
+                                   lambda c2w: self.render(c2w, self.scene), self.scene)
+        self.since = time.perf_counter()
+        self.cost = self.since - t0
 
 
 class Checkpoints(Hook):

@@ -29,7 +29,9 @@ from cheaper_nerf_tf.training.builders import (
     build_field,
     build_grid,
     make_optimizer,
+    pixels_across,
     scene_box,
+    scene_hash_max_res,
 )
 
 Logger = Callable[[str], None]
@@ -90,6 +92,11 @@ class Run:
             why = f"--method={r.method}" if r.use_grid else f"--ray_clip={r.ray_clip}"
             raise ConfigError(f"{why} needs the scene's bounding box and {self.scene.name} has "
                               "none: pass --aabb=xmin,ymin,zmin,xmax,ymax,zmax")
+        if r.use_hash and self.cfg.model.hash_max_res == 0:
+            res = scene_hash_max_res(self.scene, self.aabb)
+            log(f"--hash_max_res=auto: {res} (the box spans "
+                f"{pixels_across(self.scene, self.aabb):.0f} pixels of a training view)")
+            self.cfg = self.cfg.replace(model={"hash_max_res": res})
         # one seed fixes the weight initialisation too (ray batches and samples are
         # stateless functions of the seed and the step)
         keras.utils.set_random_seed(self.cfg.train.seed)
@@ -203,6 +210,30 @@ class Run:
         if tf.config.list_physical_devices("GPU"):
             return 1
         return max(1, -(-max(self.scene.height, self.scene.width) // VIEW_SIDE))
+
+    def score_positions(self, split: str = "test") -> Optional[List[int]]:
+        """The positions in `split` that make eval scores (None: the first
+        --eval_max_images): every --eval_stride-th view, all where that leaves fewer than
+        25. The end of make train scores the same ones."""
+        if self.cfg.train.eval_max_images:
+            return None
+        return scoring.quoted_positions(len(self.scene.splits.get(split, [])),
+                                        self.cfg.train.eval_stride)
+
+    def score(self, split: str = "test", out_dir: Optional[str] = None,
+              with_lpips: bool = True, log: Optional[Logger] = None) -> Dict:
+        """make eval's figure: the score_positions views at full size (metrics.json)."""
+        return self.evaluate(split, out_dir=out_dir, max_images=self.cfg.train.eval_max_images,
+                             indices=self.score_positions(split), with_lpips=with_lpips,
+                             log=log)
+
+    def preview(self, out_dir: str, factor: int, split: str = "test", max_images: int = 4,
+                log: Optional[Logger] = None) -> int:
+        """The first max_images views of a split at 1/factor size, unscored, into out_dir."""
+        scene = self.scene.downscaled(factor)
+        return scoring.preview(lambda c2w: self.render_image(c2w, scene), scene, out_dir,
+                               split, max_images=max_images, log=log,
+                               rays_per_second=self.rays_per_second)
 
     def depth_image(self, depth: np.ndarray) -> np.ndarray:
         return images.depth_image(depth, self.near, self.far)

@@ -192,22 +192,38 @@ def progress_line(step: int, max_steps: int, mean: Dict[str, float], sec_per_ste
 
 
 def write_images(writer, step: int, rendered: Dict[str, np.ndarray], target: np.ndarray,
-                 depth01: np.ndarray, psnr: float) -> None:
-    """A held-out view: rendered and target rgb, depth in [0, 1], opacity, PSNR."""
+                 depth01: np.ndarray, psnr: Optional[float]) -> None:
+    """A held-out view: rendered and target rgb, depth in [0, 1], opacity, and its PSNR
+    (None: a preview below full size, whose PSNR is not a score and is not logged)."""
     with writer.as_default(step=step):
         tf.summary.image("heldout/rgb", np.stack([rendered["rgb"], target]), max_outputs=2)
         tf.summary.image("heldout/depth", depth01[None, ..., None])
         tf.summary.image("heldout/acc", rendered["acc"][None, ..., None])
-        tf.summary.scalar("heldout/psnr", psnr)
+        if psnr is not None:
+            tf.summary.scalar("heldout/psnr", psnr)
+
+
+def heldout_index(scene) -> int:
+    """The held-out view TensorBoard shows: the first val view (test where there is none)."""
+    split = "val" if len(scene.splits.get("val", [])) else "test"
+    return int(scene.splits[split][0])
 
 
 def log_heldout_view(writer, step: int, render: Callable[[np.ndarray], Dict], scene,
-                     depth01: Callable[[np.ndarray], np.ndarray]) -> None:
-    """TensorBoard's held-out image: the first val view (test where there is none),
-    rendered by render(c2w), beside its target, with depth01(depth) and the PSNR."""
-    split = "val" if len(scene.splits.get("val", [])) else "test"
-    idx = scene.splits[split][0]
+                     depth01: Callable[[np.ndarray], np.ndarray], score: bool = True) -> None:
+    """TensorBoard's held-out image, rendered by render(c2w) beside its target, with
+    depth01(depth); and its PSNR where score (the view is at the scene's full size)."""
+    idx = heldout_index(scene)
     out = render(scene.poses[idx])
     target = scene.images[idx]
-    write_images(writer, step, out, target, depth01(out["depth"]),
-                           metrics.psnr(np.clip(out["rgb"], 0, 1), target))
+    psnr = metrics.psnr(np.clip(out["rgb"], 0, 1), target) if score else None
+    write_images(writer, step, out, target, depth01(out["depth"]), psnr)
+
+
+def log_heldout_psnr(writer, step: int, render: Callable[[np.ndarray], Dict], scene) -> None:
+    """'heldout/psnr': the held-out view rendered by render(c2w) at the full size of scene."""
+    idx = heldout_index(scene)
+    out = render(scene.poses[idx])
+    with writer.as_default(step=step):
+        tf.summary.scalar("heldout/psnr", metrics.psnr(np.clip(out["rgb"], 0, 1),
+                                                       scene.images[idx]))

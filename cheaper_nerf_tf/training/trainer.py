@@ -126,9 +126,9 @@ class Trainer(Run):
             out.append(hooks.XlaShapes(bucket_of, self.log, self.xla_shapes))
         out += [hooks.StageHealth(self.health),
                 hooks.Progress(writer, t.log_every, self._log_window),
-                hooks.HeldoutImages(writer, t.image_every, self.render_image,
+                hooks.HeldoutImages(writer, t.image_every, self.render_image, self.scene,
                                     self.scene.downscaled(self.view_factor()),
-                                    self.depth_image),
+                                    self.depth_image, lambda: self.rays_per_second),
                 hooks.Checkpoints(t.ckpt_every, self.save, lambda: self.step_value)]
         return out
 

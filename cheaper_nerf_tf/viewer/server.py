@@ -1,8 +1,9 @@
 """A run in the browser: viser serves the scene, and each client's camera is rendered by
 the run's own renderer (Run.render_image, the path make eval and make render use).
 
-One thread renders for every client in turn, newest camera first: a frame at a low
-resolution while the camera moves, refined at full resolution once it has stood still
+A browser opens at the first training camera with the overlays (cameras, box, grid) off
+until asked. One thread renders for every client in turn, newest camera first: a frame at
+a low resolution (sized from the pace measured at start) while the camera moves, refined at full resolution once it has stood still
 for SETTLE_SECONDS; a refined frame whose camera moved while it rendered is dropped (a
 preview is shown, and the newest camera rendered next: the camera keeps moving on
 screen while it is dragged). The
@@ -27,7 +28,10 @@ from cheaper_nerf_tf.viewer import cameras
 
 MODES = ("rgb", "depth", "opacity")
 SETTLE_SECONDS = 0.2
-PREVIEW_DIVISOR = 4  # a moving camera renders at 1/4 of the full height
+# a moving camera renders a preview sized from this machine's measured pace (at start) to
+# take about PREVIEW_SECONDS, between PREVIEW_MIN pixels tall and the full height
+PREVIEW_SECONDS = 0.15
+PREVIEW_MIN = 32
 THUMB_HEIGHT = 24  # the training cameras' images drawn in their frustums
 GRID_EVERY_SECONDS = 10.0  # the occupied cells are redrawn this often while training
 
@@ -59,7 +63,7 @@ class Viewer:
     Args:
       run: has render_image(c2w, camera), scene, and grid (an OccupancyGrid or None).
       full_height: the refined frame's height in pixels (default: the scene's, at most
-        400).
+        400). The preview's height (a moving camera) follows the pace measured at start.
       max_share: the largest fraction of wall time the render thread may spend
         rendering (1: no limit; 0.15 beside training).
       port_flag: how the user changes the port, for the error when it is taken.
@@ -71,6 +75,7 @@ class Viewer:
         self.run, self.host, self.port, self.log = run, host, int(port), log
         scene = run.scene
         self.full_height = int(full_height or min(scene.height, 400))
+        self.preview_height = max(min(PREVIEW_MIN, self.full_height), 1)
         self.max_share = float(max_share)
         self.port_flag = port_flag
         self.clients: Dict[int, ClientState] = {}
@@ -81,7 +86,8 @@ class Viewer:
         self._stop = threading.Event()
         self._thread: Optional[threading.Thread] = None
         self._grid_drawn = 0.0
-        self.overlays = {"cameras": True, "box": True, "grid": True}
+        # off until asked: the first frame a person sees is the scene itself
+        self.overlays = {"cameras": False, "box": False, "grid": False}
         self._handles: Dict[str, list] = {k: [] for k in self.overlays}
         self._boxes: Dict[int, dict] = {}  # client id -> {overlay: its checkbox}
         self.server = None
@@ -94,16 +100,36 @@ class Viewer:
         # trace the renderer here, in the caller's thread: the render thread then only
         # runs it (tracing sets the fields' precision policy, which a training loop uses)
         scene = self.run.scene
-        self.run.render_image(scene.poses[0], cameras.view_camera(
-            cameras.fov_y(scene.height, scene.focal), 1.0, 1, scene))
+        fov, aspect = cameras.fov_y(scene.height, scene.focal), scene.width / scene.height
+        self.run.render_image(scene.poses[0], cameras.view_camera(fov, 1.0, 1, scene))
+        self.preview_height = self._preview_height(fov, aspect)
         self.server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
         self._draw_scene()
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         self._thread = threading.Thread(target=self._loop, name="viewer", daemon=True)
         self._thread.start()
-        self.log(f"viewer on http://{self.host}:{self.port} (Ctrl-C stops it)")
+        self.log(f"viewer on http://{self.host}:{self.port}: frames {self.full_height} px "
+                 f"tall, {self.preview_height} while the camera moves (Ctrl-C stops it)")
         return self
+
+    def _preview_height(self, fov: float, aspect: float) -> int:
+        """The preview height whose frame takes about PREVIEW_SECONDS at the pace of one
+        timed PREVIEW_MIN-pixel frame (rays/s; the tracing is done)."""
+        pose = self.opening_pose()
+        camera = cameras.view_camera(fov, aspect, PREVIEW_MIN, self.run.scene)
+        t0 = time.perf_counter()
+        self.run.render_image(pose, camera)
+        pace = camera.height * camera.width / max(time.perf_counter() - t0, 1e-6)
+        height = int(np.sqrt(pace * PREVIEW_SECONDS / aspect))
+        return int(np.clip(height, min(PREVIEW_MIN, self.full_height), self.full_height))
+
+    def opening_pose(self) -> np.ndarray:
+        """[4, 4] where a browser opens: the first training camera, whose view the field
+        has learned best."""
+        scene = self.run.scene
+        train = scene.splits.get("train", [])
+        return scene.poses[train[0] if len(train) else 0]
 
     def stop(self) -> None:
         self._stop.set()
@@ -138,7 +164,8 @@ class Viewer:
             self._handles["cameras"].append(s.add_camera_frustum(
                 f"/cameras/{k}", fov=fov, aspect=scene.width / scene.height,
                 scale=0.05 * max(radius, 1e-3), wxyz=wxyz, position=pos,
-                image=to_uint8(thumbs.images[i]), format="jpeg"))
+                image=to_uint8(thumbs.images[i]), format="jpeg",
+                visible=self.overlays["cameras"]))
         if scene.ndc:  # the box and grid live in NDC space, not the cameras' world
             return
         box = getattr(self.run, "aabb", None)
@@ -150,7 +177,7 @@ class Viewer:
                      if bin(a ^ b).count("1") == 1]
             self._handles["box"].append(s.add_line_segments(
                 "/box", points=corners[np.array(edges)], colors=(200, 120, 0),
-                line_width=2.0))
+                line_width=2.0, visible=self.overlays["box"]))
         self._draw_grid()
 
     def _draw_grid(self) -> None:
@@ -183,8 +210,7 @@ class Viewer:
     def _connect(self, client) -> None:
         scene = self.run.scene
         state = ClientState()
-        pose = scene.poses[scene.splits["test"][0] if len(scene.splits["test"]) else 0]
-        wxyz, pos = cameras.viewer_from_c2w(pose)
+        wxyz, pos = cameras.viewer_from_c2w(self.opening_pose())
         client.camera.fov = cameras.fov_y(scene.height, scene.focal)
         client.camera.wxyz, client.camera.position = wxyz, pos
         mode = client.gui.add_dropdown("show", MODES, initial_value="rgb")
@@ -248,7 +274,7 @@ class Viewer:
         key = self._camera_key(client, state)
         now = time.perf_counter()
         if key != state.key:
-            height = max(self.full_height // PREVIEW_DIVISOR, 16)
+            height = self.preview_height
             state.moved_at, state.refined = now, False
         elif not state.refined and now - state.moved_at >= SETTLE_SECONDS:
             height = self.full_height

@@ -142,18 +142,16 @@ def make_config(s: Settings, run_root: str, method: str):
     return cfg
 
 
-# the fewest views a final figure is quoted on (every 8th of lego's 200 test views)
-MIN_QUOTED_VIEWS = 25
-
-
 def eval_positions(n_test: int, eval_images: int, stride: int = 0) -> List[int]:
     """Positions in the test split of the scored images: every stride-th (all of them when
-    that leaves fewer than MIN_QUOTED_VIEWS), else eval_images evenly spaced."""
+    that leaves fewer than 25: scoring.quoted_positions, make eval's rule), else
+    eval_images evenly spaced."""
     import numpy as np
 
+    from cheaper_nerf_tf.evaluation.scoring import quoted_positions
+
     if stride > 0:
-        every = list(range(0, n_test, stride))
-        return every if len(every) >= MIN_QUOTED_VIEWS else list(range(n_test))
+        return quoted_positions(n_test, stride)
     return sorted({int(p) for p in np.linspace(0, n_test - 1, eval_images).round()})
 
 
