@@ -251,3 +251,25 @@ def test_cheaper_hash_trains_resumes_and_renders(tiny_embedded, tmp_path, kernel
     compiled = [line for line in logs if "XLA field compiled" in line]
     assert bool(trainer.xla_shapes) == (kernels == "tf")
     assert len(compiled) == len(trainer.xla_shapes) + len(more.xla_shapes)
+
+
+def test_the_finest_level_follows_the_pixels_the_box_spans():
+    from types import SimpleNamespace
+
+    from cheaper_nerf_tf.training.builders import pixels_across, scene_hash_max_res
+
+    box = np.array([[-1.5] * 3, [1.5] * 3])
+    poses = np.tile(np.eye(4), (4, 1, 1))
+    poses[:, :3, 3] = [[4, 0, 0], [0, 4, 0], [0, 0, 4], [-4, 0, 0]]
+
+    def blender(size):  # lego's cameras: 4 units out, focal 138.9 px per 100 px of image
+        return SimpleNamespace(ndc=False, poses=poses, splits={"train": np.arange(4)},
+                               focal=1.389 * size, height=size, width=size)
+
+    assert pixels_across(blender(100), box) == pytest.approx(3 * 138.9 / 4)
+    # thumbnails keep the tuned 512; an 800x800 release scene spans 833 px: 2048
+    assert [scene_hash_max_res(blender(s), box) for s in (100, 200, 800)] == [512, 512, 2048]
+    fern = SimpleNamespace(ndc=True, height=378, width=504)  # NDC: the image spans [-1, 1]
+    ndc_box = np.array([[-1.5, -1.5, -1.0], [1.5, 1.5, 1.0]])
+    assert pixels_across(fern, ndc_box) == pytest.approx(756)
+    assert scene_hash_max_res(fern, ndc_box) == 2048
