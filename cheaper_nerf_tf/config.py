@@ -11,7 +11,6 @@ TensorFlow reference implementation where it has one.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from typing import Any, Dict, Iterator, Optional, Tuple
 
@@ -363,9 +362,6 @@ class Config:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
     @classmethod
     def from_dict(cls, d: dict) -> "Config":

@@ -47,12 +47,6 @@ class Scene:
     render_poses: Optional[np.ndarray] = None
     aabb: Optional[np.ndarray] = None
 
-    def split_images(self, split: str) -> np.ndarray:
-        return self.images[self.splits[split]]
-
-    def split_poses(self, split: str) -> np.ndarray:
-        return self.poses[self.splits[split]]
-
     def downscaled(self, factor: int) -> "Scene":
         """The same cameras at 1/factor of the size (focal scaled alike, as NeRF's half_res
         does), images area-averaged when first used; factor 1 is the scene itself."""

@@ -66,15 +66,6 @@ class ImageSet:
         self._read = read
         self._cache: Dict[int, np.ndarray] = {}
 
-    @classmethod
-    def from_array(cls, images: np.ndarray) -> "ImageSet":
-        """An ImageSet of images already in memory ([N, H, W, 3], uint8 or float in [0, 1])."""
-        images = np.asarray(images)
-        data = images if images.dtype == np.uint8 else to_uint8(images)
-        out = cls(data.shape[0], data.shape[1], data.shape[2], lambda i: data[i])
-        out._cache = {i: data[i] for i in range(data.shape[0])}
-        return out
-
     # --- array-like -----------------------------------------------------------------------
     @property
     def shape(self) -> Tuple[int, int, int, int]:

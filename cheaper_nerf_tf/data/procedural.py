@@ -22,7 +22,7 @@ import tensorflow as tf
 
 from cheaper_nerf_tf.rendering import rays
 
-# 2: 200 test views (was 8), so that every 8th gives the 25 that quality is quoted on
+# version 2 writes 200 test views, so that every 8th gives the 25 that quality is quoted on
 GENERATOR_VERSION = 2
 CAMERA_ANGLE_X = 0.6911112070083618  # the NeRF synthetic scenes' field of view
 NEAR, FAR = 2.0, 6.0

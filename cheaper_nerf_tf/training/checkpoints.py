@@ -123,7 +123,7 @@ class CheckpointStore:
                  legacy: Optional[Callable[[], tf.train.Checkpoint]] = None):
         self.checkpoint = checkpoint
         # how to read a checkpoint written before the fields' weights had their own entry
-        # (LEGACY_MARK absent): they were saved only through the optimizer that holds them
+        # (no WEIGHTS entry): they were saved only through the optimizer that holds them
         self.legacy = legacy
         # created now so that write() saves it too: a checkpoint then restores with every
         # object matched, as one written by CheckpointManager does
