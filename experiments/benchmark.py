@@ -227,7 +227,10 @@ def by_method_ratios(runs, methods) -> dict:
 
 def run_steps(s: Settings, methods, out_dir: str, command: str) -> dict:
     if FLAGS.run_root or FLAGS.hierarchical:  # resumable: the runs outlive the process
-        run_root = FLAGS.run_root or budget_mode.run_root_default(ROOT, out_dir)
+        # the study's runs belong to its scene, not to the folder a report is written to
+        run_root = FLAGS.run_root or (
+            os.path.join(ROOT, "runs", "benchmark", f"{s.scene}-hierarchical")
+            if FLAGS.hierarchical else budget_mode.run_root_default(ROOT, out_dir))
         if FLAGS.fresh:
             budget_mode.move_aside(run_root, log)
         os.makedirs(run_root, exist_ok=True)

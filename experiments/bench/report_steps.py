@@ -194,7 +194,7 @@ def write_markdown(out_dir: str, report: Dict) -> None:
         {"cheaper": report["ratios"]} if report["ratios"] else {})
     for method, q in by_method.items():
         reach = q["seconds_to_vanilla_final_psnr"]
-        lines += ["", f"{method} against {q.get('baseline', 'vanilla')} NeRF:", "",
+        lines += ["", f"{method} against {q.get('baseline', 'vanilla NeRF')}:", "",
                   f"- seconds per step: {q['seconds_per_step']:.3f}x",
                   f"- training seconds: {q['train_seconds']:.3f}x",
                   f"- PSNR difference: {q['psnr_delta_db']:+.2f} dB",

@@ -113,7 +113,7 @@ def ratios(runs: List[Dict], method: str = "cheaper", baseline: str = "vanilla")
     v, c = by[baseline], by[method]
     goal = v["final"]["psnr"]
     reach = next((p["seconds"] for p in c["curve"] if p["psnr"] >= goal), None)
-    return {"baseline": baseline,
+    return {"baseline": baseline if baseline != "vanilla" else "vanilla NeRF",
             "seconds_per_step": c["seconds_per_step"] / v["seconds_per_step"],
             "train_seconds": c["train_seconds"] / v["train_seconds"],
             "psnr_delta_db": c["final"]["psnr"] - v["final"]["psnr"],
