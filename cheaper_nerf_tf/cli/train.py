@@ -3,6 +3,8 @@
     python -m cheaper_nerf_tf.cli.train --flagfile=experiments/configs/lego.flags --method=cheaper
 """
 
+import time
+
 from cheaper_nerf_tf import cli
 from cheaper_nerf_tf.cli.flags import config_from_flags, define_flags
 from cheaper_nerf_tf.progress import fmt_seconds
@@ -48,10 +50,9 @@ def final_views(trainer, stats) -> None:
     positions = trainer.score_positions("test")
     n = len(positions) if positions is not None else min(
         trainer.cfg.train.eval_max_images, len(scene.splits["test"]))
-    pace = trainer.rays_per_second
-    cost = n * scene.height * scene.width / pace if pace else None
     allowed = max(FINAL_SECONDS, FINAL_SHARE * stats.get("seconds", 0.0))
-    if trainer.view_factor() == 1 or (cost is not None and cost <= allowed):
+    cost = None if trainer.view_factor() == 1 else n * view_seconds(trainer, allowed / n)
+    if cost is None or cost <= allowed:
         result = trainer.score("test", out_dir=out_dir, with_lpips=False, log=cli.log)
         cli.log(f"held-out test views: PSNR {result['psnr']:.2f} dB, SSIM "
                 f"{result['ssim']:.3f} over {result['num_images']} views at full size "
@@ -59,11 +60,33 @@ def final_views(trainer, stats) -> None:
         return
     factor = trainer.view_factor()
     cli.log(f"scoring {n} test views at full size ({scene.height}x{scene.width}) would take "
-            f"about {'?' if cost is None else fmt_seconds(cost)}: make eval scores them; "
-            f"here, a preview at 1/{factor} size")
+            f"about {fmt_seconds(cost)}: make eval scores them; here, a preview at "
+            f"1/{factor} size")
     count = trainer.preview(out_dir, factor, max_images=4, log=cli.log)
     cli.log(f"{count} test views at 1/{factor} size in {out_dir}: a preview, not a score "
             "(make eval prints the PSNR)")
+
+
+# the probe view is this much smaller a side (1/16 of the rays)
+PROBE_FACTOR = 4
+
+
+def view_seconds(trainer, limit: float) -> float:
+    """Seconds to render one full-size test view: a view at 1/PROBE_FACTOR size timed
+    (after one at twice that factor, which traces the renderer) and scaled by the rays.
+    Where training's pace (slower than rendering) puts a view far above limit (an
+    800x800 vanilla view), that estimate, without rendering."""
+    scene = trainer.scene
+    pace = trainer.rays_per_second
+    if pace and scene.height * scene.width / pace > 20 * limit:
+        return scene.height * scene.width / pace
+    pose = scene.poses[scene.splits["test"][0]]
+    trainer.render_image(pose, scene.downscaled(2 * PROBE_FACTOR))
+    probe = scene.downscaled(PROBE_FACTOR)
+    t0 = time.perf_counter()
+    trainer.render_image(pose, probe)
+    seconds = time.perf_counter() - t0
+    return seconds * scene.height * scene.width / (probe.height * probe.width)
 
 
 def run():
