@@ -265,12 +265,10 @@ class TrainConfig:
     max_bad_steps: int = setting(20, "Consecutive NaN/Inf steps that stop the run.",
                                  range="[1, inf)")
     strategy: str = setting("default", "tf.distribute strategy.", choices=STRATEGIES)
-    eval_max_images: int = setting(0, "Score only the first N test images (0: the "
-                                   "--eval_stride views).", range="[0, inf)")
-    eval_stride: int = setting(8, "make eval and the end of make train score every Nth test "
-                               "view at full size (all of them where that leaves fewer "
-                               "than 25, as for LLFF's held-out photos; 1: all).",
-                               range="[1, inf)")
+    eval_max_images: int = setting(0, "Score the first N test images (0: --eval_stride's).",
+                                   range="[0, inf)")
+    eval_stride: int = setting(8, "make eval and make train score every Nth test view at "
+                               "full size (all where that leaves under 25).", range="[1, inf)")
     view_factor: int = setting(0, "Downscale of the views make train renders for a person "
                                "(TensorBoard's held-out view, the final test views): 0 = "
                                "auto, on a CPU the smallest factor that brings the longer "
