@@ -258,9 +258,6 @@ def test_headless_chromium_sees_the_scene_and_follows_the_mouse(trained, tmp_pat
     assert moved > 3.0
     shown = np.asarray(Image.fromarray(sent).resize((600, 400), Image.BILINEAR), float)
     diff = np.abs(first[region] - shown[region]).mean()
-    # (the page is the frame, JPEG-coded and scaled by the browser: at the training camera's
-    # close, high-contrast view that is ~12 levels; another view differs by ~38)
-    assert diff < min(20.0, 0.5 * moved), (
-        f"the page differs from the server's frame by {diff:.1f} levels ({moved:.1f} from "
-        "the next view)")
+    assert diff < 12.0, f"the page differs from the server's frame by {diff:.1f} levels"
+    assert diff < 0.5 * moved, "the page is as far from its frame as from the next view"
     assert first[region].std() > 5.0

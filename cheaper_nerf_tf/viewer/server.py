@@ -286,7 +286,7 @@ class Viewer:
             if height == self.full_height:
                 return  # a stale refinement is dropped; a stale preview still shows motion
             key = None  # (and the next pass renders the newest camera)
-        client.scene.set_background_image(frame, format="jpeg", jpeg_quality=90)
+        client.scene.set_background_image(frame, format="png")
         state.key, state.frame = key, frame
         state.refined = height == self.full_height
         state.status.content = info
