@@ -28,7 +28,7 @@ BENCH_ARGS = $(if $(filter command line environment,$(origin SCENE)),--scene=$(S
 
 POSES_ARGS = --images=$(IMAGES) $(if $(OUT),--out=$(OUT)) $(if $(FACTOR),--factor=$(FACTOR)) $(ARGS)
 
-.PHONY: help install train eval render view mesh poses benchmark benchmark-quick tensorboard test lint clean check-scene
+.PHONY: help install train eval render view mesh poses benchmark benchmark-quick benchmark-hierarchical-gpu tensorboard test test-heavy lint clean check-scene
 
 help:  ## list the targets
 	@echo "make train [SCENE=embedded|lego|drums|fern|...] [METHOD=vanilla|cheaper|cheaper_occ|cheaper_hash] [DATA_DIR=...] [ARGS='--max_steps=2000']"
@@ -85,11 +85,21 @@ benchmark: install  ## Cheaper-NeRF vs vanilla NeRF -> experiments/results/<scen
 benchmark-quick: install  ## the benchmark pipeline at a toy size (under 2 minutes)
 	$(PY) -m experiments.benchmark --quick --budget=12s $(BENCH_ARGS)
 
+# NeRF's two passes pooled on neither, both or one pass, at lego_200 with the paper's 1000
+# steps of 1024 rays, scored on 25 views: sized for one GPU (docs/convergence.md); hours on
+# a CPU. LEGO200 is the shared copy unless given.
+LEGO200 ?= ../shared/data/nerf_synthetic/lego_200
+benchmark-hierarchical-gpu: install  ## the hierarchical study at lego_200 for one GPU
+	$(PY) -m experiments.benchmark --hierarchical --scene=lego --data_dir=$(LEGO200) --steps=1000 --extra=batch_size=1024 --run_root=runs/benchmark/lego200-hierarchical --out_dir=experiments/results/lego200-hierarchical $(ARGS)
+
 tensorboard: install  ## watch runs/ in TensorBoard (localhost only unless HOST=...)
 	$(VENV)/bin/tensorboard --logdir runs --host $(TB_HOST) --port $(TB_PORT)
 
-test: install  ## the test suite (CI runs this)
-	$(PY) -m pytest -n 2 -q $(ARGS)
+test: install  ## the test suite but its heavy tier (CI runs both)
+	$(PY) -m pytest -n 2 -q -m "not heavy" $(ARGS)
+
+test-heavy: install  ## the heavy tier: whole pipelines and long trainings (CI runs it)
+	$(PY) -m pytest -n 2 -q -m heavy $(ARGS)
 
 lint: install
 	$(VENV)/bin/ruff check cheaper_nerf_tf experiments tests

@@ -5,7 +5,9 @@ accepted range or choices, and whether it decides the variables a checkpoint hol
 absl flags (cli/flags.py), the range checks (Config.validate) and the resume check
 (training/checkpoints.py) are all generated from these declarations. Library code takes
 these dataclasses (or plain arguments), never the parsed flags. Defaults follow the NeRF
-TensorFlow reference implementation where it has one.
+TensorFlow reference implementation where it has one; a setting declared None (or
+ray_clip's 'auto') is the method's: methods.resolve fills it from the method's defaults
+(cheaper_nerf_tf/methods), and a run's recorded config holds what was used.
 """
 
 from __future__ import annotations
@@ -16,9 +18,6 @@ from typing import Any, Dict, Iterator, Optional, Tuple
 
 from cheaper_nerf_tf.errors import ConfigError
 
-METHODS = ("vanilla", "cheaper", "cheaper_occ", "cheaper_hash")
-# the methods whose occupancy grid prunes samples before the field
-GRID_METHODS = ("cheaper_occ", "cheaper_hash")
 RAY_CLIPS = ("auto", "aabb", "none")
 PRECISIONS = ("auto", "float32", "mixed_bfloat16", "mixed_float16")
 DENSITY_ACTIVATIONS = ("relu", "softplus")
@@ -28,8 +27,8 @@ KERNELS = ("auto", "native", "tf")
 # how a setting decides a checkpoint's variables (the `shapes` of setting()):
 #   always     its value fixes variables or shapes
 #   presence   only whether it is > 0 does (n_importance: a fine network or none)
-#   grid       as always, where either run has the occupancy grid (GRID_METHODS)
-#   hash       as always, where either run has the hash field (cheaper_hash)
+#   grid       as always, where either run's method has the occupancy grid
+#   hash       as always, where either run's method has the hash field
 #   loss_scale as always, where either run is mixed_float16 (its loss scale is a variable)
 #   fine       as always, where both runs have a fine network (0 means the coarse size)
 SHAPE_RULES = ("always", "presence", "grid", "hash", "loss_scale", "fine")
@@ -120,8 +119,9 @@ class ModelConfig:
 
 @dataclasses.dataclass(frozen=True)
 class RenderConfig:
-    method: str = setting("vanilla", "vanilla NeRF, Cheaper-NeRF, Cheaper-NeRF with an "
-                          "occupancy grid, or that with the hash-grid field.", choices=METHODS,
+    method: str = setting("vanilla", "vanilla NeRF, Cheaper-NeRF (cheaper), Cheaper-NeRF with "
+                          "an occupancy grid (cheaper_occ), or that with the hash-grid field "
+                          "(cheaper_hash); methods.names() lists every registered one.",
                           shapes="always")
     n_samples: int = setting(64, "Coarse samples per ray.", range="[1, 8192]")
     n_importance: int = setting(0, "Extra fine samples (0: no fine MLP).", range="[0, 8192]",
@@ -130,17 +130,20 @@ class RenderConfig:
     lindisp: bool = setting(False, "Sample linearly in disparity.")
     chunk: int = setting(4096, "Rays per forward pass when rendering images.",
                          range="[1, 4194304]")
-    pool_factor: int = setting(4, "Cheaper-NeRF: consecutive samples averaged into one MLP "
-                               "point.", range="[1, 64]")
-    hash_pool_factor: int = setting(1, "cheaper_hash: consecutive samples averaged into one "
-                                    "point (1: none, measured better for this field than "
-                                    "Cheaper-NeRF's 4; docs/hash-field.md).", range="[1, 64]")
+    pool_factor: Optional[int] = setting(None, "Consecutive samples averaged into one field "
+                                         "point (default: the method's: 4 for cheaper and "
+                                         "cheaper_occ, 1 for vanilla and cheaper_hash, whose "
+                                         "field measured better unpooled; "
+                                         "docs/hash-field.md).", range="[1, 64]")
     pool_coarse: bool = setting(True, "Cheaper-NeRF: pool the coarse samples.")
     pool_fine: bool = setting(True, "Cheaper-NeRF: pool the fine samples.")
+    density_mask: Optional[bool] = setting(None, "Drop samples with sigma <= --mask_threshold "
+                                           "before compositing (default: the method's: off "
+                                           "for vanilla, on for the others).")
     mask_threshold: float = setting(0.0, "Cheaper-NeRF: drop samples with sigma <= threshold "
                                     "before compositing.", range="[0, 1e6]")
-    ray_clip: str = setting("auto", "Clip rays to the scene box (auto: for cheaper_occ only).",
-                            choices=RAY_CLIPS)
+    ray_clip: str = setting("auto", "Clip rays to the scene box (auto: the method's, where "
+                            "its occupancy grid covers the box).", choices=RAY_CLIPS)
     aabb: Tuple[float, ...] = setting((), "Scene box xmin,ymin,zmin,xmax,ymax,zmax (default: "
                                       "the scene's own).")
     occ_resolution: int = setting(64, "cheaper_occ: grid cells per axis.", range="[1, 512]",
@@ -149,25 +152,23 @@ class RenderConfig:
                                    "which a cell is empty.", range="[0, 1e6]")
     occ_decay: float = setting(0.95, "cheaper_occ: per-visit decay of a cell's estimate.",
                                range="(0, 1]")
-    occ_warmup: int = setting(200, "cheaper_occ: steps before the first refresh (nothing is "
-                              "pruned before it).", range="[0, inf)")
-    hash_occ_warmup: int = setting(64, "cheaper_hash: its --occ_warmup (the field learns the "
-                                   "coarse shape in fewer steps, and its unpruned steps are "
-                                   "5x dearer than pruned ones; docs/hash-field.md).",
-                                   range="[0, inf)")
+    occ_warmup: Optional[int] = setting(None, "Grid methods: steps before the first refresh "
+                                        "(nothing is pruned before it; default: the "
+                                        "method's: 200 for cheaper_occ, 64 for cheaper_hash, "
+                                        "whose field learns the coarse shape sooner; "
+                                        "docs/hash-field.md).", range="[0, inf)")
     occ_update_every: int = setting(16, "cheaper_occ: steps between grid refreshes.",
                                     range="[1, inf)")
     occ_update_fraction: float = setting(0.0625, "cheaper_occ: random cells per refresh, as a "
                                          "fraction of all (and as many occupied ones).",
                                          range="(0, 1]")
-    render_step: float = setting(0.0, "cheaper_occ (experimental): world units between "
-                                 "samples, kept where the grid is occupied (marching.py; "
-                                 "-1: the box diagonal / 1024; 0: --n_samples per ray, "
-                                 "pruned).", range="[-1, 1000]")
-    hash_render_step: float = setting(-1.0, "cheaper_hash: its --render_step (-1: the grid-"
-                                      "following marcher at the box diagonal / 1024, measured "
-                                      "better than 64 samples per ray; 0: --n_samples per "
-                                      "ray; docs/hash-field.md).", range="[-1, 1000]")
+    render_step: Optional[float] = setting(None, "Grid methods: world units between "
+                                           "samples, kept where the grid is occupied "
+                                           "(marching.py; -1: the box diagonal / 1024; 0: "
+                                           "--n_samples per ray, pruned; default: the "
+                                           "method's: 0 for cheaper_occ, -1 for cheaper_hash, "
+                                           "measured better there; docs/hash-field.md).",
+                                           range="[-1, 1000]")
     points_per_ray: int = setting(-1, "cheaper_occ: bound on MLP points per ray in a training "
                                   "batch, kept by pooling more than --pool_factor: marching, "
                                   "at every step; with --n_samples, until the grid's first "
@@ -180,61 +181,43 @@ class RenderConfig:
                            "(TensorFlow's ops: the reference), auto (native where they "
                            "build and no GPU is visible; cheaper_nerf_tf/native).",
                            choices=KERNELS)
-    march_segments: int = setting(0, "cheaper_occ: pieces a ray is marched in for early "
-                                  "stopping (0: 4 when marching with --render_step, 1 with "
-                                  "--n_samples, whose pruned rays keep ~2 points, and 1 for "
-                                  "cheaper_hash).",
-                                  range="[0, 256]")
+    march_segments: Optional[int] = setting(None, "Grid methods: pieces a ray is marched in "
+                                            "for early stopping (0: 4 when marching with "
+                                            "--render_step, 1 with --n_samples, whose pruned "
+                                            "rays keep ~2 points; default: the method's: 0, "
+                                            "and 1 for cheaper_hash).", range="[0, 256]")
 
     def stage_pool_factor(self, stage: str) -> int:
-        """The pool factor of one stage ('coarse' or 'fine'); 1 for vanilla."""
-        if self.method == "vanilla":
-            return 1
+        """--pool_factor where the stage ('coarse', 'fine') pools (--pool_<stage>), else 1."""
+        if self.pool_factor is None:
+            self.require_resolved()
         enabled = self.pool_coarse if stage == "coarse" else self.pool_fine
-        k = self.hash_pool_factor if self.use_hash else self.pool_factor
-        return k if enabled else 1
+        return self.pool_factor if enabled else 1
 
-    @property
-    def use_mask(self) -> bool:
-        return self.method in ("cheaper",) + GRID_METHODS
-
-    @property
-    def use_grid(self) -> bool:
-        return self.method in GRID_METHODS
-
-    @property
-    def use_hash(self) -> bool:
-        return self.method == "cheaper_hash"
-
-    @property
-    def warmup_steps(self) -> int:
-        """Steps before the grid's first refresh: --hash_occ_warmup for cheaper_hash, else
-        --occ_warmup."""
-        return self.hash_occ_warmup if self.use_hash else self.occ_warmup
-
-    @property
-    def sample_step(self) -> float:
-        """The method's --render_step: --hash_render_step for cheaper_hash."""
-        return self.hash_render_step if self.use_hash else self.render_step
+    def require_resolved(self) -> None:
+        """Raise ValueError while a method's setting is open (None, ray_clip 'auto')."""
+        open_ = [f.name for f in dataclasses.fields(self) if getattr(self, f.name) is None]
+        if open_ or self.ray_clip == "auto":
+            raise ValueError(f"RenderConfig(method={self.method!r}) leaves "
+                             f"{', '.join(open_ or ['ray_clip'])} to the method: resolve it "
+                             "first (cheaper_nerf_tf.methods.resolve)")
 
     def marches(self, aabb) -> bool:
-        """Whether samples follow the grid (marching.march) instead of n_samples per ray."""
-        return self.use_grid and self.sample_step != 0 and aabb is not None
+        """Whether a run's grid is sampled along (marching.march), not n_samples per ray."""
+        return self.render_step != 0 and aabb is not None
 
     def budget_per_ray(self, marching: bool) -> int:
         """--points_per_ray, or its default for the sampler (-1)."""
         return self.points_per_ray if self.points_per_ray >= 0 else (16 if marching else 0)
 
     def segments(self, marching: bool) -> int:
-        """--march_segments, or its default for the sampler (0): 4 when marching for the
-        NeRF MLP, 1 for the hash field (its points are cheap enough that each piece's
-        call costs more than early stopping saves: 0.047 against 0.049 s a step on
-        lego_100, one core of the Xeon, for 10% more points)."""
-        return self.march_segments or (4 if marching and not self.use_hash else 1)
+        """--march_segments, or for 0: 4 pieces when marching, 1 with n_samples per ray."""
+        return self.march_segments or (4 if marching else 1)
 
     @property
     def clips_rays(self) -> bool:
-        return self.ray_clip == "aabb" or (self.ray_clip == "auto" and self.use_grid)
+        self.require_resolved()
+        return self.ray_clip == "aabb"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -318,39 +301,26 @@ class Config:
     def validate(self) -> "Config":
         """Raise ConfigError (one line, with the fix) on an invalid combination."""
         r, m = self.render, self.model
-        for section, f in settings():
-            value = getattr(getattr(self, section), f.name)
-            if f.metadata["choices"]:
-                _choice(f.name, value, f.metadata["choices"])
-            elif f.metadata["range"]:
-                check_range(f.name, value)
+        for name in SECTIONS:
+            check_fields(getattr(self, name))
         if any(not 0 <= skip <= 64 for skip in m.skips):
             raise ConfigError(f"--skips={','.join(map(str, m.skips))}: each skip must be a "
                               "layer index in [0, 64]")
         for stage, n in [("coarse", r.n_samples), ("fine", r.n_samples + r.n_importance)]:
-            k = r.stage_pool_factor(stage)
-            if stage == "fine" and r.n_importance == 0:
+            if r.pool_factor is None or (stage == "fine" and r.n_importance == 0):
                 continue
+            k = r.stage_pool_factor(stage)
             if n % k:
                 flag = "n_samples" if stage == "coarse" else "n_samples + n_importance"
                 raise ConfigError(
                     f"{flag}={n} is not divisible by --pool_factor={k} ({stage} stage): "
                     f"choose sample counts that are multiples of {k}")
-        for name in ("render_step", "hash_render_step"):
-            v = getattr(r, name)
-            if v < 0 and v != -1:
-                raise ConfigError(f"--{name}={v} must be a step in world units (> 0), 0 "
-                                  "(n_samples per ray) or -1 (the box diagonal / 1024)")
-        if r.use_hash and r.n_importance > 0:
-            raise ConfigError("--method=cheaper_hash has one field and no fine stage: set "
-                              "--n_importance=0")
+        if r.render_step is not None and r.render_step < 0 and r.render_step != -1:
+            raise ConfigError(f"--render_step={r.render_step} must be a step in world units "
+                              "(> 0), 0 (n_samples per ray) or -1 (the box diagonal / 1024)")
         if 0 < m.hash_max_res < m.hash_min_res:
             raise ConfigError(f"--hash_max_res={m.hash_max_res} is below --hash_min_res="
                               f"{m.hash_min_res}: the finest level must be at least as fine")
-        if r.use_grid and r.sample_step != 0 and r.n_importance > 0:
-            raise ConfigError(f"--method={r.method} samples along the grid (--render_step), "
-                              "which has no fine stage: set --n_importance=0, or "
-                              "--render_step=0 for n_samples per ray with a fine stage")
         if r.aabb and (len(r.aabb) != 6 or not all(math.isfinite(x) for x in r.aabb)
                        or any(lo >= hi for lo, hi in zip(r.aabb[:3], r.aabb[3:]))):
             raise ConfigError(f"--aabb={','.join(str(a) for a in r.aabb)} must be 6 finite "
@@ -374,6 +344,7 @@ class Config:
                     values[key] = tuple(value)
             return sub_cls(**values)
 
+        d = {**d, "render": _one_method_settings(d.get("render") or {})}
         return cls(**{name: build(sub, d.get(name)) for name, sub in SECTIONS.items()})
 
     def replace(self, **sections: dict) -> "Config":
@@ -381,6 +352,35 @@ class Config:
         return Config(**{name: dataclasses.replace(getattr(self, name),
                                                    **sections.get(name, {}))
                          for name in SECTIONS})
+
+
+# cheaper_hash's own copies of settings before methods owned their defaults (older runs)
+HASH_TWINS = {"hash_pool_factor": "pool_factor", "hash_occ_warmup": "occ_warmup",
+              "hash_render_step": "render_step"}
+
+
+def _one_method_settings(render: dict) -> dict:
+    """An older run's render settings as it used them (twins folded, vanilla unpooled)."""
+    if "density_mask" in render:
+        return render
+    out = {k: v for k, v in render.items() if k not in HASH_TWINS}
+    method = render.get("method")
+    if method == "cheaper_hash":
+        out.update({HASH_TWINS[k]: v for k, v in render.items() if k in HASH_TWINS})
+        out["march_segments"] = out.get("march_segments") or 1
+    if method == "vanilla":
+        out["pool_factor"] = 1
+    return out
+
+
+def check_fields(section) -> None:
+    """Raise ConfigError where a field lies outside its range or choices (None: open)."""
+    for f in dataclasses.fields(section):
+        value = getattr(section, f.name)
+        if value is not None and f.metadata.get("choices"):
+            _choice(f.name, value, f.metadata["choices"])
+        elif value is not None and f.metadata.get("range"):
+            check_range(f.name, value, f.metadata["range"])
 
 
 def check_range(name: str, value, spec: str = "") -> None:

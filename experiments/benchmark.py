@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import os
 import resource
-import shlex
 import subprocess
 import sys
 import tempfile
@@ -31,8 +30,9 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 import numpy as np  # noqa: E402
 from absl import app, flags  # noqa: E402
 
+from cheaper_nerf_tf.cli.flags import define_setting  # noqa: E402
 from experiments.bench import budget as budget_mode  # noqa: E402
-from experiments.bench import curves, report_budget, report_steps, steps  # noqa: E402
+from experiments.bench import commands, curves, report_budget, report_steps, steps  # noqa: E402
 from experiments.bench.configs import (  # noqa: E402
     BUDGET_METHODS,
     CONVERGE_METHODS,
@@ -88,8 +88,10 @@ flags.DEFINE_string("out_dir", "", "Output folder; default experiments/results/<
 flags.DEFINE_bool("quick", False, "A toy size of the same pipeline (under 2 minutes).")
 flags.DEFINE_bool("render_study", True, "Also run the renderer-only work-precision study "
                   "(steps mode).")
-flags.DEFINE_integer("seed", 0, "Seed shared by all runs.")
-flags.DEFINE_string("precision", "float32", "MLP precision for all runs.")
+# every run's seed and MLP precision, declared as train's (config.py); the precision is
+# float32 here, not auto, so that the methods compared share one precision on any machine
+define_setting("seed")
+define_setting("precision", default="float32")
 flags.DEFINE_list("extra", [], "Extra --flag=value overrides for every run.")
 flags.DEFINE_multi_string("variant", [], "A further run: label:method[:flag=value...], e.g. "
                           "occ_march:cheaper_occ:render_step=-1 (added to the default "
@@ -194,8 +196,7 @@ def update_memory(out_dir: str) -> None:
     for run in report["runs"]:
         run["peak_memory_mb"] = measure_memory(run["method"])
         log(f"{run['method']}: peak {run['peak_memory_mb']:.0f} MB")
-    report["memory_command"] = "python -m experiments.benchmark " + " ".join(
-        shlex.quote(a) for a in sys.argv[1:])
+    report["memory_command"] = commands.command("experiments.benchmark", sys.argv[1:])
     with open(path, "w") as f:
         json.dump(report, f, indent=2)
     (report_budget if "budget_seconds" in report else report_steps).write_markdown(
@@ -310,8 +311,7 @@ def main(argv):
                             "eval_every": min(s.eval_every, 10), "eval_images": 1})
         elif s.quick:
             s = Settings(**{**s.__dict__, "eval_images": 1})
-        command = "python -m experiments.benchmark " + " ".join(
-            shlex.quote(a) for a in sys.argv[1:])
+        command = commands.command("experiments.benchmark", sys.argv[1:])
         t0 = time.perf_counter()
         report, cmp = (run_budget if s.budget else run_steps)(s, methods, out_dir,
                                                               command.strip())

@@ -27,6 +27,8 @@ from typing import Callable, Dict, List, Tuple
 
 import numpy as np
 
+from experiments.bench import commands
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 SHARED = os.environ.get("CHEAPER_NERF_SHARED_DATA",
                         os.path.join(HERE, "..", "..", "shared", "data"))
@@ -282,7 +284,7 @@ def main(argv) -> None:
     print(md)
     if a.out:
         os.makedirs(a.out, exist_ok=True)
-        cmd = "python -m experiments.capture_ladder " + " ".join(argv)
+        cmd = commands.command("experiments.capture_ladder", argv)
         with open(os.path.join(a.out, "capture.json"), "w") as f:
             json.dump({"command": cmd, "rows": rows}, f, indent=2)
         with open(os.path.join(a.out, "capture.md"), "w") as f:

@@ -22,6 +22,8 @@ import time
 import numpy as np
 from absl import app, flags
 
+from experiments.bench import commands
+
 flags.DEFINE_string("data_dir", os.path.join(os.path.dirname(__file__), "..", "..", "shared",
                                              "data", "nerf_synthetic", "lego_100"),
                     "A Blender-layout scene.")
@@ -87,7 +89,7 @@ def main(argv):
         for b in FLAGS.batch_sizes:
             rows.append(profile(int(b), root))
             print(json.dumps(rows[-1]), flush=True)
-    cmd = "python -m experiments.hash_profile " + " ".join(sys.argv[1:])
+    cmd = commands.command("experiments.hash_profile", sys.argv[1:])
     lines = ["# Where a cheaper_hash step's time goes", "", "Command:", "", f"    {cmd}", "",
              "| rays/step | s/step | MLP points/step | points/s through the step | field "
              "fwd+bwd+Adam s | field points/s | field's share |", "|---|---|---|---|---|---|---|"]

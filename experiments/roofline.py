@@ -31,6 +31,8 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 import numpy as np  # noqa: E402
 from absl import app, flags  # noqa: E402
 
+from experiments.bench import commands  # noqa: E402
+
 flags.DEFINE_string("data_dir", os.path.join(os.path.dirname(__file__), "..", "..", "shared",
                                              "data", "nerf_synthetic", "lego_100"),
                     "A Blender-layout scene.")
@@ -112,7 +114,7 @@ def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
     import tensorflow as tf
 
     from cheaper_nerf_tf.data import batching
-    from cheaper_nerf_tf.rendering import compositing, marching, occupancy
+    from cheaper_nerf_tf.rendering import compositing, marching, rays
 
     cfg, field, grid = trainer.cfg, trainer.coarse, trainer.grid
     ctx = trainer.context
@@ -121,7 +123,7 @@ def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
                                              trainer.step_value + 1)))
     o, d, v = batch["origins"], batch["directions"], batch["viewdirs"]
     r = tf.shape(o)[0]
-    near, far = occupancy.clip_to_box(o, d, tf.fill([r], ctx.near), tf.fill([r], ctx.far),
+    near, far = rays.clip_to_box(o, d, tf.fill([r], ctx.near), tf.fill([r], ctx.far),
                                       ctx.aabb)
     step = marching.step_for(cfg.render, ctx.aabb)
     per_ray = marching.max_per_ray(ctx.aabb, step)
@@ -207,7 +209,7 @@ def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
     t_adam = median_time(lambda: (apply(), variables[0].numpy()), repeats)
     out["adam"] = {"seconds": t_adam, "params": params}
 
-    sched = trainer.grid_schedule
+    sched = trainer.estimator
     t_grid = median_time(lambda: sched.refresh(trainer.step_value), max(repeats // 3, 3))
     out["grid_refresh_per_step"] = {"seconds": t_grid / cfg.render.occ_update_every,
                                     "points": sched.fraction * 2 * grid.num_cells}
@@ -295,7 +297,7 @@ def main(argv):
             results.append({"kernel": kernel, "points": points, "parts": p,
                             "ceiling": place(p, c, trainer.coarse)})
             print(json.dumps(results[-1]), flush=True)
-    cmd = "python -m experiments.roofline " + " ".join(sys.argv[1:])
+    cmd = commands.command("experiments.roofline", sys.argv[1:])
     lines = markdown(results, c, cmd, model)
     print("\n".join(lines))
     if FLAGS.out:

@@ -23,6 +23,8 @@ import time
 import numpy as np
 from absl import app, flags
 
+from experiments.bench import commands
+
 flags.DEFINE_list("runs", [], "Run folders (each with config.json and checkpoints).")
 flags.DEFINE_string("train_run", "", "A run folder to continue training in the throughput "
                     "windows (it is trained further: use a copy).")
@@ -42,8 +44,6 @@ def config_of(run_dir: str):
 
     with open(os.path.join(run_dir, "config.json")) as f:
         saved = json.load(f)
-    # runs made before --hash_render_step: --render_step was cheaper_hash's too
-    saved["render"].setdefault("hash_render_step", saved["render"].get("render_step", 0.0))
     cfg = Config.from_dict({k: saved[k] for k in ("data", "model", "render", "train")})
     return cfg.replace(train={"run_dir": run_dir})
 
@@ -145,7 +145,7 @@ def main(argv):
     import sys
 
     os.makedirs(FLAGS.out, exist_ok=True)
-    report = {"command": "python -m experiments.viewer_cost " + " ".join(sys.argv[1:]),
+    report = {"command": commands.command("experiments.viewer_cost", sys.argv[1:]),
               "cpus": sorted(os.sched_getaffinity(0)),
               "latency": [latency(r, FLAGS.repeats) for r in FLAGS.runs]}
     if FLAGS.train_run:

@@ -15,6 +15,23 @@ LEGO_100 = os.path.join(SHARED_DATA, "nerf_synthetic", "lego_100")
 FERN = os.path.join(SHARED_DATA, "nerf_llff_data", "fern")
 
 
+def tiny_config(data_dir, run_dir, method="vanilla", **train):
+    """A 2-step run of a tiny network on a scene of 16x16 views (tiny_embedded), with a
+    fine stage except for cheaper_occ; **train overrides TrainConfig."""
+    from cheaper_nerf_tf.config import Config, DataConfig, ModelConfig, RenderConfig, TrainConfig
+
+    t = dict(run_dir=str(run_dir), batch_size=64, max_steps=2, log_every=1, image_every=2,
+             ckpt_every=1)
+    t.update(train)
+    return Config(data=DataConfig(scene="embedded", data_dir=data_dir, procedural_size=16),
+                  model=ModelConfig(netdepth=2, netwidth=16, netdepth_fine=2, netwidth_fine=16,
+                                    skips=(), multires=4, multires_views=2),
+                  # cheaper_occ marches along its grid, which has no fine stage
+                  render=RenderConfig(method=method, n_samples=16, chunk=256,
+                                      n_importance=0 if method == "cheaper_occ" else 8),
+                  train=TrainConfig(**t))
+
+
 def shared_scene(path: str) -> str:
     """The path of a shared scene, or skip the test saying where it was looked for."""
     if not os.path.isdir(path):

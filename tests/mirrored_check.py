@@ -41,7 +41,7 @@ def main(method: str) -> None:
                                 else 8,
                                 # cheaper_occ: the grid is refreshed after every step
                                 # from step 1 on (the compared step is before any pruning)
-                                occ_resolution=8, occ_warmup=1, hash_occ_warmup=1,
+                                occ_resolution=8, occ_warmup=1,
                                 occ_update_every=1,
                                 # cheaper_hash with n_samples per ray, where the step is
                                 # exact: with its default marcher the two losses agree
@@ -49,7 +49,7 @@ def main(method: str) -> None:
                                 # up to lr (Adam's eps of 1e-15 turns any gradient,
                                 # however small, into a step of lr: the likely cause, not
                                 # yet shown)
-                                hash_render_step=0),
+                                render_step=0),
             train=TrainConfig(run_dir=os.path.join(tmp, strategy), batch_size=64,
                               max_steps=1, strategy=strategy))
         trainer = Trainer(cfg, log=lambda s: None)

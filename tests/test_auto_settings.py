@@ -6,17 +6,18 @@ import json
 import numpy as np
 import pytest
 
+from cheaper_nerf_tf import methods
 from cheaper_nerf_tf.config import Config, RenderConfig, TrainConfig
+from cheaper_nerf_tf.methods.optimizers import lr_schedule
 from cheaper_nerf_tf.training import precision
-from cheaper_nerf_tf.training.builders import lr_schedule
 from cheaper_nerf_tf.training.trainer import Trainer
-from test_train import tiny_config
+from conftest import tiny_config
 
 
 def cfg_of(method="vanilla", batch=1024, **render):
     r = dict(method=method, n_samples=64, n_importance=0)
     r.update(render)
-    return Config(render=RenderConfig(**r), train=TrainConfig(batch_size=batch))
+    return methods.resolve(Config(render=RenderConfig(**r), train=TrainConfig(batch_size=batch)))
 
 
 def test_expected_points_follow_each_method():
@@ -125,9 +126,9 @@ def test_auto_is_resolved_logged_and_written_to_config_json(tiny_embedded, tmp_p
 def test_learning_rate_decays_over_the_run_unless_set():
     t = TrainConfig(max_steps=20000, lrate=5e-4)
     assert t.decay_steps == 50000
-    schedule = lr_schedule(Config(train=t))
+    schedule = lr_schedule(t.lrate, Config(train=t))
     np.testing.assert_allclose(float(schedule(20000)), 5e-4 * 0.1 ** 0.4, rtol=1e-5)
     np.testing.assert_allclose(float(schedule(0)), 5e-4, rtol=1e-6)
     assert TrainConfig(max_steps=20000, lrate_decay_steps=250000).decay_steps == 250000
-    short = lr_schedule(Config(train=TrainConfig(max_steps=1000)))
+    short = lr_schedule(5e-4, Config(train=TrainConfig(max_steps=1000)))
     np.testing.assert_allclose(float(short(2500)), 5e-5, rtol=1e-5)

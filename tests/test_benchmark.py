@@ -11,6 +11,7 @@ from conftest import ROOT
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_benchmark_quick_writes_results_with_the_schema(tmp_path):
     out = tmp_path / "bench"
     cmd = [sys.executable, "-m", "experiments.benchmark", "--quick", f"--out_dir={out}",
@@ -55,3 +56,35 @@ def test_benchmark_quick_writes_results_with_the_schema(tmp_path):
     md = (out / "benchmark.md").read_text()
     assert "vanilla_equal_cost" in md and report["command"] in md
     assert "cheaper_occ against vanilla NeRF" in md
+
+
+def test_a_recorded_command_names_no_folder_of_the_machine_that_ran_it():
+    import tempfile
+
+    from experiments.bench.commands import command
+
+    parent = os.path.dirname(ROOT)
+    line = command("experiments.benchmark", [
+        f"--run_root={ROOT}/runs/x", f"--data_dir={parent}/shared/data/lego",
+        f"--out={tempfile.gettempdir()}/probe", f"--runs={parent}/runs/a,{parent}/runs/b",
+        "--methods=a,b", "--note=two words", "--lib=/usr/lib"])
+    assert line == ("python -m experiments.benchmark --run_root=runs/x "
+                    "--data_dir=../shared/data/lego --out=$TMPDIR/probe "
+                    "--runs=../runs/a,../runs/b --methods=a,b '--note=two words' "
+                    "--lib=/usr/lib")
+
+
+def test_no_committed_result_names_a_folder_of_the_machine_that_ran_it():
+    results = os.path.join(ROOT, "experiments", "results")
+    found = []
+    for folder in sorted(os.listdir(results)):
+        for name in (os.listdir(os.path.join(results, folder))
+                     if os.path.isdir(os.path.join(results, folder)) else []):
+            if name.endswith(".json"):
+                with open(os.path.join(results, folder, name)) as f:
+                    report = json.load(f)
+                for key in ("command", "memory_command"):
+                    if any(arg.split("=", 1)[-1].startswith(("/work", "/root", "/home", "/tmp"))
+                           or ",/" in arg for arg in str(report.get(key, "")).split()):
+                        found.append(f"{folder}/{name}: {key}")
+    assert not found, found

@@ -141,6 +141,7 @@ def bench_cmd(out, runs):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_budget_benchmark_killed_between_rounds_resumes_and_reports(tmp_path):
     out, runs = tmp_path / "bench", tmp_path / "runs"
     # kill -9 once five evaluations are written (the progress file is saved after each)

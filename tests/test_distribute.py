@@ -11,6 +11,7 @@ from conftest import ROOT
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 @pytest.mark.parametrize("method", ["vanilla", "cheaper", "cheaper_occ", "cheaper_hash"])
 def test_mirrored_step_equals_single_device_step(method):
     script = os.path.join(ROOT, "tests", "mirrored_check.py")

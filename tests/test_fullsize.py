@@ -71,6 +71,7 @@ def run_measured(cmd, **kw):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 @pytest.mark.parametrize("method", METHODS)
 def test_make_train_drums_at_800(drums_800, tmp_path, method):
     run_dir = tmp_path / "run"

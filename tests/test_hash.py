@@ -222,7 +222,7 @@ def test_cheaper_hash_trains_resumes_and_renders(tiny_embedded, tmp_path, kernel
                       model=ModelConfig(hash_levels=4, hash_log2_size=10, hash_max_res=64,
                                         hash_hidden=16),
                       render=RenderConfig(method="cheaper_hash", n_samples=16, chunk=128,
-                                          occ_resolution=8, hash_occ_warmup=3, occ_update_every=2,
+                                          occ_resolution=8, occ_warmup=3, occ_update_every=2,
                                           kernels=kernels),
                       train=TrainConfig(run_dir=str(tmp_path / "run"), batch_size=64,
                                         max_steps=steps, log_every=1, image_every=0,
@@ -256,7 +256,7 @@ def test_cheaper_hash_trains_resumes_and_renders(tiny_embedded, tmp_path, kernel
 def test_the_finest_level_follows_the_pixels_the_box_spans():
     from types import SimpleNamespace
 
-    from cheaper_nerf_tf.training.builders import pixels_across, scene_hash_max_res
+    from cheaper_nerf_tf.methods.cheaper_hash import pixels_across, scene_hash_max_res
 
     box = np.array([[-1.5] * 3, [1.5] * 3])
     poses = np.tile(np.eye(4), (4, 1, 1))

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
+from cheaper_nerf_tf import methods
 from cheaper_nerf_tf.config import Config, ModelConfig, RenderConfig
 from cheaper_nerf_tf.rendering import pipeline
-from cheaper_nerf_tf.training.builders import build_field
 
 S, N_IMP, R = 16, 32, 6
 
@@ -31,13 +31,14 @@ class Recorder:
 
 
 def fields(pool_coarse, pool_fine, method="cheaper"):
-    cfg = Config(model=ModelConfig(netdepth=2, netwidth=16, netdepth_fine=2, netwidth_fine=16,
-                                   skips=(), multires=4, multires_views=2),
-                 render=RenderConfig(method=method, n_samples=S, n_importance=N_IMP,
-                                     pool_coarse=pool_coarse, pool_fine=pool_fine,
-                                     perturb=False))
-    return cfg, Recorder(build_field(cfg, "coarse", "float32")), Recorder(
-        build_field(cfg, "fine", "float32"))
+    model = ModelConfig(netdepth=2, netwidth=16, netdepth_fine=2, netwidth_fine=16, skips=(),
+                        multires=4, multires_views=2)
+    cfg = methods.resolve(Config(model=model, render=RenderConfig(
+        method=method, n_samples=S, n_importance=N_IMP, pool_coarse=pool_coarse,
+        pool_fine=pool_fine, perturb=False)))
+    build = methods.get(method).build_field
+    return cfg, Recorder(build(cfg, "coarse", "float32")), Recorder(
+        build(cfg, "fine", "float32"))
 
 
 def explicit_mean(points, k):
@@ -107,3 +108,36 @@ def test_the_study_resumes_its_runs_and_extends_to_more_steps(tmp_path):
     assert sum("resumed from" in line for line in logs) == 2
     assert {os.path.basename(p) for p in glob.glob(str(tmp_path / "views" / "*.npy"))} == {
         f"{m}-{k}.npy" for m in methods for k in (2, 4)}
+
+
+@pytest.mark.slow
+@pytest.mark.heavy
+def test_the_gpu_command_runs_end_to_end_at_a_toy_size(tmp_path):
+    """make benchmark-hierarchical-gpu's own command line (lego_200, 1000 steps of 1024
+    rays, 25 views), with a toy network, 2 steps and no final scoring appended (absl keeps
+    a flag's last value): the study's whole pipeline at its real scene, on a CPU."""
+    import json
+    import shlex
+    import subprocess
+    import sys
+
+    from conftest import ROOT, SHARED_DATA, shared_scene
+    from experiments.bench.configs import HIERARCHICAL
+
+    lego200 = shared_scene(os.path.join(SHARED_DATA, "nerf_synthetic", "lego_200"))
+    plan = subprocess.run(["make", "-n", "benchmark-hierarchical-gpu", f"LEGO200={lego200}"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60).stdout
+    line = next(x for x in plan.splitlines() if "experiments.benchmark --hierarchical" in x)
+    args = shlex.split(line)[3:]  # after '<python> -m experiments.benchmark'
+    assert {"--steps=1000", "--extra=batch_size=1024", f"--data_dir={lego200}"} <= set(args)
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "experiments.benchmark", *args, "--quick", "--steps=2",
+         "--eval_every=2", "--final_stride=0", "--memory_probe_steps=0",
+         f"--run_root={tmp_path / 'runs'}", f"--out_dir={out}"],
+        cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads((out / "benchmark.json").read_text())
+    assert [r["method"] for r in report["runs"]] == [label for label, _, _ in HIERARCHICAL]
+    assert all(r["steps"] == 2 for r in report["runs"])
+    assert (out / "progression.png").is_file()

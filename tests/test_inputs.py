@@ -14,6 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cheaper_nerf_tf import config as config_lib
+from cheaper_nerf_tf import methods
 from cheaper_nerf_tf.data import Scene, load_blender, load_llff
 from cheaper_nerf_tf.errors import ConfigError, DataError, UserError
 from conftest import write_blender_scene
@@ -62,8 +63,8 @@ def test_out_of_range_values_are_one_line_naming_the_flag(section, name, default
 def test_unknown_precision_and_method_names_are_rejected():
     with pytest.raises(ConfigError, match="--precision='bf16' is not one of"):
         config_lib.Config(train=config_lib.TrainConfig(precision="bf16")).validate()
-    with pytest.raises(ConfigError, match="--method='cheap' is not one of"):
-        config_lib.Config(render=config_lib.RenderConfig(method="cheap")).validate()
+    with pytest.raises(ConfigError, match="--method='cheap' is not one of vanilla, cheaper"):
+        methods.resolve(config_lib.Config(render=config_lib.RenderConfig(method="cheap")))
     with pytest.raises(ConfigError, match="--aabb=.*6 finite numbers"):
         config_lib.Config(render=config_lib.RenderConfig(
             aabb=(0, 0, 0, 1, 1, float("inf")))).validate()
@@ -263,9 +264,9 @@ def test_the_resume_check_covers_exactly_the_settings_that_shape_variables():
     setting is named, changing any other is not."""
     from cheaper_nerf_tf.training.checkpoints import settings_mismatch
 
-    base = config_lib.Config().replace(render={"method": "cheaper_occ", "n_importance": 8},
-                                       model={"netdepth_fine": 4, "netwidth_fine": 64},
-                                       train={"precision": "mixed_float16"})
+    base = methods.resolve(config_lib.Config().replace(
+        render={"method": "cheaper_occ", "n_importance": 8},
+        model={"netdepth_fine": 4, "netwidth_fine": 64}, train={"precision": "mixed_float16"}))
     hash_base = base.replace(render={"method": "cheaper_hash", "n_importance": 0})
     for section, f in config_lib.settings():
         rule = f.metadata["shapes"]

@@ -15,9 +15,12 @@ import make_checkpoint_v1 as v1  # noqa: E402
 
 PACKAGE = os.path.join(os.path.dirname(HERE), "cheaper_nerf_tf")
 # a module may import its own package and packages of lower layers, never a higher one:
-# the method (rendering, fields) knows nothing of data on disk, training or commands
-LAYERS = {"errors": 0, "config": 0, "progress": 0, "native": 0, "rendering": 1, "fields": 2, "data": 2,
-          "evaluation": 3, "export": 4, "capture": 4, "training": 5, "viewer": 6, "cli": 7}
+# the fields (and their contract) know nothing of rendering; the render math nothing of
+# data on disk, methods, training or commands; a method (methods/) builds from them and
+# the training asks it
+LAYERS = {"errors": 0, "config": 0, "progress": 0, "native": 0, "fields": 1, "rendering": 2,
+          "data": 3, "evaluation": 4, "export": 5, "capture": 5, "methods": 6, "training": 7,
+          "viewer": 8, "cli": 9}
 
 
 def package_imports():

@@ -12,6 +12,7 @@ from plyfile import PlyData
 from cheaper_nerf_tf.data.procedural import AABB, DEFAULT_PRIMITIVES, AnalyticScene
 from cheaper_nerf_tf.errors import UserError
 from cheaper_nerf_tf.export import mesh as mesh_lib
+from cheaper_nerf_tf.fields.base import PooledField
 from conftest import ROOT
 
 SPHERE = DEFAULT_PRIMITIVES[0]  # dense: sigma 300, radius 0.55
@@ -23,7 +24,7 @@ def test_the_dense_spheres_mesh_lies_on_the_analytic_sphere():
     res = 64
     cell = float((AABB[1] - AABB[0])[0]) / (res - 1)
     # between the sphere's density (300) and every other primitive's (at most 40)
-    m = mesh_lib.extract_mesh(scene.field, AABB, resolution=res, threshold=150.0)
+    m = mesh_lib.extract_mesh(PooledField(scene.field), AABB, resolution=res, threshold=150.0)
     assert len(m.vertices) > 1000 and len(m.faces) > 1000
     dist = np.abs(np.linalg.norm(m.vertices - np.array(SPHERE.center), axis=-1)
                   - SPHERE.size[0])
@@ -44,7 +45,7 @@ def test_the_slabs_mesh_spans_its_analytic_thickness():
     box = np.array([[-0.9, -0.9, -0.7], [-0.3, 0.2, -0.4]], np.float32)
     res = 64
     cell_z = float(box[1, 2] - box[0, 2]) / (res - 1)
-    m = mesh_lib.extract_mesh(scene.field, box, resolution=res, threshold=3.0)
+    m = mesh_lib.extract_mesh(PooledField(scene.field), box, resolution=res, threshold=3.0)
     z = m.vertices[:, 2]
     top = SLAB.center[2] + SLAB.size[2]
     bottom = SLAB.center[2] - SLAB.size[2]
@@ -55,7 +56,8 @@ def test_the_slabs_mesh_spans_its_analytic_thickness():
 
 
 def test_the_ply_file_holds_vertices_normals_colours_and_faces(tmp_path):
-    m = mesh_lib.extract_mesh(AnalyticScene().field, AABB, resolution=24, threshold=150.0)
+    m = mesh_lib.extract_mesh(PooledField(AnalyticScene().field), AABB, resolution=24,
+                              threshold=150.0)
     path = tmp_path / "mesh.ply"
     mesh_lib.write_ply(m, str(path), comment="test")
     ply = PlyData.read(str(path))
@@ -68,12 +70,13 @@ def test_the_ply_file_holds_vertices_normals_colours_and_faces(tmp_path):
 
 def test_a_threshold_the_density_never_crosses_is_one_line():
     with pytest.raises(UserError, match=r"never crosses --mesh_threshold=1000"):
-        mesh_lib.extract_mesh(AnalyticScene().field, AABB, resolution=8, threshold=1000.0)
+        mesh_lib.extract_mesh(PooledField(AnalyticScene().field), AABB, resolution=8,
+                              threshold=1000.0)
 
 
 def test_chunked_density_equals_one_pass():
     scene = AnalyticScene()
-    density = mesh_lib.field_density(scene.field)
+    density = mesh_lib.field_density(PooledField(scene.field))
     a = mesh_lib.density_volume(density, AABB, 20, chunk=7)
     b = mesh_lib.density_volume(density, AABB, 20, chunk=20 ** 3)
     np.testing.assert_array_equal(a, b)
@@ -85,7 +88,7 @@ def test_chunked_density_equals_one_pass():
 @pytest.mark.slow
 def test_make_mesh_entry_point_writes_the_runs_mesh(tiny_embedded, tmp_path):
     from cheaper_nerf_tf.training.trainer import Trainer
-    from test_train import tiny_config
+    from conftest import tiny_config
 
     run = tmp_path / "run"
     Trainer(tiny_config(tiny_embedded, run, max_steps=2, image_every=0),

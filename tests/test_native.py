@@ -17,6 +17,7 @@ from cheaper_nerf_tf import native
 from cheaper_nerf_tf.fields.hash_encoding import CORNERS, PRIMES, HashEncoding
 from cheaper_nerf_tf.fields.hash_field import HashField
 from cheaper_nerf_tf.rendering import marching, occupancy
+from cheaper_nerf_tf.rendering.rays import clip_to_box
 
 pytestmark = pytest.mark.skipif(not native.available(),
                                 reason=f"C++ ops unavailable: {native.why_not()}")
@@ -143,7 +144,7 @@ def test_march_keeps_the_same_samples_as_the_tf_marcher():
     grid.set_occupied(bits)
     o, d = rays()
     r = int(o.shape[0])
-    near, far = occupancy.clip_to_box(o, d, tf.fill([r], 2.0), tf.fill([r], 6.0), box)
+    near, far = clip_to_box(o, d, tf.fill([r], 2.0), tf.fill([r], 6.0), box)
     far = tf.tensor_scatter_nd_update(far, [[30]], near[30:31])  # a zero-length ray
     step = marching.auto_step(box, 256)
     for max_per_ray in (marching.max_per_ray(box, step), 40):  # 40 truncates rays
@@ -185,7 +186,7 @@ def test_march_keeps_the_same_samples_as_the_tf_marcher():
 
 
 def test_fused_adam_equals_keras_adam():
-    from cheaper_nerf_tf.training.builders import FusedAdam
+    from cheaper_nerf_tf.methods.optimizers import FusedAdam
 
     def train(cls):
         variables = [keras.Variable(tf.random.stateless_normal([4096, 2], [0, 1])),

@@ -4,12 +4,16 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
+from cheaper_nerf_tf import methods
 from cheaper_nerf_tf.cli.flags import config_from_flagfile
 from cheaper_nerf_tf.config import Config, DataConfig, ModelConfig, RenderConfig, TrainConfig
 from cheaper_nerf_tf.data import procedural
 from cheaper_nerf_tf.errors import ConfigError
+from cheaper_nerf_tf.fields.base import PooledField
 from cheaper_nerf_tf.fields.nerf import NeRFField
-from cheaper_nerf_tf.rendering import occupancy, pipeline, rays
+from cheaper_nerf_tf.methods import render_config
+from cheaper_nerf_tf.rendering import estimators, occupancy, pipeline, rays
+from cheaper_nerf_tf.rendering.estimators import OccupancyEstimator
 from cheaper_nerf_tf.training.trainer import Trainer
 from conftest import FERN, shared_scene
 
@@ -73,14 +77,14 @@ def test_partial_refresh_decays_and_visits_random_and_occupied_cells():
 @pytest.mark.parametrize("pool", [1, 4])
 def test_pruned_rendering_equals_dense_rendering_where_the_grid_is_exact(pool):
     batch = view_rays()
-    field = pipeline.PooledField(SCENE.field, pool)
+    field = PooledField(SCENE.field, pool)
     common = dict(n_samples=128, pool_factor=pool, perturb=False, ray_clip="none")
-    dense_cfg = RenderConfig(method="cheaper", **common)  # the mask is exact: dense
-    occ_cfg = RenderConfig(method="cheaper_occ", early_stop=0.0, render_step=0, **common)
+    dense_cfg = render_config(method="cheaper", **common)  # the mask is exact: dense
+    occ_cfg = render_config(method="cheaper_occ", early_stop=0.0, render_step=0, **common)
     bg = tf.constant([1.0, 1.0, 1.0])
     dense = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, dense_cfg)["coarse"]
     pruned = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, occ_cfg,
-                                  grid=exact_grid())["coarse"]
+                                  estimator=OccupancyEstimator(exact_grid()))["coarse"]
     for key in ("rgb", "depth", "acc"):
         np.testing.assert_allclose(pruned[key].numpy(), dense[key].numpy(), atol=1e-5,
                                    err_msg=key)
@@ -88,13 +92,13 @@ def test_pruned_rendering_equals_dense_rendering_where_the_grid_is_exact(pool):
     assert int(pruned["kept"]) == int(dense["kept"])
 
     # clipping to the box and stopping opaque rays early change the result by < 1e-3
-    stop_cfg = RenderConfig(method="cheaper_occ", early_stop=1e-4, march_segments=4, render_step=0,
+    stop_cfg = render_config(method="cheaper_occ", early_stop=1e-4, march_segments=4, render_step=0,
                             **{**common, "ray_clip": "aabb"})
-    clipped_dense_cfg = RenderConfig(method=dense_cfg.method, **{**common, "ray_clip": "aabb"})
+    clipped_dense_cfg = render_config(method=dense_cfg.method, **{**common, "ray_clip": "aabb"})
     ref = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, clipped_dense_cfg,
                                aabb=procedural.AABB)["coarse"]
     fast = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, stop_cfg,
-                                grid=exact_grid(), aabb=procedural.AABB)["coarse"]
+                                estimator=OccupancyEstimator(exact_grid()), aabb=procedural.AABB)["coarse"]
     np.testing.assert_allclose(fast["rgb"].numpy(), ref["rgb"].numpy(), atol=1e-3)
     assert int(fast["points"]) < int(pruned["points"])
 
@@ -104,12 +108,13 @@ def test_an_all_empty_grid_renders_the_background_with_a_network():
                       pool_factor=4).build_for(16)
     grid = occupancy.OccupancyGrid(procedural.AABB, 8)
     grid.set_occupied(np.zeros(grid.num_cells, bool))
-    cfg = RenderConfig(method="cheaper_occ", n_samples=16, n_importance=8, render_step=0)
+    cfg = render_config(method="cheaper_occ", n_samples=16, n_importance=8, render_step=0)
     batch = view_rays(size=8)
     bg = tf.constant([0.2, 0.4, 0.6])
     with tf.GradientTape() as tape:
         out = pipeline.render_rays(field, field, batch, 2.0, 6.0, bg, cfg,
-                                   seed=tf.constant([1, 2]), grid=grid, aabb=procedural.AABB)
+                                   seed=tf.constant([1, 2]), estimator=OccupancyEstimator(grid),
+                                   aabb=procedural.AABB)
         loss = tf.reduce_mean(out["fine"]["rgb"])
     grads = tape.gradient(loss, field.trainable_variables)
     for stage in ("coarse", "fine"):
@@ -132,9 +137,10 @@ def test_rays_that_miss_the_box_cost_no_field_evaluation():
     d = tf.math.l2_normalize(tf.constant([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0],
                                           [0.0, 0.0, -1.0]]), -1)
     batch = {"origins": o, "directions": d, "viewdirs": d}
-    cfg = RenderConfig(method="cheaper_occ", n_samples=32, perturb=False, early_stop=0.0,
+    cfg = render_config(method="cheaper_occ", n_samples=32, perturb=False, early_stop=0.0,
                        render_step=0)
-    out = pipeline.render_rays(field, None, batch, 2.0, 6.0, tf.ones(3), cfg, grid=grid,
+    out = pipeline.render_rays(PooledField(field), None, batch, 2.0, 6.0, tf.ones(3), cfg,
+                               estimator=OccupancyEstimator(grid),
                                aabb=procedural.AABB)["coarse"]
     # only the third ray (down the z axis, through the box) reaches the field, with all
     # but its last sample, which sits on the clipped far bound (an interval of length 0)
@@ -162,7 +168,7 @@ def test_clip_to_box_matches_brute_force():
     d = rng.normal(0, 1, (200, 3)).astype(np.float32)
     d[:10, 0] = 0.0  # parallel to a slab
     near, far = np.zeros(200, np.float32), np.full(200, 8.0, np.float32)
-    lo, hi = (x.numpy() for x in occupancy.clip_to_box(o, d, near, far, procedural.AABB))
+    lo, hi = (x.numpy() for x in rays.clip_to_box(o, d, near, far, procedural.AABB))
     t = np.linspace(0, 8, 8001)
     pts = o[:, None] + d[:, None] * t[None, :, None]
     inside = np.all(np.abs(pts) <= 1.5, -1)
@@ -217,9 +223,10 @@ def test_cheaper_occ_config_errors_are_one_line():
     with pytest.raises(ConfigError, match="occ_resolution"):
         config_from_flagfile("experiments/configs/lego.flags", ["--occ_resolution=0"])
     cfg = config_from_flagfile("experiments/configs/lego.flags", ["--method=cheaper_occ"])
-    assert cfg.render.use_grid and cfg.render.use_mask and cfg.render.clips_rays
-    assert cfg.render.stage_pool_factor("coarse") == 4
-    assert not cfg.replace(render={"method": "cheaper"}).render.clips_rays
+    assert methods.get(cfg.render.method).grid and cfg.render.density_mask
+    assert cfg.render.clips_rays and cfg.render.stage_pool_factor("coarse") == 4
+    cheaper = config_from_flagfile("experiments/configs/lego.flags", ["--method=cheaper"])
+    assert not cheaper.render.clips_rays and not methods.get("cheaper").grid
 
 
 @pytest.mark.slow
@@ -240,8 +247,7 @@ def test_cheaper_occ_trains_on_forward_facing_llff_in_ndc(tmp_path):
 def test_refreshes_due_counts_the_refresh_steps(warmup, every):
     """The count a resumed run checks its grid against (a run killed between a step and
     its refresh makes that refresh on resume)."""
-    schedule = occupancy.GridSchedule(None, None, warmup=warmup, every=every, fraction=0.1,
-                                      seed=0)
+    schedule = OccupancyEstimator(None, warmup=warmup, every=every, fraction=0.1, seed=0)
     due = [schedule.due(s) for s in range(1, 260)]
     for step in range(260):
         assert schedule.due_count(step) == sum(due[:step])
@@ -280,7 +286,7 @@ def test_the_point_budget_merges_kept_points_as_a_naive_loop_does(per_ray):
     args = (_SmoothField(), grid, tf.constant(points), tf.constant(z), tf.constant(deltas),
             views)
     kw = dict(early_stop=0.0, segments=1, noise_std=0.0, noise_seed=None)
-    rgb, sigma, z_out, d_out, count, m = pipeline._prune_merged(*args, points_per_ray=per_ray,
+    rgb, sigma, z_out, d_out, count, m = estimators.prune_merged(*args, points_per_ray=per_ray,
                                                                 **kw)
     keep = grid.query(tf.constant(points)).numpy() & (deltas > 0)
     m_ref = max(1, min(p, -(-int(keep.sum()) // (r * per_ray))))
@@ -303,14 +309,14 @@ def test_the_point_budget_merges_kept_points_as_a_naive_loop_does(per_ray):
     assert int(count) == groups  # one MLP point per group
     assert np.all(np.diff(z_out.numpy(), axis=-1) >= 0)  # still sorted for importance sampling
     # within the budget (m = 1) it is the plain pruning, exactly
-    plain = pipeline._prune(*args, **kw)
-    wide = pipeline._prune_merged(*args, points_per_ray=p, **kw)
+    plain = estimators.prune(*args, **kw)
+    wide = estimators.prune_merged(*args, points_per_ray=p, **kw)
     assert int(wide.merge) == 1 and int(plain.evaluated) == int(keep.sum())
     for a, b in zip(plain[:5], wide[:5]):
         np.testing.assert_array_equal(a.numpy(), b.numpy())
     np.testing.assert_array_equal(plain.sigma.numpy() > 0, keep & (plain.sigma.numpy() > 0))
     grid.refreshes.assign(1)  # a refreshed grid prunes: the bound is the warm-up's only
-    after = pipeline._prune_merged(*args, points_per_ray=per_ray, **kw)
+    after = estimators.prune_merged(*args, points_per_ray=per_ray, **kw)
     assert int(after.merge) == 1
     for a, b in zip(plain[:5], after[:5]):
         np.testing.assert_array_equal(a.numpy(), b.numpy())

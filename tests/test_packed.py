@@ -6,7 +6,9 @@ import pytest
 import tensorflow as tf
 
 from cheaper_nerf_tf.data.procedural import AABB, AnalyticScene
-from cheaper_nerf_tf.rendering import compositing, marching, occupancy, pipeline
+from cheaper_nerf_tf.fields.base import PooledField
+from cheaper_nerf_tf.rendering import compositing, marching, occupancy, pipeline, rays
+from cheaper_nerf_tf.rendering.estimators import OccupancyEstimator
 
 
 def rays_through_box(n, seed=0):
@@ -16,7 +18,7 @@ def rays_through_box(n, seed=0):
     d = -o / 4 + rng.normal(0, 0.15, (n, 3))
     d = d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(0.5, 2.0, (n, 1))
     o, d = tf.constant(o, tf.float32), tf.constant(d, tf.float32)
-    near, far = occupancy.clip_to_box(o, d, tf.fill([n], 0.0), tf.fill([n], 20.0), AABB)
+    near, far = rays.clip_to_box(o, d, tf.fill([n], 0.0), tf.fill([n], 20.0), AABB)
     return o, d, tf.math.l2_normalize(d, -1), near, far
 
 
@@ -61,11 +63,12 @@ def test_packed_rendering_equals_the_dense_reference(k):
     """With an all-occupied grid nothing is pruned: the packed path (march, pool,
     field on the kept points, render_packed) must equal padding every ray."""
     scene = AnalyticScene()
-    field = pipeline.PooledField(scene.field, k)
+    field = PooledField(scene.field, k)
     o, d, v, near, far = rays_through_box(48)
     bg = tf.ones(3)
     step = 0.05
-    out = pipeline.render_stage_packed(field, o, d, v, near, far, bg, full_grid(), step=step,
+    out = pipeline.render_stage_packed(field, o, d, v, near, far, bg, OccupancyEstimator(full_grid()),
+                                       step=step,
                                        max_per_ray=marching.max_per_ray(AABB, step),
                                        use_mask=True)
     ref = dense_reference(scene.field, o, d, v, near, far, step, k, bg)
@@ -81,10 +84,10 @@ def test_an_exact_grid_prunes_without_changing_the_picture():
     bg = tf.ones(3)
     step = 0.02
     common = dict(step=step, max_per_ray=marching.max_per_ray(AABB, step), use_mask=True)
-    pruned = pipeline.render_stage_packed(scene.field, o, d, v, near, far, bg,
-                                          exact_grid(scene), **common)
-    dense = pipeline.render_stage_packed(scene.field, o, d, v, near, far, bg, full_grid(),
-                                         **common)
+    pruned = pipeline.render_stage_packed(PooledField(scene.field), o, d, v, near, far, bg,
+                                          OccupancyEstimator(exact_grid(scene)), **common)
+    dense = pipeline.render_stage_packed(PooledField(scene.field), o, d, v, near, far, bg,
+                                         OccupancyEstimator(full_grid()), **common)
     for key in ("rgb", "acc", "depth"):
         np.testing.assert_allclose(pruned[key].numpy(), dense[key].numpy(), rtol=1e-5,
                                    atol=1e-6, err_msg=key)
@@ -118,10 +121,11 @@ def test_early_stopping_skips_points_behind_opaque_matter():
     step = 0.02
     common = dict(step=step, max_per_ray=marching.max_per_ray(AABB, step), use_mask=True,
                   march_segments=4)
-    full = pipeline.render_stage_packed(scene.field, o, d, v, near, far, bg,
-                                        exact_grid(scene), **common)
-    stopped = pipeline.render_stage_packed(scene.field, o, d, v, near, far, bg,
-                                           exact_grid(scene), early_stop=1e-4, **common)
+    full = pipeline.render_stage_packed(PooledField(scene.field), o, d, v, near, far, bg,
+                                        OccupancyEstimator(exact_grid(scene)), **common)
+    stopped = pipeline.render_stage_packed(PooledField(scene.field), o, d, v, near, far, bg,
+                                           OccupancyEstimator(exact_grid(scene)),
+                                           early_stop=1e-4, **common)
     assert int(stopped["points"]) < int(full["points"])
     np.testing.assert_allclose(stopped["rgb"].numpy(), full["rgb"].numpy(), atol=1e-3)
 
@@ -130,7 +134,7 @@ def test_rays_that_miss_the_box_or_cross_only_empty_cells_cost_nothing():
     scene = AnalyticScene()
     o = tf.constant([[5.0, 5.0, 5.0], [0.0, 0.0, 4.0]])
     d = tf.constant([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-    near, far = occupancy.clip_to_box(o, d, tf.fill([2], 2.0), tf.fill([2], 6.0), AABB)
+    near, far = rays.clip_to_box(o, d, tf.fill([2], 2.0), tf.fill([2], 6.0), AABB)
     empty = occupancy.OccupancyGrid(AABB, 8)
     empty.set_occupied(np.zeros(512, bool))
     bg = tf.constant([0.2, 0.4, 0.6])
@@ -140,8 +144,10 @@ def test_rays_that_miss_the_box_or_cross_only_empty_cells_cost_nothing():
         calls.append(int(points.shape[0]))
         return scene.field(points, viewdirs)
 
-    out = pipeline.render_stage_packed(field, o, d, tf.math.l2_normalize(d, -1), near, far,
-                                       bg, empty, step=0.05, max_per_ray=200, use_mask=True)
+    out = pipeline.render_stage_packed(PooledField(field), o, d, tf.math.l2_normalize(d, -1),
+                                       near, far, bg, OccupancyEstimator(empty), step=0.05,
+                                       max_per_ray=200,
+                                       use_mask=True)
     assert int(out["points"]) == 0 and int(out["samples"]) == 0
     np.testing.assert_allclose(out["rgb"].numpy(), [[0.2, 0.4, 0.6]] * 2)
     np.testing.assert_allclose(out["acc"].numpy(), [0, 0])

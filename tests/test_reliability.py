@@ -18,8 +18,7 @@ from cheaper_nerf_tf.errors import CheckpointError, ConfigError, RunDirError, Ru
 from cheaper_nerf_tf.training import checkpoints
 from cheaper_nerf_tf.training.runlock import RunLock
 from cheaper_nerf_tf.training.trainer import Trainer
-from conftest import ROOT
-from test_train import tiny_config
+from conftest import ROOT, tiny_config
 
 
 def quiet_trainer(data_dir, run, logs=None, **train):

@@ -4,8 +4,10 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from cheaper_nerf_tf.config import RenderConfig
 from cheaper_nerf_tf.data.procedural import AnalyticScene
+from cheaper_nerf_tf.fields import pooling
+from cheaper_nerf_tf.fields.base import PooledField
+from cheaper_nerf_tf.methods import render_config
 from cheaper_nerf_tf.rendering import compositing, pipeline, sampling
 
 
@@ -123,7 +125,7 @@ def test_importance_samples_follow_the_histogram():
 def test_group_mean_and_pool_samples():
     x = tf.reshape(tf.range(2 * 8 * 3, dtype=tf.float32), [2, 8, 3])
     explicit = x.numpy().reshape(2, 2, 4, 3).mean(2)
-    np.testing.assert_allclose(sampling.group_mean(x, 4).numpy(), explicit)
+    np.testing.assert_allclose(pooling.group_mean(x, 4).numpy(), explicit)
     z = tf.constant([[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]])
     deltas = tf.constant([[1.0, 1.0, 1.0, 1.0, 1.0, 0.5]])
     zp, dp = sampling.pool_samples(z, deltas, 3)
@@ -152,7 +154,8 @@ def test_pipeline_on_the_analytic_field_converges_to_the_exact_render():
              "viewdirs": tf.constant(d, tf.float32)}
     errors = []
     for n in (32, 128, 512):
-        cfg = RenderConfig(n_samples=n, perturb=False)
-        out = pipeline.render_rays(scene.field, None, batch, 2.0, 6.0, tf.zeros(3), cfg)
+        cfg = render_config(n_samples=n, perturb=False)
+        out = pipeline.render_rays(PooledField(scene.field), None, batch, 2.0, 6.0, tf.zeros(3),
+                                   cfg)
         errors.append(np.abs(out["coarse"]["rgb"].numpy() - exact["rgb"].numpy()).mean())
     assert errors[2] < errors[1] < errors[0] and errors[2] < 0.01

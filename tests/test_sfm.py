@@ -223,6 +223,7 @@ def test_small_photos_get_a_finer_octave_above_the_default_rung():
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 @pytest.mark.parametrize("name", ["lego360", "fern_every_3rd", "fern_blur"])
 def test_harder_photo_sets_register_and_pose_close_to_the_reference(tmp_path, name):
     """Photo sets made from the shared data: fern with a third of its photos (wider
@@ -270,6 +271,7 @@ def test_runs_over_seeds_are_one_row_with_seed_0_and_the_spread():
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_a_run_is_repeatable_on_any_number_of_threads_and_the_seed_draws_it(tmp_path):
     """Blurred fern, whose worst camera moved over 1.56-2.75% of the spread in 30 runs
     before the photos were numbered in name order and RANSAC seeded: the same poses on
@@ -296,4 +298,6 @@ def test_a_negative_seed_is_refused_in_one_line(tmp_path):
                            f"--images={tmp_path}", "--seed=-1"], capture_output=True,
                           text=True, cwd=ROOT, timeout=120)
     assert proc.returncode == 2
-    assert proc.stderr.strip().startswith("error: --seed=-1: give 0 or more")
+    assert proc.stderr.strip().startswith("error: --seed=-1 is out of range: it must lie in "
+                                          "[0, 2147483647]")
+    assert len(proc.stderr.strip().splitlines()) == 1

@@ -9,7 +9,7 @@ import tensorflow as tf
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cheaper_nerf_tf.config import RenderConfig
+from cheaper_nerf_tf.methods import render_config
 from cheaper_nerf_tf.rendering import compositing, pipeline, rays, sampling
 
 SIGMAS = [0.0, 1e-10, 1e-6, 1.0, 1e3, 1e6, 1e10, np.inf]
@@ -107,7 +107,7 @@ class EmptyField:
                                                 (16, 2.0, 1e10)])
 def test_empty_rays_give_background_and_finite_everything(use_mask, n_samples, near, far):
     batch = analytic_batch(8)
-    cfg = RenderConfig(method="cheaper" if use_mask else "vanilla", n_samples=n_samples,
+    cfg = render_config(method="cheaper" if use_mask else "vanilla", n_samples=n_samples,
                        pool_factor=1, n_importance=4, perturb=True)
     bg = tf.constant([0.2, 0.4, 0.6])
     out = pipeline.render_rays(EmptyField(), EmptyField(), batch, near, far, bg, cfg,
@@ -126,7 +126,7 @@ def test_degenerate_bounds_with_a_real_field_have_finite_gradients(use_mask, n_s
     from cheaper_nerf_tf.fields.nerf import NeRFField
 
     field = NeRFField(depth=2, width=16, multires=4, multires_views=2).build_for(n_samples)
-    cfg = RenderConfig(method="cheaper" if use_mask else "vanilla", n_samples=n_samples,
+    cfg = render_config(method="cheaper" if use_mask else "vanilla", n_samples=n_samples,
                        pool_factor=1, perturb=False)
     batch = analytic_batch(16)
     with tf.GradientTape() as tape:
@@ -266,7 +266,7 @@ def test_nan_steps_are_skipped_counted_and_stop_the_run_without_losing_the_check
         tiny_embedded, tmp_path):
     from cheaper_nerf_tf.errors import TrainingDiverged
     from cheaper_nerf_tf.training.trainer import Trainer
-    from test_train import tiny_config
+    from conftest import tiny_config
 
     run = tmp_path / "run"
     good = Trainer(tiny_config(tiny_embedded, run, max_steps=2, image_every=0),
@@ -295,7 +295,7 @@ def test_nan_steps_are_skipped_counted_and_stop_the_run_without_losing_the_check
                                               ("mixed_bfloat16", "cheaper_occ")])
 def test_mixed_precision_trains(tiny_embedded, tmp_path, precision, method):
     from cheaper_nerf_tf.training.trainer import Trainer
-    from test_train import tiny_config
+    from conftest import tiny_config
 
     cfg = tiny_config(tiny_embedded, tmp_path / precision, method, max_steps=3,
                       image_every=0, precision=precision)

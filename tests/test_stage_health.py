@@ -4,11 +4,11 @@ a real run, and the default fine network's size."""
 import numpy as np
 import pytest
 
+from cheaper_nerf_tf import methods
 from cheaper_nerf_tf.cli.flags import config_from_flagfile
-from cheaper_nerf_tf.training.builders import build_field
 from cheaper_nerf_tf.training.summaries import StageMonitor
 from cheaper_nerf_tf.training.trainer import Trainer
-from test_train import tiny_config
+from conftest import tiny_config
 
 
 def feed(monitor, steps, psnr, kept):
@@ -67,14 +67,14 @@ def test_a_stage_forced_dead_is_detected_in_a_real_run(tiny_embedded, tmp_path):
     warnings = [line for line in logs if line.startswith("warning:")]
     assert len(warnings) == 1 and "fine stage's density has been 0" in warnings[0]
     assert "step 5:" in warnings[0]
-    assert stats["kept_fraction_fine"] == 0 and stats["kept_fraction_coarse"] > 0
+    assert stats["live_fraction_fine"] == 0 and stats["live_fraction_coarse"] > 0
     assert stats["stage_warnings"] == 1
 
 
 def test_the_fine_network_follows_the_coarse_size_unless_set():
     cfg = config_from_flagfile("experiments/configs/embedded.flags", ["--n_importance=64"])
     assert cfg.model.netwidth == 128 and cfg.model.fine_width == 128
-    fine = build_field(cfg, "fine", "float32")
+    fine = methods.get(cfg.render.method).build_field(cfg, "fine", "float32")
     assert fine.mlp.hidden[0].units == 128 and len(fine.mlp.hidden) == 8
     wide = config_from_flagfile("experiments/configs/embedded.flags",
                                 ["--n_importance=64", "--netwidth_fine=256"])

@@ -9,23 +9,12 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from cheaper_nerf_tf.config import Config, DataConfig, ModelConfig, RenderConfig, TrainConfig
+from cheaper_nerf_tf.config import Config, DataConfig, RenderConfig
 from cheaper_nerf_tf.fields.nerf import NeRFField
+from cheaper_nerf_tf.methods import render_config
 from cheaper_nerf_tf.rendering import pipeline
 from cheaper_nerf_tf.training.trainer import Trainer
-
-
-def tiny_config(data_dir, run_dir, method="vanilla", **train):
-    t = dict(run_dir=str(run_dir), batch_size=64, max_steps=2, log_every=1, image_every=2,
-             ckpt_every=1)
-    t.update(train)
-    return Config(data=DataConfig(scene="embedded", data_dir=data_dir, procedural_size=16),
-                  model=ModelConfig(netdepth=2, netwidth=16, netdepth_fine=2, netwidth_fine=16,
-                                    skips=(), multires=4, multires_views=2),
-                  # cheaper_occ marches along its grid, which has no fine stage
-                  render=RenderConfig(method=method, n_samples=16, chunk=256,
-                                      n_importance=0 if method == "cheaper_occ" else 8),
-                  train=TrainConfig(**t))
+from conftest import tiny_config
 
 
 @pytest.mark.slow
@@ -108,8 +97,8 @@ def test_mask_with_pool_factor_one_equals_vanilla_including_gradients():
     field = NeRFField(depth=4, width=32, skips=(2,), multires=4, multires_views=2)
     field.build_for(32)
     batch = _random_batch(0)
-    vanilla = RenderConfig(method="vanilla", n_samples=32, perturb=False)
-    masked = RenderConfig(method="cheaper", n_samples=32, perturb=False, pool_factor=1)
+    vanilla = render_config(method="vanilla", n_samples=32, perturb=False)
+    masked = render_config(method="cheaper", n_samples=32, perturb=False, pool_factor=1)
     out_v, loss_v, grads_v = _loss_and_grads(field, vanilla, batch)
     out_m, loss_m, grads_m = _loss_and_grads(field, masked, batch)
     kept = int(out_m["kept"])

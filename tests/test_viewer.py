@@ -177,6 +177,7 @@ def ticked(page) -> list:
         "els => els.map(e => e.checked)")
 
 
+@pytest.mark.heavy
 def test_headless_chromium_sees_the_scene_and_follows_the_mouse(trained, tmp_path):
     if not os.path.exists(CHROMIUM):
         pytest.skip("chromium is not installed (.ci/run installs it: apt-get install chromium)")

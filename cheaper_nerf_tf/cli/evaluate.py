@@ -1,19 +1,24 @@
 """Render a split with the latest checkpoint and write metrics.json into the run folder."""
 
-from absl import flags
-
 from cheaper_nerf_tf import cli
-from cheaper_nerf_tf.cli.flags import config_from_flags, define_flags
+from cheaper_nerf_tf.cli.flags import (
+    config_from_flags,
+    define_flags,
+    define_section,
+    section_from_flags,
+)
+from cheaper_nerf_tf.cli.settings import EvalSettings
 
 define_flags()
-flags.DEFINE_string("split", "test", "Split to evaluate.")
+define_section(EvalSettings)
 
 
 def main(argv):
     from cheaper_nerf_tf.training.run import load_run
 
+    split = section_from_flags(EvalSettings).split
     run = load_run(config_from_flags(), log=cli.log)
-    result = run.score(flags.FLAGS.split, log=cli.log)
+    result = run.score(split, log=cli.log)
     h, w = result["size"]
     cli.log(f"{result['split']}: {result['num_images']} images at {h}x{w}, PSNR "
             f"{result['psnr']:.2f}, "

@@ -7,27 +7,26 @@
 import os
 import time
 
-from absl import flags
-
 from cheaper_nerf_tf import cli
-from cheaper_nerf_tf.cli.flags import config_from_flags, define_flags
-from cheaper_nerf_tf.config import check_range
+from cheaper_nerf_tf.cli.flags import (
+    config_from_flags,
+    define_flags,
+    define_section,
+    section_from_flags,
+)
+from cheaper_nerf_tf.cli.settings import MeshSettings
 from cheaper_nerf_tf.errors import ConfigError
 
 define_flags()
-flags.DEFINE_integer("mesh_resolution", 256, "Grid vertices per axis over the scene box.")
-flags.DEFINE_string("mesh_threshold", "auto",
-                    "Density of the surface (sigma); 'auto': half the 99th percentile of the "
-                    "density in the box.")
+define_section(MeshSettings)
 
 
 def main(argv):
     from cheaper_nerf_tf.export import mesh
     from cheaper_nerf_tf.training.run import load_run
 
-    res, threshold_flag = flags.FLAGS.mesh_resolution, flags.FLAGS.mesh_threshold
-    check_range("mesh_resolution", res, "[8, 1024]")
-    threshold = mesh.parse_threshold(threshold_flag)
+    s = section_from_flags(MeshSettings)
+    res, threshold = s.mesh_resolution, mesh.parse_threshold(s.mesh_threshold)
     run = load_run(config_from_flags(), log=cli.log)
     if run.aabb is None:
         raise ConfigError(f"{run.scene.name} has no scene box to mesh: pass "

@@ -8,23 +8,12 @@
 import os
 import tempfile
 
-from absl import flags
-
 from cheaper_nerf_tf import cli
+from cheaper_nerf_tf.cli.flags import define_section, section_from_flags
+from cheaper_nerf_tf.cli.settings import PosesSettings
 from cheaper_nerf_tf.errors import ConfigError
 
-flags.DEFINE_string("images", "", "Folder of photos (.png/.jpg) of one scene, one camera.")
-flags.DEFINE_string("out", "", "Scene folder to create (default "
-                    "data/nerf_llff_data/<name of the photo folder>); must not exist yet.")
-flags.DEFINE_integer("factor", 0, "Downscale factor of images_<factor>/ (0: the smallest "
-                     "power of two that brings the width to at most 512 pixels).")
-flags.DEFINE_enum("camera_model", "SIMPLE_RADIAL", ["SIMPLE_PINHOLE", "PINHOLE",
-                                                    "SIMPLE_RADIAL", "RADIAL"],
-                  "COLMAP camera model shared by all photos.")
-flags.DEFINE_integer("min_registered", -1, "Write no scene when fewer photos register "
-                     "(-1: half of them, at least 8).")
-flags.DEFINE_integer("seed", 0, "Seed of RANSAC and the mapper: the same photos and seed "
-                     "give the same poses; another seed, another draw of them.")
+define_section(PosesSettings)
 
 
 def auto_factor(width: int) -> int:
@@ -37,14 +26,9 @@ def auto_factor(width: int) -> int:
 def main(argv):
     from cheaper_nerf_tf.capture import sfm
 
-    f = flags.FLAGS
+    f = section_from_flags(PosesSettings)
     if not f.images:
         raise ConfigError("give the photo folder: make poses IMAGES=path/to/photos")
-    if f.seed < 0:
-        raise ConfigError(f"--seed={f.seed}: give 0 or more (COLMAP reads a negative seed "
-                          "as unseeded, and runs would differ)")
-    if f.factor < 0 or f.factor > 64:
-        raise ConfigError(f"--factor={f.factor} is out of range: it must lie in [0, 64]")
     name = os.path.basename(os.path.normpath(f.images))
     out = f.out or os.path.join("data", "nerf_llff_data", name)
     if os.path.exists(out) and (not os.path.isdir(out) or os.listdir(out)):

@@ -3,16 +3,20 @@
 import os
 
 import numpy as np
-from absl import flags
 
 from cheaper_nerf_tf import cli
-from cheaper_nerf_tf.cli.flags import config_from_flags, define_flags
+from cheaper_nerf_tf.cli.flags import (
+    config_from_flags,
+    define_flags,
+    define_section,
+    section_from_flags,
+)
+from cheaper_nerf_tf.cli.settings import VideoSettings
 from cheaper_nerf_tf.errors import UserError
 from cheaper_nerf_tf.progress import Eta
 
 define_flags()
-flags.DEFINE_integer("render_frames", 40, "Frames along the path (0: all of it).")
-flags.DEFINE_integer("fps", 15, "Video frame rate.")
+define_section(VideoSettings)
 
 
 def main(argv):
@@ -21,11 +25,12 @@ def main(argv):
     from cheaper_nerf_tf.rendering.images import to_uint8
     from cheaper_nerf_tf.training.run import load_run
 
+    video = section_from_flags(VideoSettings)
     run = load_run(config_from_flags(), log=cli.log)
     poses = run.scene.render_poses
     if poses is None:
         raise UserError("this scene has no camera path to render")
-    n = flags.FLAGS.render_frames
+    n = video.render_frames
     if n and n < len(poses):
         poses = poses[np.linspace(0, len(poses) - 1, n).round().astype(int)]
     out_dir = os.path.join(run.run_dir, f"render_{run.step_value:06d}")
@@ -45,7 +50,7 @@ def main(argv):
     for name, frames in (("rgb", rgbs), ("depth", depths)):
         path = os.path.join(out_dir, f"{name}.mp4")
         # macro_block_size=1: tiny NeRF frames (100x100) are not multiples of 16
-        imageio.mimwrite(path, frames, fps=flags.FLAGS.fps, macro_block_size=1)
+        imageio.mimwrite(path, frames, fps=video.fps, macro_block_size=1)
     cli.log(f"wrote {len(poses)} frames and rgb.mp4 / depth.mp4 into {out_dir}")
 
 

@@ -21,6 +21,7 @@ import numpy as np
 import tensorflow as tf
 
 from cheaper_nerf_tf.errors import ConfigError, UserError
+from cheaper_nerf_tf.fields.base import Field
 from cheaper_nerf_tf.progress import Eta
 from cheaper_nerf_tf.rendering import pipeline
 
@@ -36,17 +37,9 @@ class Mesh:
     colors: np.ndarray
 
 
-def field_density(field) -> Callable[[tf.Tensor], tf.Tensor]:
-    """sigma [N] at points [N, 3]: field.density when the field has it, else the contract
-    with one sample per ray."""
-    if hasattr(field, "density"):
-        return field.density
-
-    def density(points):
-        views = tf.tile(tf.constant([[0.0, 0.0, 1.0]], points.dtype), [tf.shape(points)[0], 1])
-        return pipeline.query_points(field, points, views)[1]
-
-    return density
+def field_density(field: Field) -> Callable[[tf.Tensor], tf.Tensor]:
+    """sigma [N] at points [N, 3] (a Field's density; fields/base.py)."""
+    return field.density
 
 
 def density_volume(density_fn: Callable, aabb: np.ndarray, resolution: int,

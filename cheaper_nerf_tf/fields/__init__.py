@@ -1,2 +1,2 @@
-"""What the renderer queries, behind one contract (fields/nerf.py): encodings, the NeRF
-field, the hash-grid field."""
+"""What the renderer queries, behind one contract (base.py: Field): pooling.py
+(Cheaper-NeRF's pooled points), encodings, the NeRF field, the hash-grid field."""

@@ -7,7 +7,7 @@ from typing import Optional, Tuple
 import keras
 import tensorflow as tf
 
-from cheaper_nerf_tf.rendering.sampling import check_poolable, group_mean
+from cheaper_nerf_tf.fields.pooling import check_poolable, group_mean
 
 
 @keras.saving.register_keras_serializable(package="cheaper_nerf_tf")

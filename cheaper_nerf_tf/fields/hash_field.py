@@ -40,7 +40,7 @@ import numpy as np
 import tensorflow as tf
 
 from cheaper_nerf_tf.fields.hash_encoding import HashEncoding, spherical_harmonics
-from cheaper_nerf_tf.rendering.sampling import check_poolable, group_mean
+from cheaper_nerf_tf.fields.pooling import check_poolable, group_mean
 
 # padded point counts, a factor sqrt(2) apart, multiples of 256: 1024 .. 2^19
 BUCKETS = tuple(int(256 * math.ceil(2 ** (10 + i / 2) / 256)) for i in range(19))

@@ -1,13 +1,7 @@
 """The NeRF MLP and the field the renderer queries.
 
-Field contract (what render/train code relies on):
-    field(points [R, S, 3], viewdirs [R, 3]) -> rgb [R, S / k, 3], sigma [R, S / k]
-with k = field.pool_factor (1 for vanilla NeRF), rgb in [0, 1] and sigma >= 0, both in
-float32 whatever precision the MLP runs in. The analytic scene's field satisfies the same
-contract with k = 1. A field may also offer the flat, unpooled forms that pruning needs
-(pipeline.query_points falls back to the contract above when it does not):
-    field.query(points [N, 3], viewdirs [N, 3]) -> rgb [N, 3], sigma [N]
-    field.density(points [N, 3]) -> sigma [N]
+NeRFField is a Field (fields/base.py: the call on [R, S, 3] samples pooled by
+pool_factor, query on flat pooled points, density); k = 1 is vanilla NeRF's.
 """
 
 from __future__ import annotations

@@ -174,9 +174,9 @@ def segments_of(order: tf.Tensor, num_segments: int) -> tf.Tensor:
 
 
 def step_for(cfg, aabb) -> float:
-    """The marching step in world units of a RenderConfig: its sample_step
-    (--render_step, --hash_render_step for cheaper_hash), or the box diagonal / 1024 (-1)."""
-    step = cfg.sample_step
+    """The marching step in world units of a RenderConfig: its --render_step, or the box
+    diagonal / 1024 (-1)."""
+    step = cfg.render_step
     return step if step > 0 else auto_step(aabb)
 
 

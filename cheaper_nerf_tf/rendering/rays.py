@@ -112,3 +112,28 @@ def orbit_pose(theta_deg: float, phi_deg: float, radius: float) -> np.ndarray:
     t, e = np.deg2rad(theta_deg), np.deg2rad(-phi_deg)
     eye = radius * np.array([np.cos(e) * np.sin(t), -np.cos(e) * np.cos(t), np.sin(e)])
     return look_at(eye, np.zeros(3), np.array([0.0, 0.0, 1.0]))
+
+
+def clip_to_box(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far: tf.Tensor,
+                aabb) -> tuple:
+    """Ray bounds clipped to a box (the slab method).
+
+    Args:
+      origins, directions: [R, 3]; near, far: [R]; aabb: [2, 3].
+    Returns:
+      near [R], far [R] inside the original bounds; a ray that misses the box gets
+      near = far = its far bound, so every interval has zero length.
+    """
+    aabb = tf.constant(np.asarray(aabb, np.float32).reshape(2, 3))
+    d = tf.cast(directions, tf.float32)
+    o = tf.cast(origins, tf.float32)
+    tiny = 1e-12
+    safe = tf.where(tf.abs(d) < tiny, tf.where(d < 0, -tiny, tiny), d)
+    t0 = (aabb[0] - o) / safe
+    t1 = (aabb[1] - o) / safe
+    t_in = tf.reduce_max(tf.minimum(t0, t1), -1)
+    t_out = tf.reduce_min(tf.maximum(t0, t1), -1)
+    lo = tf.maximum(near, t_in)
+    hi = tf.minimum(far, t_out)
+    hit = lo < hi
+    return tf.where(hit, lo, far), tf.where(hit, hi, far)

@@ -10,7 +10,7 @@ from typing import Optional, Tuple
 
 import tensorflow as tf
 
-from cheaper_nerf_tf.errors import ConfigError
+from cheaper_nerf_tf.fields.pooling import check_poolable, group_mean, group_sum
 
 
 def stratified_samples(near: tf.Tensor, far: tf.Tensor, num_samples: int, *,
@@ -83,28 +83,6 @@ def sample_pdf(bins: tf.Tensor, weights: tf.Tensor, num_samples: int, *,
     frac = tf.clip_by_value(tf.math.divide_no_nan(u - cdf_lo, denom), 0.0, 1.0)
     samples = bin_lo + frac * (bin_hi - bin_lo)
     return tf.sort(samples, axis=-1)
-
-
-def check_poolable(num_samples: int, pool_factor: int) -> None:
-    if pool_factor < 1 or num_samples % pool_factor:
-        raise ConfigError(f"{num_samples} samples per ray cannot be pooled in groups of "
-                          f"{pool_factor}: make the sample count a multiple of the pool factor")
-
-
-def _grouped(x: tf.Tensor, k: int) -> tf.Tensor:
-    """[R, S, ...] -> [R, S/k, k, ...]: consecutive samples side by side."""
-    shape = tf.shape(x)
-    return tf.reshape(x, tf.concat([[shape[0], shape[1] // k, k], shape[2:]], 0))
-
-
-def group_mean(x: tf.Tensor, k: int) -> tf.Tensor:
-    """Mean of every k consecutive entries along axis 1: [R, S, ...] -> [R, S/k, ...]."""
-    return x if k == 1 else tf.reduce_mean(_grouped(x, k), axis=2)
-
-
-def group_sum(x: tf.Tensor, k: int) -> tf.Tensor:
-    """Sum of every k consecutive entries along axis 1: [R, S, ...] -> [R, S/k, ...]."""
-    return x if k == 1 else tf.reduce_sum(_grouped(x, k), axis=2)
 
 
 def pool_samples(z_vals: tf.Tensor, deltas: tf.Tensor, k: int) -> Tuple[tf.Tensor, tf.Tensor]:

@@ -25,7 +25,7 @@ from typing import Callable, Dict, Iterable, List, Optional
 
 import tensorflow as tf
 
-from cheaper_nerf_tf import config, errors
+from cheaper_nerf_tf import config, errors, methods
 from cheaper_nerf_tf.errors import CheckpointError, RunDirError
 
 STATE_FILE = "checkpoint"
@@ -83,8 +83,8 @@ def settings_mismatch(saved: Dict, current: Dict) -> List[str]:
 
     both = (saved, current)
     has_fine = all((get(d, "render", "n_importance") or 0) > 0 for d in both)
-    has_grid = any(get(d, "render", "method") in config.GRID_METHODS for d in both)
-    has_hash = any(get(d, "render", "method") == "cheaper_hash" for d in both)
+    groups = set().union(*(methods.shape_groups(get(d, "render", "method")) for d in both))
+    has_grid, has_hash = "grid" in groups, "hash" in groups
     out = []
     for section, f in config.settings():
         rule, name = f.metadata["shapes"], f.name

@@ -1,98 +1,17 @@
-"""What the training loop does around its steps, one hook each, on its own schedule.
-
-The loop (Trainer._train) runs a compiled step, then the hooks in order. A hook whose
-`in_step` is true is part of the step's cost (its time counts as training time: the grid
-refresh, the precision switch); the others run after the step's time is taken, and only
-after a finite step (summaries, stage health, held-out images, checkpoints). nerfstudio's
-training callbacks are the model.
-
-    hook.after_step(info)   after every step; info: StepInfo
-    hook.end(info)          once, when the loop stops (info of the last step, or None)
+"""The training loop's own hooks: stage health, progress and summaries, held-out images,
+checkpoints. The contract (Hook, StepInfo) and the hooks a method brings (the grid
+refresh, the warm-up's precision, XLA shapes) are in methods/hooks.py.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from typing import Callable, Dict, List, Optional
 
+from cheaper_nerf_tf.methods.hooks import Hook, StepInfo
 from cheaper_nerf_tf.training import summaries
 
-
-@dataclasses.dataclass
-class StepInfo:
-    """One finished step as the hooks see it.
-
-    step: the global step after it; out: its statistics (floats), which in-step hooks
-    may add to; last: the step the loop trains to; time_up: the time limit was reached
-    with it; seconds_left: training time left under a time limit (None without one);
-    finite: the step was applied (loss and gradients finite).
-    """
-
-    step: int
-    out: Dict[str, float]
-    last: int
-    time_up: bool = False
-    seconds_left: Optional[float] = None
-    finite: bool = True
-
-
-class Hook:
-    in_step = False
-
-    def after_step(self, info: StepInfo) -> None:
-        pass
-
-    def end(self, info: Optional[StepInfo]) -> None:
-        pass
-
-
-class GridRefresh(Hook):
-    """cheaper_occ: refresh the occupancy grid when its schedule says so (grid.due)."""
-
-    in_step = True
-
-    def __init__(self, schedule):
-        self.schedule = schedule
-
-    def after_step(self, info: StepInfo) -> None:
-        if self.schedule.due(info.step):
-            self.schedule.refresh(info.step)
-        info.out["occupied_fraction"] = self.schedule.occupied_fraction
-
-
-class WarmupPrecision(Hook):
-    """Under --precision=auto, cheaper_occ's unpruned warm-up steps may train in
-    bfloat16 (precision.py): at the grid's first refresh the MLPs go back to the run's
-    policy and retrace() makes the step anew in it."""
-
-    in_step = True
-
-    def __init__(self, policy, warmup: int, retrace: Callable[[], None]):
-        self.policy, self.warmup, self.retrace = policy, warmup, retrace
-
-    def after_step(self, info: StepInfo) -> None:
-        if self.policy.warm and info.step >= self.warmup:  # the grid prunes from here
-            self.policy.set(False)
-            self.retrace()
-
-
-class XlaShapes(Hook):
-    """cheaper_hash: the padded sizes the XLA field has met (each one compiled once, with
-    its backward), logged when a new one appears, so that a run compiling anew every step
-    would show at once. bucket_of: points -> padded size (fields/hash_field.py)."""
-
-    def __init__(self, bucket_of: Callable[[int], int], log: Callable[[str], None],
-                 sizes: set):
-        self.bucket_of, self.log = bucket_of, log
-        self.sizes = sizes  # the run's, kept across its train() calls
-
-    def after_step(self, info: StepInfo) -> None:
-        size = self.bucket_of(int(info.out["mlp_points"]))
-        if size not in self.sizes:
-            self.sizes.add(size)
-            self.log(f"step {info.step}: XLA field compiled for {size} points "
-                     f"({len(self.sizes)} training shapes so far)")
+__all__ = ["Hook", "StepInfo", "StageHealth", "Progress", "HeldoutImages", "Checkpoints"]
 
 
 class StageHealth(Hook):

@@ -18,6 +18,8 @@ from typing import Optional, Sequence, Tuple
 
 import tensorflow as tf
 
+from cheaper_nerf_tf import methods
+
 # MLP points per train step from which mixed_bfloat16 is chosen (see above)
 MIN_POINTS = 8192
 # the fraction of pooled points an occupancy grid keeps once it prunes: 2200 of 16384 on
@@ -55,12 +57,13 @@ def chip_bf16() -> Optional[str]:
 def expected_points(cfg) -> float:
     """MLP points per train step that the config will evaluate (coarse + fine)."""
     r, b = cfg.render, cfg.train.batch_size
-    if r.use_grid and r.sample_step != 0:
+    grid = methods.get(r.method).grid
+    if grid and r.render_step != 0:
         bound = r.budget_per_ray(True)
         coarse = b * bound if bound else b * r.n_samples
     else:
         coarse = b * r.n_samples / r.stage_pool_factor("coarse")
-        if r.use_grid:
+        if grid:
             coarse *= GRID_KEEP
     fine = 0.0
     if r.n_importance > 0:
@@ -70,9 +73,9 @@ def expected_points(cfg) -> float:
 
 def resolve(cfg) -> Tuple[str, str]:
     """(the policy --precision=auto runs, why), for this machine and config."""
-    if cfg.render.use_hash:
-        return "float32", ("the hash field: its 64-wide MLPs and table lookups are not "
-                           "measured to gain from bfloat16")
+    fixed = methods.get(cfg.render.method).fixed_precision(cfg)
+    if fixed is not None:
+        return fixed
     chip = chip_bf16()
     points = expected_points(cfg)
     if chip is None:
@@ -89,8 +92,8 @@ def warmup_policy(cfg, policy: str) -> Optional[str]:
     at least MIN_POINTS MLP points: 16384 for a 1024-ray lego batch, 1.85x faster in
     bfloat16 here, against about 2k once the grid prunes); else None."""
     r = cfg.render
-    if policy != "float32" or not r.use_grid or r.use_hash or r.sample_step != 0 \
-            or r.warmup_steps <= 0:
+    if policy != "float32" or not methods.get(r.method).bf16_warmup or r.render_step != 0 \
+            or r.occ_warmup <= 0:
         return None
     per_ray = r.n_samples // r.stage_pool_factor("coarse")
     bound = r.budget_per_ray(marching=False)

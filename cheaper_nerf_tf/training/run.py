@@ -3,8 +3,9 @@
     load_run(config) -> Run    the fields and grid of a run folder's newest readable
                                checkpoint (one-line error when there is none)
 
-A Run resolves the config (--precision=auto), loads the scene, builds the fields, the
-occupancy grid and the step counter, and restores them from <run_dir>/checkpoints; it
+A Run resolves the config (its method's defaults, --precision=auto), loads the scene,
+has its method (cheaper_nerf_tf/methods) build the fields, the occupancy grid and the
+optimizer, adds the step counter, and restores them from <run_dir>/checkpoints; it
 renders whole images and scores splits. The Trainer (trainer.py) is a Run that also owns
 an optimizer, the run folder's lock and the training loop.
 """
@@ -18,21 +19,14 @@ import keras
 import numpy as np
 import tensorflow as tf
 
-from cheaper_nerf_tf import native
+from cheaper_nerf_tf import methods, native
 from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.data import Scene, load_scene
 from cheaper_nerf_tf.errors import CheckpointError, ConfigError, UserError
 from cheaper_nerf_tf.evaluation import scoring
 from cheaper_nerf_tf.rendering import images
+from cheaper_nerf_tf.rendering.estimators import OccupancyEstimator
 from cheaper_nerf_tf.training import checkpoints, devices, precision, rundir, train_step
-from cheaper_nerf_tf.training.builders import (
-    build_field,
-    build_grid,
-    make_optimizer,
-    pixels_across,
-    scene_box,
-    scene_hash_max_res,
-)
 
 Logger = Callable[[str], None]
 
@@ -42,6 +36,13 @@ VIEW_SIDE = 200
 
 def default_run_dir(cfg: Config) -> str:
     return rundir.default_run_dir(cfg.data.scene, cfg.render.method)
+
+
+def scene_box(cfg: Config, scene: Scene) -> Optional[np.ndarray]:
+    """[2, 3] the box rays are clipped to and the grid covers: --aabb, else the scene's."""
+    if cfg.render.aabb:
+        return np.asarray(cfg.render.aabb, np.float32).reshape(2, 3)
+    return None if scene.aabb is None else np.asarray(scene.aabb, np.float32).reshape(2, 3)
 
 
 class FieldWeights(tf.Module):
@@ -59,7 +60,8 @@ class Run:
     """The scene, fields, grid and step of one run folder, and their checkpoints."""
 
     def __init__(self, config: Config, scene: Optional[Scene] = None, log: Logger = print):
-        self.cfg = config.validate()
+        self.method = methods.get(config.render.method)
+        self.cfg = self.method.resolve(config)
         self.log = log
         self.precision_choice = ""
         self.warm_policy = None  # the MLPs' policy until the grid's first refresh, if another
@@ -69,7 +71,7 @@ class Run:
             self.cfg = self.cfg.replace(train={"precision": policy})
             self.precision_choice = f"--precision=auto: {policy} ({why})"
             if self.warm_policy:
-                self.precision_choice += (f"; its {self.cfg.render.warmup_steps} warm-up steps "
+                self.precision_choice += (f"; its {self.cfg.render.occ_warmup} warm-up steps "
                                           f"(nothing pruned yet) in {self.warm_policy}")
             log(self.precision_choice)
         try:
@@ -88,25 +90,25 @@ class Run:
         self.near, self.far = float(self.scene.near), float(self.scene.far)
         r = self.cfg.render
         self.aabb = scene_box(self.cfg, self.scene)
-        if (r.use_grid or r.clips_rays) and self.aabb is None:
-            why = f"--method={r.method}" if r.use_grid else f"--ray_clip={r.ray_clip}"
+        if (self.method.grid or r.clips_rays) and self.aabb is None:
+            why = f"--method={r.method}" if self.method.grid else f"--ray_clip={r.ray_clip}"
             raise ConfigError(f"{why} needs the scene's bounding box and {self.scene.name} has "
                               "none: pass --aabb=xmin,ymin,zmin,xmax,ymax,zmax")
-        if r.use_hash and self.cfg.model.hash_max_res == 0:
-            res = scene_hash_max_res(self.scene, self.aabb)
-            log(f"--hash_max_res=auto: {res} (the box spans "
-                f"{pixels_across(self.scene, self.aabb):.0f} pixels of a training view)")
-            self.cfg = self.cfg.replace(model={"hash_max_res": res})
+        self.cfg = self.method.for_scene(self.cfg, self.scene, self.aabb, log)
         # one seed fixes the weight initialisation too (ray batches and samples are
         # stateless functions of the seed and the step)
         keras.utils.set_random_seed(self.cfg.train.seed)
         with self.strategy.scope():
             policy = self.cfg.train.precision
-            self.coarse = build_field(self.cfg, "coarse", policy, self.aabb)
-            self.fine = (build_field(self.cfg, "fine", policy, self.aabb)
+            self.coarse = self.method.build_field(self.cfg, "coarse", policy, self.aabb)
+            self.fine = (self.method.build_field(self.cfg, "fine", policy, self.aabb)
                          if self.cfg.render.n_importance > 0 else None)
             self.step = tf.Variable(0, dtype=tf.int64, trainable=False, name="step")
-            self.grid = build_grid(self.cfg, self.scene, self.aabb) if r.use_grid else None
+            self.grid = self.method.build_grid(self.cfg, self.scene, self.aabb)
+        # the grid's sampling and, in training, its refresh schedule
+        self.estimator = None if self.grid is None else OccupancyEstimator(
+            self.grid, self.grid_density, warmup=r.occ_warmup, every=r.occ_update_every,
+            fraction=r.occ_update_fraction, seed=self.cfg.train.seed)
         self.checkpoints = self._checkpoint_store()
         self.policy = precision.PolicySwitch(self.fields, self.warm_policy,
                                              self.cfg.train.precision)
@@ -134,7 +136,7 @@ class Run:
         """How an older checkpoint restores the fields: through an optimizer built for
         them (a Run has none of its own: this one is thrown away)."""
         with self.strategy.scope():
-            optimizer = make_optimizer(self.cfg, self.trainable_variables)
+            optimizer = self.method.make_optimizer(self.cfg, self.trainable_variables)
             optimizer.build(self.trainable_variables)
         return tf.train.Checkpoint(**self._legacy_objects(), optimizer=optimizer)
 
@@ -163,7 +165,7 @@ class Run:
     @property
     def context(self) -> train_step.RenderContext:
         return train_step.RenderContext(self.near, self.far, self.background, self.aabb,
-                                        self.grid)
+                                        self.estimator)
 
     def restore(self) -> int:
         """Restore the newest readable checkpoint if there is one; returns the step."""

@@ -19,8 +19,8 @@ from cheaper_nerf_tf.evaluation import metrics
 from cheaper_nerf_tf.progress import fmt_seconds
 
 STAGES = ("coarse", "fine")
-SCALARS = ("loss", "psnr_coarse", "psnr_fine", "kept_fraction", "kept_fraction_coarse",
-           "kept_fraction_fine", "mlp_points", "occupied_fraction", "pool_factor")
+SCALARS = ("loss", "psnr_coarse", "psnr_fine", "kept_fraction", "live_fraction_coarse",
+           "live_fraction_fine", "mlp_points", "occupied_fraction", "pool_factor")
 
 
 class StageMonitor:
@@ -33,7 +33,7 @@ class StageMonitor:
     `moving_db` (PSNRs are averaged over `smooth` steps at each end of the window).
     A warning is given again only after the stage has recovered.
 
-    update() takes per-step {stage: psnr} and {stage: kept fraction} (the fraction of
+    update() takes per-step {stage: psnr} and {stage: live fraction} (the fraction of
     the stage's MLP points with density > 0) and returns the warning lines of this step.
     """
 
@@ -58,15 +58,15 @@ class StageMonitor:
         return float(np.mean(last) - np.mean(first))
 
     def update(self, step: int, psnr: Dict[str, float],
-               kept: Dict[str, float]) -> List[str]:
+               live: Dict[str, float]) -> List[str]:
         if self.patience <= 0:
             return []
         lines = []
         for s in self.stages:
             if s in psnr and math.isfinite(psnr[s]):
                 self.history[s].append(psnr[s])
-            if s in kept:
-                self.zero_run[s] = self.zero_run[s] + 1 if kept[s] == 0 else 0
+            if s in live:
+                self.zero_run[s] = self.zero_run[s] + 1 if live[s] == 0 else 0
         gains = {s: self._gain(s) for s in self.stages}
         for s in self.stages:
             dead = self.zero_run[s] >= self.patience
@@ -147,7 +147,7 @@ class StepHealth:
         stages = self.monitor.stages
         for line in self.monitor.update(
                 step, {s: out[f"psnr_{s}"] for s in stages if f"psnr_{s}" in out},
-                {s: out[f"kept_fraction_{s}"] for s in stages if f"kept_fraction_{s}" in out}):
+                {s: out[f"live_fraction_{s}"] for s in stages if f"live_fraction_{s}" in out}):
             self.log(f"warning: {line}")
 
 

@@ -16,7 +16,8 @@ import tensorflow as tf
 
 from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.evaluation import metrics
-from cheaper_nerf_tf.rendering import occupancy, pipeline
+from cheaper_nerf_tf.rendering import pipeline
+from cheaper_nerf_tf.rendering.estimators import OccupancyEstimator
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,19 +25,21 @@ class RenderContext:
     """What rendering a run's rays needs besides the fields and the RenderConfig.
 
     near, far: the scene's ray bounds; background: [3] float32; aabb: [2, 3] the scene box
-    (None when the scene has none); grid: the occupancy grid (cheaper_occ) or None.
+    (None when the scene has none); estimator: the occupancy grid's (the grid methods)
+    or None.
     """
 
     near: float
     far: float
     background: tf.Tensor
     aabb: Optional[np.ndarray] = None
-    grid: Optional[occupancy.OccupancyGrid] = None
+    estimator: Optional[OccupancyEstimator] = None
 
     def render(self, coarse, fine, rays, cfg: Config, **kwargs):
         """pipeline.render_rays of a ray batch with this context."""
         return pipeline.render_rays(coarse, fine, rays, self.near, self.far, self.background,
-                                    cfg.render, grid=self.grid, aabb=self.aabb, **kwargs)
+                                    cfg.render, estimator=self.estimator, aabb=self.aabb,
+                                    **kwargs)
 
 
 def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
@@ -51,8 +54,9 @@ def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
     (finite = 0 in the returned metrics). Applying in cross-replica context keeps the
     skip a plain tf.cond, with no synchronisation inside a branch.
 
-    Returns step_fn(batch) -> {loss, psnr_<stage>, mlp_points, kept_fraction,
-    kept_fraction_<stage> (the stage's MLP points with sigma > 0), coarse_kept, finite}.
+    Returns step_fn(batch) -> {loss, psnr_<stage>, mlp_points, kept_fraction (samples
+    the mask keeps for compositing / MLP points), live_fraction_<stage> (the stage's MLP
+    points with sigma > 0 / its MLP points), coarse_kept, finite}.
     """
     strategy = strategy or tf.distribute.get_strategy()
     replicas = strategy.num_replicas_in_sync
@@ -78,7 +82,7 @@ def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
         for s, stage_loss in losses.items():
             stats[f"psnr_{s}"] = metrics.mse_to_psnr(stage_loss)
             stage_points = tf.maximum(tf.cast(out[s]["points"], tf.float32), 1.0)
-            stats[f"kept_fraction_{s}"] = tf.cast(out[s]["live"], tf.float32) / stage_points
+            stats[f"live_fraction_{s}"] = tf.cast(out[s]["live"], tf.float32) / stage_points
         points = tf.add_n([tf.cast(o["points"], tf.float32) for o in out.values()])
         kept = tf.add_n([tf.cast(o["kept"], tf.float32) for o in out.values()])
         stats["mlp_points"] = points

@@ -9,15 +9,13 @@ images and checkpoints. The training rays come from data/batching.py.
 from __future__ import annotations
 
 import time
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Tuple
 
 import tensorflow as tf
 
 from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.data import Scene, batching
-from cheaper_nerf_tf.rendering import occupancy
 from cheaper_nerf_tf.training import checkpoints, devices, hooks, rundir, summaries, train_step
-from cheaper_nerf_tf.training.builders import make_optimizer
 from cheaper_nerf_tf.training.run import Logger, Run
 from cheaper_nerf_tf.training.runlock import RunLock
 
@@ -28,16 +26,12 @@ class Trainer(Run):
     def __init__(self, config: Config, scene: Optional[Scene] = None, log: Logger = print):
         super().__init__(config, scene, log)
         with self.strategy.scope():
-            self.optimizer = make_optimizer(self.cfg, self.trainable_variables)
+            self.optimizer = self.method.make_optimizer(self.cfg, self.trainable_variables)
             self.optimizer.build(self.trainable_variables)
         self.checkpoints = self._checkpoint_store()  # now with the optimizer's state
         self.lock = RunLock(self.run_dir, log)
         self._train_step = None
         self._step_warm = False  # _train_step was made for the warm-up's policy
-        r = self.cfg.render
-        self.grid_schedule = (None if self.grid is None else occupancy.GridSchedule(
-            self.grid, self.grid_density, warmup=r.warmup_steps, every=r.occ_update_every,
-            fraction=r.occ_update_fraction, seed=self.cfg.train.seed))
         self._fresh_done = False
         self._announced = False
         self._batcher = None
@@ -47,7 +41,7 @@ class Trainer(Run):
         self.health = summaries.StepHealth(
             [s for s in ("coarse", "fine") if s == "coarse" or self.fine is not None],
             patience=self.cfg.train.stall_steps, max_bad=self.cfg.train.max_bad_steps,
-            use_mask=self.cfg.render.use_mask, has_grid=self.grid is not None, log=log)
+            use_mask=self.cfg.render.density_mask, has_grid=self.grid is not None, log=log)
 
     def _legacy_objects(self):
         objects = super()._legacy_objects()
@@ -61,8 +55,8 @@ class Trainer(Run):
     # --- state ---------------------------------------------------------------------------
     def restore(self) -> int:
         step = super().restore()
-        if step and self.grid_schedule is not None:
-            self.grid_schedule.forget()
+        if step and self.estimator is not None:
+            self.estimator.forget()
         return step
 
     def save(self) -> Optional[str]:
@@ -93,7 +87,7 @@ class Trainer(Run):
     @property
     def grid_points(self) -> int:
         """Density evaluations spent on grid refreshes in this process."""
-        return 0 if self.grid_schedule is None else self.grid_schedule.points
+        return 0 if self.estimator is None else self.estimator.points
 
     # --- training ------------------------------------------------------------------------
     def train(self, until: Optional[int] = None,
@@ -112,27 +106,22 @@ class Trainer(Run):
         with self.lock:
             return self._train(until, max_seconds)
 
-    def _hooks(self, writer) -> List[hooks.Hook]:
-        """The loop's hooks, in the order they run after a step."""
-        t, out = self.cfg.train, []
-        if self.grid_schedule is not None:
-            out.append(hooks.GridRefresh(self.grid_schedule))
-        if self.policy.warm_policy is not None:
-            out.append(hooks.WarmupPrecision(self.policy, self.cfg.render.warmup_steps,
-                                             self._retrace))
-        if getattr(self.coarse, "uses_xla", False):
-            from cheaper_nerf_tf.fields.hash_field import bucket_of
+    def _hooks(self, writer) -> Tuple[List[hooks.Hook], hooks.Progress, hooks.Checkpoints]:
+        """The loop's hooks, in the order they run after a step (the method's first), and
+        of them the progress and the checkpoint hooks, which the loop also asks."""
+        t = self.cfg.train
+        progress = hooks.Progress(writer, t.log_every, self._log_window)
+        saver = hooks.Checkpoints(t.ckpt_every, self.save, lambda: self.step_value)
+        out = self.method.hooks(self) + [
+            hooks.StageHealth(self.health), progress,
+            hooks.HeldoutImages(writer, t.image_every, self.render_image, self.scene,
+                                self.scene.downscaled(self.view_factor()),
+                                self.depth_image, lambda: self.rays_per_second),
+            saver]
+        return out, progress, saver
 
-            out.append(hooks.XlaShapes(bucket_of, self.log, self.xla_shapes))
-        out += [hooks.StageHealth(self.health),
-                hooks.Progress(writer, t.log_every, self._log_window),
-                hooks.HeldoutImages(writer, t.image_every, self.render_image, self.scene,
-                                    self.scene.downscaled(self.view_factor()),
-                                    self.depth_image, lambda: self.rays_per_second),
-                hooks.Checkpoints(t.ckpt_every, self.save, lambda: self.step_value)]
-        return out
-
-    def _retrace(self) -> None:
+    def retrace(self) -> None:
+        """Make the compiled step anew (in the policy the MLPs are in now)."""
         self._train_step, self._step_warm = self.make_train_step(), self.policy.warm
 
     def _train(self, until: Optional[int], max_seconds: Optional[float]) -> Dict[str, float]:
@@ -143,10 +132,10 @@ class Trainer(Run):
         self._fresh_done = True
         start = self.restore() if self.step_value == 0 else self.step_value
         t_grid = time.perf_counter()
-        if self.grid_schedule is not None:
+        if self.estimator is not None:
             # a run stopped between its step and that step's refresh: the refresh counts as
             # training time
-            self.grid_schedule.catch_up(start)
+            self.estimator.catch_up(start)
         train_seconds = time.perf_counter() - t_grid
         self.write_config()
         if start >= end:
@@ -159,16 +148,14 @@ class Trainer(Run):
         dataset = batching.train_dataset(self._batcher_for, self.strategy,
                                          t.batch_size, start, end)
         # under auto, cheaper_occ's unpruned warm-up steps may run in bfloat16 (precision.py)
-        warm = self.policy.warm_policy is not None and start < self.cfg.render.warmup_steps
+        warm = self.policy.warm_policy is not None and start < self.cfg.render.occ_warmup
         if self._writer is None:
             self._writer = (tf.summary.create_file_writer(self.run_dir) if self.is_chief
                             else tf.summary.create_noop_writer())
         writer = self._writer
-        loop_hooks = self._hooks(writer)
+        loop_hooks, progress, saver = self._hooks(writer)
         in_step = [h for h in loop_hooks if h.in_step]
         after = [h for h in loop_hooks if not h.in_step]
-        progress = next(h for h in loop_hooks if isinstance(h, hooks.Progress))
-        saver = next(h for h in loop_hooks if isinstance(h, hooks.Checkpoints))
         info: Optional[hooks.StepInfo] = None
         bad_run = 0
         t_begin = time.perf_counter()
@@ -176,7 +163,7 @@ class Trainer(Run):
         with checkpoints.SaveOnInterrupt(self.save, lambda: self.step_value,
                                          self.log), self.policy.using(warm):
             if self._train_step is None or self._step_warm != self.policy.warm:
-                self._retrace()
+                self.retrace()
             while True:
                 t0 = time.perf_counter()
                 try:
@@ -230,7 +217,7 @@ class Trainer(Run):
             "rays_per_second": t.batch_size / sec_per_step, **self.health.counters()})
         if mean:
             self.log(summaries.progress_line(step, t.max_steps, mean, sec_per_step,
-                                             self.cfg.render.use_mask, self.grid is not None,
+                                             self.cfg.render.density_mask, self.grid is not None,
                                              seconds_left))
         mean.update(seconds_per_step=sec_per_step, lr=lr)
         self.rays_per_second = t.batch_size / sec_per_step

@@ -121,7 +121,7 @@ def run_overrides(s: Settings, run_root: str, method: str) -> List[str]:
     if s.quick:
         base += ["--procedural_size=32", "--netdepth=2", "--netwidth=32", "--n_samples=16",
                  "--batch_size=128", "--multires=4", "--multires_views=2", "--chunk=1024",
-                 "--occ_resolution=16", "--occ_warmup=5", "--hash_occ_warmup=5",
+                 "--occ_resolution=16", "--occ_warmup=5",
                  "--occ_update_every=5",
                  "--hash_levels=4", "--hash_log2_size=10", "--hash_max_res=64",
                  "--hash_hidden=16"]
@@ -134,9 +134,11 @@ def make_config(s: Settings, run_root: str, method: str):
     from cheaper_nerf_tf.cli.flags import config_from_flagfile
 
     flagfile = os.path.join(ROOT, "experiments", "configs", f"{s.scene}.flags")
-    cfg = config_from_flagfile(flagfile, run_overrides(s, run_root, method))
-    if s.base_method(method) == "vanilla_equal_cost":
-        k = cfg.replace(render={"method": "cheaper"}).render.stage_pool_factor("coarse")
+    overrides = run_overrides(s, run_root, method)
+    cfg = config_from_flagfile(flagfile, overrides)
+    if s.base_method(method) == "vanilla_equal_cost":  # Cheaper-NeRF's pool factor, unpooled
+        cheaper = config_from_flagfile(flagfile, overrides + ["--method=cheaper"])
+        k = cheaper.render.stage_pool_factor("coarse")
         cfg = cfg.replace(render={"n_samples": cfg.render.n_samples // k,
                                   "n_importance": cfg.render.n_importance // k})
     return cfg

@@ -19,6 +19,9 @@ from experiments.bench.configs import ROOT
 
 RESULTS = os.path.join(ROOT, "experiments", "results")
 # folders whose question a later run answers better: folder -> what to read instead
+# folders removed from the tree once a later result answered their question: git history
+# keeps them (`git show <commit>:experiments/results/<folder>/benchmark.md`, the commit
+# the index names)
 SUPERSEDED = {
     "lego-budget": "lego-budget-15m (same 15-minute budget, newer defaults, 25-view finals)",
     "lego-budget-warmup": "lego-budget-warmup-bf16",
@@ -72,6 +75,19 @@ def other_study(name: str) -> List[str]:
     return []
 
 
+def removed_rows() -> List[str]:
+    """The superseded folders git history keeps: where to read each, and its successor."""
+    out = []
+    for name, successor in sorted(SUPERSEDED.items()):
+        if os.path.isdir(os.path.join(RESULTS, name)):
+            continue
+        added = added_in(os.path.join(RESULTS, name))
+        show = (f"`git show {added.split()[0]}:experiments/results/{name}/benchmark.md`"
+                if added != "-" else "-")
+        out.append(f"| {name} | {added} | {show} | {successor} |")
+    return out
+
+
 def rows() -> List[str]:
     out = []
     for name in sorted(os.listdir(RESULTS)):
@@ -99,6 +115,13 @@ def main() -> None:
              "fast the shared machine ran (compare runs only through ratios inside one run).",
              "", "| folder | commit, date | command | vanilla s/step | headline |",
              "|---|---|---|---|---|"] + rows()
+    removed = removed_rows()
+    if removed:
+        lines += ["", "## Superseded, kept by git history", "",
+                  "Removed from the tree once a later result answered the same question; "
+                  "each is read back with the command shown (the commit that added it).", "",
+                  "| folder | commit, date | read it with | see instead |", "|---|---|---|---|"
+                  ] + removed
     with open(os.path.join(RESULTS, "README.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     print(f"wrote {os.path.join(RESULTS, 'README.md')}")

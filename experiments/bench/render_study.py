@@ -13,8 +13,9 @@ def render_study(quick: bool, log: Callable = print) -> Dict:
     """Quadrature error against exact colour and depth on the analytic scene, vs time."""
     import tensorflow as tf
 
-    from cheaper_nerf_tf.config import RenderConfig
     from cheaper_nerf_tf.data import procedural
+    from cheaper_nerf_tf.fields.base import PooledField
+    from cheaper_nerf_tf.methods import render_config
     from cheaper_nerf_tf.rendering import pipeline, rays
 
     scene = procedural.AnalyticScene()
@@ -31,9 +32,9 @@ def render_study(quick: bool, log: Callable = print) -> Dict:
         for k in ((1, 4) if quick else (1, 2, 4, 8)):
             if n % k:
                 continue
-            cfg = RenderConfig(method="cheaper" if k > 1 else "vanilla", n_samples=n,
+            cfg = render_config(method="cheaper" if k > 1 else "vanilla", n_samples=n,
                                pool_factor=k, perturb=False)
-            field = pipeline.PooledField(scene.field, k)
+            field = PooledField(scene.field, k)
             fn = tf.function(lambda b, cfg=cfg, field=field: pipeline.render_rays(
                 field, None, b, procedural.NEAR, procedural.FAR, tf.zeros(3), cfg)["coarse"])
             out = fn(batch)  # trace

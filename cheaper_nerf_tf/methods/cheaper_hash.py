@@ -1,0 +1,98 @@
+"""cheaper_hash: cheaper_occ's grid and density mask with Instant-NGP's hash-grid field
+(fields/hash_field.py, docs/hash-field.md)."""
+
+from __future__ import annotations
+
+from typing import List, Optional, Sequence, Tuple
+
+import keras
+import numpy as np
+
+from cheaper_nerf_tf.config import Config
+from cheaper_nerf_tf.fields.hash_field import HashField, bucket_of
+from cheaper_nerf_tf.methods import hooks, optimizers
+from cheaper_nerf_tf.methods.base import Logger, register
+from cheaper_nerf_tf.methods.cheaper_occ import CheaperOcc
+
+# the finest hash level resolves half a pixel of the training views, and never less than
+# this (the thumbnail scenes' tuned value: lego_100 spans ~100 pixels, lego_200 ~210)
+HASH_MIN_FINEST = 512
+
+
+def pixels_across(scene, box: np.ndarray) -> float:
+    """How many pixels of a training view the box's widest side spans: in NDC, where the
+    image spans [-1, 1], side * W / 2; otherwise side * focal / the mean distance from
+    the training cameras to the box's centre."""
+    lo, hi = np.asarray(box, np.float64).reshape(2, 3)
+    if scene.ndc:
+        return float(max((hi[0] - lo[0]) * scene.width, (hi[1] - lo[1]) * scene.height) / 2)
+    centres = scene.poses[scene.splits["train"], :3, 3]
+    dist = float(np.linalg.norm(centres - (lo + hi) / 2, axis=-1).mean())
+    return float((hi - lo).max() * scene.focal / max(dist, 1e-6))
+
+
+def scene_hash_max_res(scene, box: np.ndarray) -> int:
+    """--hash_max_res=0: the power of 2 at or above twice pixels_across (at least
+    HASH_MIN_FINEST)."""
+    need = 2.0 * pixels_across(scene, box)
+    return int(max(HASH_MIN_FINEST, 2 ** int(np.ceil(np.log2(max(need, 1.0))))))
+
+
+class CheaperHash(CheaperOcc):
+    """The hash field over the scene box with its own optimizer (Instant-NGP's Adam), in
+    float32, samples along the grid. Its defaults, each measured on lego_100
+    (docs/hash-field.md): no pooling (better than 4 for this field), a 64-step warm-up
+    (it learns the coarse shape sooner, and its unpruned steps are 5x dearer than
+    pruned ones), the grid-following marcher (--render_step=-1, better than 64 samples
+    per ray) in one piece per ray (its points are cheap enough that each piece's call
+    costs more than early stopping saves: 0.047 against 0.049 s a step on lego_100, one
+    core of the Xeon, for 10% more points)."""
+
+    name = "cheaper_hash"
+    defaults = {"pool_factor": 1, "occ_warmup": 64, "render_step": -1.0, "march_segments": 1}
+    shape_groups = frozenset({"grid", "hash"})
+    fine_stage = False
+    bf16_warmup = False
+
+    def for_scene(self, cfg: Config, scene, box, log: Logger) -> Config:
+        """--hash_max_res=0: the finest level from the scene (scene_hash_max_res)."""
+        if cfg.model.hash_max_res or box is None:
+            return cfg
+        res = scene_hash_max_res(scene, box)
+        log(f"--hash_max_res=auto: {res} (the box spans {pixels_across(scene, box):.0f} "
+            "pixels of a training view)")
+        return cfg.replace(model={"hash_max_res": res})
+
+    def build_field(self, cfg: Config, stage: str, policy: str, box=None) -> HashField:
+        m = cfg.model
+        return HashField(np.asarray(box).reshape(-1), m.hash_levels, m.hash_features,
+                         m.hash_log2_size, m.hash_min_res, m.hash_max_res, m.hash_hidden,
+                         pool_factor=cfg.render.stage_pool_factor(stage), xla=m.hash_xla,
+                         kernel=cfg.render.kernels, dtype=policy,
+                         name=stage).build_for(cfg.render.n_samples)
+
+    def make_optimizer(self, cfg: Config, variables: Sequence = ()) -> keras.optimizers.Optimizer:
+        """Instant-NGP's Adam (--hash_lrate on NeRF's decay, betas 0.9 and 0.99, eps
+        1e-15) with --hash_weight_decay on the MLP kernels only (variables: the fields'
+        trainable ones, to exclude the rest)."""
+        t = cfg.train
+        opt = optimizers.FusedAdam(
+            learning_rate=optimizers.lr_schedule(t.hash_lrate, cfg), beta_1=0.9,
+            beta_2=0.99, epsilon=1e-15, weight_decay=t.hash_weight_decay or None)
+        if t.hash_weight_decay:
+            opt.exclude_from_weight_decay(
+                var_list=[v for v in variables if "kernel" not in v.path])
+        return optimizers.loss_scaled(cfg, opt)
+
+    def fixed_precision(self, cfg: Config) -> Optional[Tuple[str, str]]:
+        return "float32", ("the hash field: its 64-wide MLPs and table lookups are not "
+                           "measured to gain from bfloat16")
+
+    def hooks(self, trainer) -> List[hooks.Hook]:
+        out = super().hooks(trainer)
+        if getattr(trainer.coarse, "uses_xla", False):
+            out.append(hooks.XlaShapes(bucket_of, trainer.log, trainer.xla_shapes))
+        return out
+
+
+register(CheaperHash())
