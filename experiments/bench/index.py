@@ -34,6 +34,8 @@ SUPERSEDED = {
     "embedded-converge-3048": "embedded-converge (the same budget on both cores: 20424 "
                               "steps for pool 1 where this had 13154)",
     "lego-hash-profile": "roofline (the same step's parts, before and after the C++ ops)",
+    "lego-hierarchical-500": "lego-hierarchical (the same study, to 1000 steps, with its "
+                             "25-view finals)",
 }
 
 
