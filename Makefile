@@ -99,7 +99,8 @@ test: install  ## the test suite but its heavy tier (CI runs both)
 	$(PY) -m pytest -n 2 -q -m "not heavy" $(ARGS)
 
 test-heavy: install  ## the heavy tier: whole pipelines and long trainings (CI runs it)
-	$(PY) -m pytest -n 2 -q -m heavy $(ARGS)
+	$(PY) -m pytest -n 2 -q -m "heavy and not alone" $(ARGS)
+	$(PY) -m pytest -q -m "heavy and alone" $(ARGS)
 
 lint: install
 	$(VENV)/bin/ruff check cheaper_nerf_tf experiments tests

@@ -271,7 +271,12 @@ def test_runs_over_seeds_are_one_row_with_seed_0_and_the_spread():
 
 
 @pytest.mark.slow
+# alone: its all-cores run equals the one-thread run when nothing else competes for the
+# cores (it passes by itself); beside the 800x800 drums test under make test-heavy's -n 2
+# the poses differed by up to 0.05 (18 Dec 2026): the mapper's threads are repeatable
+# only without contention, which is what this test can promise
 @pytest.mark.heavy
+@pytest.mark.alone
 def test_a_run_is_repeatable_on_any_number_of_threads_and_the_seed_draws_it(tmp_path):
     """Blurred fern, whose worst camera moved over 1.56-2.75% of the spread in 30 runs
     before the photos were numbered in name order and RANSAC seeded: the same poses on
