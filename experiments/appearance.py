@@ -26,10 +26,6 @@ flags.DEFINE_string("out", "", "Folder for appearance.json and appearance.md.")
 FLAGS = flags.FLAGS
 
 
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    return float(-10 * np.log10(np.mean((a - b) ** 2)))
-
-
 def best_affine(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
     """pred [H, W, 3] after the per-channel gain and offset that best fit target."""
     out = np.empty_like(pred)
@@ -42,6 +38,7 @@ def best_affine(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 def main(argv) -> None:
     from cheaper_nerf_tf.config import Config
+    from cheaper_nerf_tf.evaluation.metrics import psnr
     from cheaper_nerf_tf.training.run import load_run
 
     with open(os.path.join(FLAGS.run, "config.json")) as f:
