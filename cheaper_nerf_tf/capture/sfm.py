@@ -14,9 +14,10 @@ are listed and left out. Until 90% register, the rungs of capture/ladder.py are 
 turn (denser features, then matching and mapping that tolerate weak overlap), keeping
 the best model; below a floor (half the photos, at least 8) nothing is written.
 Every random choice is seeded and the photos are numbered in name order, so the same
-photos give the same poses on any number of threads (capture/ladder.py's options say
-why). Each rung logs the keypoints' noise (capture/noise.py); photos that read as
-blurred have their features found again on sharpened copies (capture/features.py).
+photos give the same poses bit for bit on one thread, and within about 1% of the camera
+spread on all cores (capture/ladder.py's options say why). Each rung logs the
+keypoints' noise (capture/noise.py); photos that read as blurred have their features
+found again on sharpened copies (capture/features.py).
 
 Everything is built in a temporary folder beside OUT and renamed into place at the end,
 so a failure leaves nothing half-written in OUT.
@@ -159,8 +160,9 @@ def run_sfm(folder: str, *, camera_model: str = "SIMPLE_RADIAL",
     """Structure from motion on the photos in folder (see the module docstring): the
     rungs of the ladder in turn until 90% register, keeping the best model; a DataError
     when the best is below min_registered (-1: default_floor). seed: RANSAC's and the
-    mapper's; threads: pycolmap's (-1: all cores); the same photos and seed give the
-    same poses on any number of threads (see ladder.options). The result's source is
+    mapper's; threads: extraction's and matching's (-1: all cores); on one thread the
+    same photos and seed give the same poses bit for bit (see ladder.options). The
+    result's source is
     where the registered photos are read from: photos with an EXIF rotation are turned
     upright into work_dir (give one to keep them; a temporary one is removed)."""
     try:

@@ -36,7 +36,7 @@ def main(argv):
     with tempfile.TemporaryDirectory(prefix="sfm-") as work:
         res = sfm.run_sfm(f.images, camera_model=f.camera_model, log=cli.log,
                           work_dir=work, min_registered=f.min_registered,
-                          seed=f.seed)
+                          seed=f.seed, threads=f.threads)
         factor = f.factor or auto_factor(res.width)
         # res.source: the photos as registered (turned upright where EXIF said so)
         sfm.write_llff(res, res.source, out, factor, log=cli.log)

@@ -46,3 +46,7 @@ class PosesSettings:
     seed: int = setting(0, "Seed of RANSAC and the mapper: the same photos and seed give the "
                         "same poses; another seed, another draw of them (COLMAP reads a "
                         "negative seed as unseeded).", range="[0, 2147483647]")
+    threads: int = setting(-1, "Threads of feature extraction and matching (-1: all cores); "
+                           "with 1 the same photos and seed give the same poses bit for "
+                           "bit, on more they agree to about 1% of the camera spread.",
+                           range="[-1, 1024]")
