@@ -132,3 +132,27 @@ def test_learning_rate_decays_over_the_run_unless_set():
     assert TrainConfig(max_steps=20000, lrate_decay_steps=250000).decay_steps == 250000
     short = lr_schedule(5e-4, Config(train=TrainConfig(max_steps=1000)))
     np.testing.assert_allclose(float(short(2500)), 5e-5, rtol=1e-5)
+
+
+def test_a_run_builds_from_a_setup_resolved_once_before_it(tiny_embedded, tmp_path,
+                                                          monkeypatch):
+    """setup.resolve leaves nothing to decide (method defaults, precision, kernels, the
+    hash field's finest level) and says each auto choice once; a Run given the RunSetup
+    only builds: it never resolves again."""
+    from cheaper_nerf_tf.training import run as run_module
+    from cheaper_nerf_tf.training import setup
+
+    cfg = tiny_config(tiny_embedded, tmp_path / "run", "cheaper_hash", precision="auto")
+    cfg = cfg.replace(render={"kernels": "auto", "n_importance": 0})
+    lines = []
+    s = setup.resolve(cfg, log=lines.append)
+    assert s.cfg.train.precision in ("float32", "mixed_bfloat16")
+    assert s.cfg.render.kernels in ("native", "tf")
+    assert s.cfg.render.pool_factor == 1 and s.cfg.render.occ_warmup == 64  # the method's
+    assert s.cfg.model.hash_max_res == 512  # for_scene: the embedded scene's box
+    assert s.aabb is not None and s.scene.height == 16
+    assert sum(line.startswith("--precision=auto") for line in lines) == 1
+    monkeypatch.setattr(run_module, "resolve", lambda *a, **k: 1 / 0)
+    trainer = Trainer(s, log=lines.append)
+    assert trainer.cfg is s.cfg and trainer.scene is s.scene
+    assert sum(line.startswith("--precision=auto") for line in lines) == 1

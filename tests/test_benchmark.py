@@ -28,13 +28,13 @@ def test_benchmark_quick_writes_results_with_the_schema(tmp_path):
                                                      "cheaper_occ"]
     for run in report["runs"]:
         assert {"steps", "train_seconds", "seconds_per_step", "mlp_points_per_step",
-                "kept_fraction", "peak_memory_mb", "final", "curve"} <= set(run)
+                "composited_fraction", "peak_memory_mb", "final", "curve"} <= set(run)
         assert set(run["final"]) == {"psnr", "ssim", "lpips_vgg"}
         assert [p["step"] for p in run["curve"]] == [10, 20]
         for point in run["curve"]:
             assert set(point) == {"step", "seconds", "psnr", "ssim", "lpips_vgg", "mlp_points"}
         assert run["curve"][0]["seconds"] <= run["curve"][1]["seconds"] == run["train_seconds"]
-        assert 0 < run["kept_fraction"] <= 1 and run["peak_memory_mb"] > 0
+        assert 0 < run["composited_fraction"] <= 1 and run["peak_memory_mb"] > 0
     v, c, e, o = report["runs"]
     assert c["mlp_points_per_step"] == v["mlp_points_per_step"] / 4 == e["mlp_points_per_step"]
     # the grid (refreshed from step 5 on) prunes pooled points before the MLP

@@ -70,7 +70,7 @@ def test_each_flag_pools_the_pass_it_names_with_the_explicit_mean(pool_coarse, p
     for i in range(R):
         assert np.all(np.min(np.abs(tf_[i][:, None] - tc[i][None]), 0) < 1e-4)
     for stage, p, k in (("coarse", pc, kc), ("fine", pf, kf)):
-        z = out[stage]["z_vals"].numpy()
+        z = getattr(out, stage).z_vals.numpy()
         assert z.shape == (R, p.shape[1] // k)
         # the composited sample p = o + d mean(z) is the explicit mean of k points ...
         np.testing.assert_allclose(o[:, None] + d[:, None] * z[..., None],
@@ -81,7 +81,7 @@ def test_each_flag_pools_the_pass_it_names_with_the_explicit_mean(pool_coarse, p
         np.testing.assert_allclose(pooled, explicit_mean(p, k), rtol=1e-5, atol=1e-5)
     # the importance samples follow the (pooled) coarse pass's weights: one weight per
     # coarse MLP point
-    assert out["coarse"]["weights"].shape == (R, S // kc)
+    assert out.coarse.weights.shape == (R, S // kc)
 
 
 def test_vanilla_pools_neither_pass_whatever_the_flags():

@@ -122,8 +122,8 @@ def test_a_run_trained_before_the_package_move_resumes(tmp_path):
     trainer = Trainer(cfg, log=lambda m: None)
     assert trainer.restore() == int(expected["step"]) == 4
     out = trainer.make_chunk_renderer()(*v1.probe_rays())
-    np.testing.assert_allclose(out["rgb"].numpy(), expected["rgb"], atol=1e-5)
-    np.testing.assert_allclose(out["acc"].numpy(), expected["acc"], atol=1e-5)
+    np.testing.assert_allclose(out.rgb.numpy(), expected["rgb"], atol=1e-5)
+    np.testing.assert_allclose(out.acc.numpy(), expected["acc"], atol=1e-5)
     np.testing.assert_array_equal(trainer.grid.occupied.numpy(), expected["occupied"])
     stats = trainer.train()
     assert stats["steps_run"] == 2 and trainer.step_value == 6
@@ -142,7 +142,7 @@ def test_load_run_restores_the_fields_of_old_and_new_checkpoints_without_an_opti
     old = load_run(cfg, log=lambda m: None)
     assert not hasattr(old, "optimizer")
     out = old.make_chunk_renderer()(*v1.probe_rays())
-    np.testing.assert_allclose(out["rgb"].numpy(), expected["rgb"], atol=1e-5)
+    np.testing.assert_allclose(out.rgb.numpy(), expected["rgb"], atol=1e-5)
     trainer = Trainer(cfg, log=lambda m: None)
     trainer.train()  # writes ckpt-6 in today's layout
     assert checkpoints.has_entry(trainer.checkpoints.latest, checkpoints.WEIGHTS)

@@ -56,7 +56,7 @@ def test_grid_refreshed_from_the_analytic_density_keeps_every_occupied_cell():
     bits = grid.occupied.numpy()
     assert truth.any() and not (truth & ~bits).any(), "a cell with matter was pruned"
     assert bits.mean() < 0.25 and truth.mean() < bits.mean()
-    assert int(stats["points"]) == 8 * grid.num_cells
+    assert int(stats["queried_points"]) == 8 * grid.num_cells
     assert int(grid.refreshes.numpy()) == 1
 
 
@@ -68,7 +68,7 @@ def test_partial_refresh_decays_and_visits_random_and_occupied_cells():
     stats = grid.refresh(lambda p: tf.zeros(tf.shape(p)[:1]), tf.constant([0, 2]),
                          fraction=0.25)
     est = grid.estimate.numpy()
-    assert int(stats["points"]) == 2 * 16  # 16 random cells and 16 occupied ones
+    assert int(stats["queried_points"]) == 2 * 16  # 16 random cells and 16 occupied ones
     assert set(np.unique(est)) <= {0.5, 1.0} and (est == 0.5).any()
     # visited cells decayed to 0.5, at the threshold (min(mean, 0.5) = 0.5): empty
     np.testing.assert_array_equal(grid.occupied.numpy(), est > 0.5)
@@ -82,25 +82,25 @@ def test_pruned_rendering_equals_dense_rendering_where_the_grid_is_exact(pool):
     dense_cfg = render_config(method="cheaper", **common)  # the mask is exact: dense
     occ_cfg = render_config(method="cheaper_occ", early_stop=0.0, render_step=0, **common)
     bg = tf.constant([1.0, 1.0, 1.0])
-    dense = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, dense_cfg)["coarse"]
+    dense = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, dense_cfg).coarse
     pruned = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, occ_cfg,
-                                  estimator=OccupancyEstimator(exact_grid()))["coarse"]
+                                  estimator=OccupancyEstimator(exact_grid())).coarse
     for key in ("rgb", "depth", "acc"):
-        np.testing.assert_allclose(pruned[key].numpy(), dense[key].numpy(), atol=1e-5,
+        np.testing.assert_allclose(getattr(pruned, key).numpy(), getattr(dense, key).numpy(), atol=1e-5,
                                    err_msg=key)
-    assert int(pruned["points"]) < 0.5 * int(dense["points"])
-    assert int(pruned["kept"]) == int(dense["kept"])
+    assert int(pruned.mlp_points) < 0.5 * int(dense.mlp_points)
+    assert int(pruned.composited) == int(dense.composited)
 
     # clipping to the box and stopping opaque rays early change the result by < 1e-3
     stop_cfg = render_config(method="cheaper_occ", early_stop=1e-4, march_segments=4, render_step=0,
                             **{**common, "ray_clip": "aabb"})
     clipped_dense_cfg = render_config(method=dense_cfg.method, **{**common, "ray_clip": "aabb"})
     ref = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, clipped_dense_cfg,
-                               aabb=procedural.AABB)["coarse"]
+                               aabb=procedural.AABB).coarse
     fast = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, stop_cfg,
-                                estimator=OccupancyEstimator(exact_grid()), aabb=procedural.AABB)["coarse"]
-    np.testing.assert_allclose(fast["rgb"].numpy(), ref["rgb"].numpy(), atol=1e-3)
-    assert int(fast["points"]) < int(pruned["points"])
+                                estimator=OccupancyEstimator(exact_grid()), aabb=procedural.AABB).coarse
+    np.testing.assert_allclose(fast.rgb.numpy(), ref.rgb.numpy(), atol=1e-3)
+    assert int(fast.mlp_points) < int(pruned.mlp_points)
 
 
 def test_an_all_empty_grid_renders_the_background_with_a_network():
@@ -115,13 +115,13 @@ def test_an_all_empty_grid_renders_the_background_with_a_network():
         out = pipeline.render_rays(field, field, batch, 2.0, 6.0, bg, cfg,
                                    seed=tf.constant([1, 2]), estimator=OccupancyEstimator(grid),
                                    aabb=procedural.AABB)
-        loss = tf.reduce_mean(out["fine"]["rgb"])
+        loss = tf.reduce_mean(out.fine.rgb)
     grads = tape.gradient(loss, field.trainable_variables)
     for stage in ("coarse", "fine"):
-        o = out[stage]
-        np.testing.assert_allclose(o["rgb"].numpy(), np.tile(bg.numpy(), (64, 1)), atol=1e-6)
-        assert float(tf.reduce_max(o["acc"])) == 0.0 and int(o["points"]) == 0
-        assert np.isfinite(o["depth"].numpy()).all() and np.isfinite(o["disp"].numpy()).all()
+        o = getattr(out, stage)
+        np.testing.assert_allclose(o.rgb.numpy(), np.tile(bg.numpy(), (64, 1)), atol=1e-6)
+        assert float(tf.reduce_max(o.acc)) == 0.0 and int(o.mlp_points) == 0
+        assert np.isfinite(o.depth.numpy()).all() and np.isfinite(o.disp.numpy()).all()
     assert all(g is None or np.isfinite(g.numpy()).all() for g in grads)
 
 
@@ -141,12 +141,12 @@ def test_rays_that_miss_the_box_cost_no_field_evaluation():
                        render_step=0)
     out = pipeline.render_rays(PooledField(field), None, batch, 2.0, 6.0, tf.ones(3), cfg,
                                estimator=OccupancyEstimator(grid),
-                               aabb=procedural.AABB)["coarse"]
+                               aabb=procedural.AABB).coarse
     # only the third ray (down the z axis, through the box) reaches the field, with all
     # but its last sample, which sits on the clipped far bound (an interval of length 0)
-    assert int(out["points"]) == 31 and sum(calls) == 31
-    np.testing.assert_allclose(out["rgb"].numpy()[:2], 1.0)
-    assert float(out["acc"][2]) > 0.9
+    assert int(out.mlp_points) == 31 and sum(calls) == 31
+    np.testing.assert_allclose(out.rgb.numpy()[:2], 1.0)
+    assert float(out.acc[2]) > 0.9
 
 
 def test_flat_query_and_density_match_the_pooled_field_call():

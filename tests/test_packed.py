@@ -73,9 +73,9 @@ def test_packed_rendering_equals_the_dense_reference(k):
                                        use_mask=True)
     ref = dense_reference(scene.field, o, d, v, near, far, step, k, bg)
     for key in ("rgb", "acc", "depth"):
-        np.testing.assert_allclose(out[key].numpy(), ref[key].numpy(), rtol=1e-4, atol=2e-5,
+        np.testing.assert_allclose(getattr(out, key).numpy(), ref[key].numpy(), rtol=1e-4, atol=2e-5,
                                    err_msg=key)
-    assert 0 < int(out["kept"]) < int(out["points"])  # the mask dropped empty points
+    assert 0 < int(out.composited) < int(out.mlp_points)  # the mask dropped empty points
 
 
 def test_an_exact_grid_prunes_without_changing_the_picture():
@@ -89,12 +89,12 @@ def test_an_exact_grid_prunes_without_changing_the_picture():
     dense = pipeline.render_stage_packed(PooledField(scene.field), o, d, v, near, far, bg,
                                          OccupancyEstimator(full_grid()), **common)
     for key in ("rgb", "acc", "depth"):
-        np.testing.assert_allclose(pruned[key].numpy(), dense[key].numpy(), rtol=1e-5,
+        np.testing.assert_allclose(getattr(pruned, key).numpy(), getattr(dense, key).numpy(), rtol=1e-5,
                                    atol=1e-6, err_msg=key)
-    assert int(pruned["points"]) < 0.5 * int(dense["points"])
+    assert int(pruned.mlp_points) < 0.5 * int(dense.mlp_points)
     exact = scene.render_exact(o, d, near, far)  # and the quadrature is close to the truth
     truth = exact["rgb"].numpy() + (1 - exact["acc"].numpy())[:, None]  # over white
-    assert np.abs(pruned["rgb"].numpy() - truth).mean() < 0.02
+    assert np.abs(pruned.rgb.numpy() - truth).mean() < 0.02
 
 
 def test_pooling_starts_a_new_group_after_every_gap():
@@ -126,8 +126,8 @@ def test_early_stopping_skips_points_behind_opaque_matter():
     stopped = pipeline.render_stage_packed(PooledField(scene.field), o, d, v, near, far, bg,
                                            OccupancyEstimator(exact_grid(scene)),
                                            early_stop=1e-4, **common)
-    assert int(stopped["points"]) < int(full["points"])
-    np.testing.assert_allclose(stopped["rgb"].numpy(), full["rgb"].numpy(), atol=1e-3)
+    assert int(stopped.mlp_points) < int(full.mlp_points)
+    np.testing.assert_allclose(stopped.rgb.numpy(), full.rgb.numpy(), atol=1e-3)
 
 
 def test_rays_that_miss_the_box_or_cross_only_empty_cells_cost_nothing():
@@ -148,10 +148,10 @@ def test_rays_that_miss_the_box_or_cross_only_empty_cells_cost_nothing():
                                        near, far, bg, OccupancyEstimator(empty), step=0.05,
                                        max_per_ray=200,
                                        use_mask=True)
-    assert int(out["points"]) == 0 and int(out["samples"]) == 0
-    np.testing.assert_allclose(out["rgb"].numpy(), [[0.2, 0.4, 0.6]] * 2)
-    np.testing.assert_allclose(out["acc"].numpy(), [0, 0])
-    assert all(np.isfinite(out[k].numpy()).all() for k in ("depth", "disp"))
+    assert int(out.mlp_points) == 0 and int(out.samples) == 0
+    np.testing.assert_allclose(out.rgb.numpy(), [[0.2, 0.4, 0.6]] * 2)
+    np.testing.assert_allclose(out.acc.numpy(), [0, 0])
+    assert all(np.isfinite(getattr(out, k).numpy()).all() for k in ("depth", "disp"))
 
 
 @pytest.mark.slow
@@ -176,4 +176,4 @@ def test_marching_trains_resumes_exactly_and_compiles_once(tiny_embedded, tmp_pa
         np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(straight.grid.occupied.numpy(), second.grid.occupied.numpy())
     view = second.render_image(second.scene.poses[second.scene.splits["test"][0]])
-    assert np.all(np.isfinite(view["rgb"])) and view["points"] > 0
+    assert np.all(np.isfinite(view["rgb"])) and view["mlp_points"] > 0

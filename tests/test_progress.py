@@ -29,7 +29,7 @@ def test_evaluation_says_its_cost_first_and_one_line_per_view(tiny_embedded, tmp
     def render(c2w):
         h, w = scene.height, scene.width
         return {"rgb": np.full((h, w, 3), 0.5, np.float32), "depth": np.zeros((h, w)),
-                "points": h * w * 4, "kept": h * w * 2}
+                "mlp_points": h * w * 4, "composited": h * w * 2}
 
     lines = []
     res = scoring.evaluate(render, scene, str(tmp_path), 0, write=False, with_lpips=False,

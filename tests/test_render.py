@@ -75,7 +75,7 @@ def test_masked_compositing_equals_dense(case):
     for k in ("rgb", "depth", "acc", "disp", "weights"):
         np.testing.assert_allclose(masked[k].numpy(), dense[k].numpy(), rtol=2e-6, atol=2e-6,
                                    err_msg=k)
-    assert int(masked["kept"]) == int(np.sum(sigma > 0))
+    assert int(masked["composited"]) == int(np.sum(sigma > 0))
     if case == "all_zero":
         np.testing.assert_array_equal(masked["rgb"].numpy(), 1.0)
         np.testing.assert_array_equal(masked["acc"].numpy(), 0.0)
@@ -157,5 +157,5 @@ def test_pipeline_on_the_analytic_field_converges_to_the_exact_render():
         cfg = render_config(n_samples=n, perturb=False)
         out = pipeline.render_rays(PooledField(scene.field), None, batch, 2.0, 6.0, tf.zeros(3),
                                    cfg)
-        errors.append(np.abs(out["coarse"]["rgb"].numpy() - exact["rgb"].numpy()).mean())
+        errors.append(np.abs(out.coarse.rgb.numpy() - exact["rgb"].numpy()).mean())
     assert errors[2] < errors[1] < errors[0] and errors[2] < 0.01

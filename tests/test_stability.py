@@ -112,11 +112,11 @@ def test_empty_rays_give_background_and_finite_everything(use_mask, n_samples, n
     bg = tf.constant([0.2, 0.4, 0.6])
     out = pipeline.render_rays(EmptyField(), EmptyField(), batch, near, far, bg, cfg,
                                seed=tf.constant([0, 1], tf.int64))
-    for stage in out.values():
-        np.testing.assert_allclose(stage["rgb"].numpy(), np.tile(bg.numpy(), (8, 1)), rtol=1e-6)
-        np.testing.assert_array_equal(stage["acc"].numpy(), 0.0)
-        assert np.all(np.isfinite(stage["depth"].numpy()))
-        assert np.all(np.isfinite(stage["disp"].numpy()))
+    for stage in out.stages().values():
+        np.testing.assert_allclose(stage.rgb.numpy(), np.tile(bg.numpy(), (8, 1)), rtol=1e-6)
+        np.testing.assert_array_equal(stage.acc.numpy(), 0.0)
+        assert np.all(np.isfinite(stage.depth.numpy()))
+        assert np.all(np.isfinite(stage.disp.numpy()))
 
 
 @pytest.mark.parametrize("use_mask", [False, True])
@@ -130,11 +130,11 @@ def test_degenerate_bounds_with_a_real_field_have_finite_gradients(use_mask, n_s
                        pool_factor=1, perturb=False)
     batch = analytic_batch(16)
     with tf.GradientTape() as tape:
-        out = pipeline.render_rays(field, None, batch, near, far, tf.ones(3), cfg)["coarse"]
-        loss = tf.reduce_mean(out["rgb"]) + tf.reduce_mean(out["disp"])
+        out = pipeline.render_rays(field, None, batch, near, far, tf.ones(3), cfg).coarse
+        loss = tf.reduce_mean(out.rgb) + tf.reduce_mean(out.disp)
     grads = tape.gradient(loss, field.trainable_variables)
     for k in ("rgb", "depth", "disp", "acc"):
-        assert np.all(np.isfinite(out[k].numpy())), k
+        assert np.all(np.isfinite(getattr(out, k).numpy())), k
     assert all(np.all(np.isfinite(g.numpy())) for g in grads if g is not None)
 
 

@@ -33,7 +33,7 @@ def test_two_step_smoke_training_writes_events_and_checkpoints_and_resumes(
         assert json.load(f)["render"]["method"] == method
     assert any("step 2/2" in line for line in logs)
     if method == "cheaper":
-        assert 0 < stats["kept_fraction"] <= 1
+        assert 0 < stats["composited_fraction"] <= 1
         # 64 rays: 16 coarse samples pooled by 4, 24 fine samples pooled by 4
         assert stats["mlp_points"] == 64 * (16 + 24) / 4
 
@@ -78,8 +78,8 @@ def test_evaluate_writes_metrics_json(tiny_embedded, tmp_path):
 
 def _loss_and_grads(field, cfg, batch):
     with tf.GradientTape() as tape:
-        out = pipeline.render_rays(field, None, batch, 2.0, 6.0, tf.ones(3), cfg)["coarse"]
-        loss = tf.reduce_mean(tf.square(out["rgb"] - batch["rgb"]))
+        out = pipeline.render_rays(field, None, batch, 2.0, 6.0, tf.ones(3), cfg).coarse
+        loss = tf.reduce_mean(tf.square(out.rgb - batch["rgb"]))
     return out, loss, tape.gradient(loss, field.trainable_variables)
 
 
@@ -101,10 +101,10 @@ def test_mask_with_pool_factor_one_equals_vanilla_including_gradients():
     masked = render_config(method="cheaper", n_samples=32, perturb=False, pool_factor=1)
     out_v, loss_v, grads_v = _loss_and_grads(field, vanilla, batch)
     out_m, loss_m, grads_m = _loss_and_grads(field, masked, batch)
-    kept = int(out_m["kept"])
+    kept = int(out_m.composited)
     assert 0 < kept < 128 * 32, "the test needs some samples with sigma == 0"
     for k in ("rgb", "depth", "acc"):
-        np.testing.assert_allclose(out_m[k].numpy(), out_v[k].numpy(), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(getattr(out_m, k).numpy(), getattr(out_v, k).numpy(), rtol=1e-5, atol=1e-6)
     assert float(loss_m) == pytest.approx(float(loss_v), rel=1e-6)
     for gv, gm, var in zip(grads_v, grads_m, field.trainable_variables):
         np.testing.assert_allclose(gm.numpy(), gv.numpy(), rtol=1e-4, atol=1e-7,

@@ -2,10 +2,10 @@
 
 from cheaper_nerf_tf import cli
 from cheaper_nerf_tf.cli.flags import (
-    config_from_flags,
     define_flags,
     define_section,
     section_from_flags,
+    setup_from_flags,
 )
 from cheaper_nerf_tf.cli.settings import EvalSettings
 
@@ -17,7 +17,7 @@ def main(argv):
     from cheaper_nerf_tf.training.run import load_run
 
     split = section_from_flags(EvalSettings).split
-    run = load_run(config_from_flags(), log=cli.log)
+    run = load_run(setup_from_flags(cli.log), log=cli.log)
     result = run.score(split, log=cli.log)
     h, w = result["size"]
     cli.log(f"{result['split']}: {result['num_images']} images at {h}x{w}, PSNR "

@@ -113,6 +113,14 @@ def config_from_flags(values: flags.FlagValues = flags.FLAGS) -> config_lib.Conf
                                                 for name, cls in config_lib.SECTIONS.items()}))
 
 
+def setup_from_flags(log, values: flags.FlagValues = flags.FLAGS):
+    """The entry points' RunSetup (training/setup.py): config_from_flags, resolved for this
+    machine and the scene before anything is built, its auto choices said through log."""
+    from cheaper_nerf_tf.training import setup  # TensorFlow, as above
+
+    return setup.resolve(config_from_flags(values), log=log)
+
+
 def config_from_flagfile(path: str, overrides=()) -> config_lib.Config:
     """The Config a scene's flagfile gives, with `--name=value` overrides applied after it
     (as on the command line). Parses into a private FlagValues: global flags are untouched."""

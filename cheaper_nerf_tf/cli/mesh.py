@@ -9,10 +9,10 @@ import time
 
 from cheaper_nerf_tf import cli
 from cheaper_nerf_tf.cli.flags import (
-    config_from_flags,
     define_flags,
     define_section,
     section_from_flags,
+    setup_from_flags,
 )
 from cheaper_nerf_tf.cli.settings import MeshSettings
 from cheaper_nerf_tf.errors import ConfigError
@@ -27,7 +27,7 @@ def main(argv):
 
     s = section_from_flags(MeshSettings)
     res, threshold = s.mesh_resolution, mesh.parse_threshold(s.mesh_threshold)
-    run = load_run(config_from_flags(), log=cli.log)
+    run = load_run(setup_from_flags(cli.log), log=cli.log)
     if run.aabb is None:
         raise ConfigError(f"{run.scene.name} has no scene box to mesh: pass "
                           "--aabb=xmin,ymin,zmin,xmax,ymax,zmax")

@@ -1,4 +1,4 @@
-"""Train NeRF or Cheaper-NeRF: flags -> Config -> Trainer(config).train().
+"""Train NeRF or Cheaper-NeRF: flags -> RunSetup (the resolved config) -> Trainer.train().
 
     python -m cheaper_nerf_tf.cli.train --flagfile=experiments/configs/lego.flags --method=cheaper
 """
@@ -6,7 +6,7 @@
 import time
 
 from cheaper_nerf_tf import cli
-from cheaper_nerf_tf.cli.flags import config_from_flags, define_flags
+from cheaper_nerf_tf.cli.flags import define_flags, setup_from_flags
 from cheaper_nerf_tf.progress import fmt_seconds
 
 define_flags()
@@ -15,7 +15,7 @@ define_flags()
 def main(argv):
     from cheaper_nerf_tf.training.trainer import Trainer
 
-    trainer = Trainer(config_from_flags(), log=cli.log)
+    trainer = Trainer(setup_from_flags(cli.log), log=cli.log)
     t = trainer.cfg.train
     viewer = None
     if t.viewer and trainer.is_chief:

@@ -6,10 +6,10 @@ import numpy as np
 
 from cheaper_nerf_tf import cli
 from cheaper_nerf_tf.cli.flags import (
-    config_from_flags,
     define_flags,
     define_section,
     section_from_flags,
+    setup_from_flags,
 )
 from cheaper_nerf_tf.cli.settings import VideoSettings
 from cheaper_nerf_tf.errors import UserError
@@ -26,7 +26,7 @@ def main(argv):
     from cheaper_nerf_tf.training.run import load_run
 
     video = section_from_flags(VideoSettings)
-    run = load_run(config_from_flags(), log=cli.log)
+    run = load_run(setup_from_flags(cli.log), log=cli.log)
     poses = run.scene.render_poses
     if poses is None:
         raise UserError("this scene has no camera path to render")

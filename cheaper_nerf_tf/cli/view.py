@@ -2,7 +2,7 @@
 the field at the browser's camera (make view; --viewer_port, --viewer_host)."""
 
 from cheaper_nerf_tf import cli
-from cheaper_nerf_tf.cli.flags import config_from_flags, define_flags
+from cheaper_nerf_tf.cli.flags import define_flags, setup_from_flags
 
 define_flags()
 
@@ -11,8 +11,8 @@ def main(argv):
     from cheaper_nerf_tf.training.run import load_run
     from cheaper_nerf_tf.viewer.server import Viewer
 
-    cfg = config_from_flags()
-    run = load_run(cfg, log=cli.log)
+    run = load_run(setup_from_flags(cli.log), log=cli.log)
+    cfg = run.cfg
     cli.log(f"{run.scene.summary()}; step {run.step_value} of {run.run_dir}")
     Viewer(run, cfg.train.viewer_host, cfg.train.viewer_port, log=cli.log,
            port_flag="PORT= (make view) or --viewer_port").start().serve_forever()

@@ -95,7 +95,7 @@ def evaluate(render: Callable[[np.ndarray], Dict], scene: Scene, run_dir: str, s
     out_dir = out_dir or os.path.join(run_dir, f"eval_{split}")
     if write:
         os.makedirs(out_dir, exist_ok=True)
-    per_image, seconds, points, kept, images = [], 0.0, 0, 0, []
+    per_image, seconds, points, composited, images = [], 0.0, 0, 0, []
     eta = Eta(len(idx), f"{split} view", log or (lambda line: None))
     if log:
         _announce(log, len(idx), f"{split} views", scene, rays_per_second)
@@ -109,10 +109,10 @@ def evaluate(render: Callable[[np.ndarray], Dict], scene: Scene, run_dir: str, s
         m = metrics.image_metrics(pred, target, with_lpips=with_lpips, nets=nets)
         m["index"] = int(i)
         per_image.append(m)
-        points += out["points"]
-        kept += out["kept"]
-        eta.advance(f"PSNR {m['psnr']:.2f}, {out['points'] / out['rgb'].size * 3:.0f} MLP "
-                    "points per ray")
+        points += out["mlp_points"]
+        composited += out["composited"]
+        eta.advance(f"PSNR {m['psnr']:.2f}, {out['mlp_points'] / out['rgb'].size * 3:.0f} "
+                    "MLP points per ray")
         if write:
             _write_view(out_dir, n, pred, out["depth"], scene)
     keys = [k for k in per_image[0] if k != "index"]
@@ -121,7 +121,7 @@ def evaluate(render: Callable[[np.ndarray], Dict], scene: Scene, run_dir: str, s
               **{k: float(np.mean([p[k] for p in per_image])) for k in keys},
               "seconds_per_image": seconds / len(idx),
               "mlp_points_per_image": points / len(idx),
-              "kept_fraction": kept / max(points, 1),
+              "composited_fraction": composited / max(points, 1),
               "per_image": per_image}
     if write:
         for path in (os.path.join(out_dir, "metrics.json"), os.path.join(run_dir, "metrics.json")):

@@ -15,21 +15,81 @@ training/hooks.py; a method adds its own through Method.hooks (methods/base.py).
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Dict, Optional
+from typing import Any, Callable, Dict, List, NamedTuple, Optional
+
+import numpy as np
+
+
+class StepStats(NamedTuple):
+    """One train step's numbers: tensors out of the compiled step (train_step.py), floats
+    in the hooks (StepStats.to_floats). Counts are over the stages and the replicas.
+
+    loss: the sum of the stages' MSEs; finite: 1 when the update was applied, else 0;
+    mlp_points: points the fields evaluated; composited_fraction: samples composited per
+    MLP point (below 1 where the density mask drops samples); coarse_composited: the
+    coarse stage's samples composited (0: the mask dropped them all); pool_factor: the
+    coarse stage's; psnr, live_fraction: {stage: value}, live_fraction being the share of
+    the stage's MLP points with sigma > 0; occupied_fraction: the grid's, set by its
+    refresh hook (None without a grid).
+    """
+
+    loss: Any
+    finite: Any
+    mlp_points: Any
+    composited_fraction: Any
+    coarse_composited: Any
+    pool_factor: Any
+    psnr: Dict[str, Any]
+    live_fraction: Dict[str, Any]
+    occupied_fraction: Any = None
+
+    def to_floats(self) -> "StepStats":
+        return StepStats(*[_map(v, float) for v in self])
+
+    @staticmethod
+    def mean(window: List["StepStats"]) -> "StepStats":
+        """Each number's mean over a window of steps (a stage or the grid's fraction over
+        the steps that have it)."""
+        def avg(values):
+            values = [v for v in values if v is not None]
+            return float(np.mean(values)) if values else None
+        fields = {}
+        for name in StepStats._fields:
+            column = [getattr(w, name) for w in window]
+            if isinstance(column[0], dict):
+                fields[name] = {s: avg([c.get(s) for c in column]) for s in column[0]}
+            else:
+                fields[name] = avg(column)
+        return StepStats(**fields)
+
+    def scalars(self) -> Dict[str, float]:
+        """The numbers by their TensorBoard names (train/<name>): psnr_<stage> and
+        live_fraction_<stage> per stage; None values left out."""
+        out = {}
+        for name, v in self._asdict().items():
+            items = {f"{name}_{s}": x for s, x in v.items()} if isinstance(v, dict) else {name: v}
+            out.update({k: x for k, x in items.items() if x is not None})
+        return out
+
+
+def _map(v, fn):
+    if isinstance(v, dict):
+        return {k: _map(x, fn) for k, x in v.items()}
+    return None if v is None else fn(v)
 
 
 @dataclasses.dataclass
 class StepInfo:
     """One finished step as the hooks see it.
 
-    step: the global step after it; out: its statistics (floats), which in-step hooks
-    may add to; last: the step the loop trains to; time_up: the time limit was reached
-    with it; seconds_left: training time left under a time limit (None without one);
-    finite: the step was applied (loss and gradients finite).
+    step: the global step after it; stats: its StepStats (floats), which in-step hooks
+    may complete (stats._replace); last: the step the loop trains to; time_up: the time
+    limit was reached with it; seconds_left: training time left under a time limit (None
+    without one); finite: the step was applied (loss and gradients finite).
     """
 
     step: int
-    out: Dict[str, float]
+    stats: StepStats
     last: int
     time_up: bool = False
     seconds_left: Optional[float] = None
@@ -56,7 +116,7 @@ class GridRefresh(Hook):
 
     def after_step(self, info: StepInfo) -> None:
         self.estimator.update(info.step)
-        info.out["occupied_fraction"] = self.estimator.occupied_fraction
+        info.stats = info.stats._replace(occupied_fraction=self.estimator.occupied_fraction)
 
 
 class WarmupPrecision(Hook):
@@ -86,7 +146,7 @@ class XlaShapes(Hook):
         self.sizes = sizes  # the run's, kept across its train() calls
 
     def after_step(self, info: StepInfo) -> None:
-        size = self.bucket_of(int(info.out["mlp_points"]))
+        size = self.bucket_of(int(info.stats.mlp_points))
         if size not in self.sizes:
             self.sizes.add(size)
             self.log(f"step {info.step}: XLA field compiled for {size} points "

@@ -165,7 +165,7 @@ def render_masked(rgb: tf.Tensor, sigma: tf.Tensor, z_vals: tf.Tensor, deltas: t
       rgb: [R, S, 3]; sigma: [R, S]; z_vals: [R, S]; deltas: [R, S]; background: [3].
     Returns:
       rgb [R, 3], depth [R], disp [R], acc [R], weights [R, S] (zeros where dropped),
-      kept [] the number of kept samples.
+      composited [] the number of samples composited.
     """
     sigma = _at_least_float32(sigma)
     mask = sigma > threshold
@@ -174,15 +174,16 @@ def render_masked(rgb: tf.Tensor, sigma: tf.Tensor, z_vals: tf.Tensor, deltas: t
                         tf.boolean_mask(z_vals, mask), tf.boolean_mask(deltas, mask),
                         idx[:, 0], tf.shape(sigma)[0], background)
     out["weights"] = tf.scatter_nd(idx, out["weights"], tf.shape(sigma, out_type=tf.int64))
-    out["kept"] = tf.shape(idx)[0]
+    out["composited"] = tf.shape(idx)[0]
     return out
 
 
 def render_samples(rgb, sigma, z_vals, deltas, background, *, use_mask: bool,
                    threshold: float = 0.0) -> Dict[str, tf.Tensor]:
-    """Dense or masked compositing; both return the same keys ('kept' counts samples)."""
+    """Dense or masked compositing; both return the same keys ('composited' counts the
+    samples composited)."""
     if use_mask:
         return render_masked(rgb, sigma, z_vals, deltas, background, threshold)
     out = render_dense(rgb, sigma, z_vals, deltas, background)
-    out["kept"] = tf.size(sigma)
+    out["composited"] = tf.size(sigma)
     return out

@@ -193,7 +193,7 @@ class OccupancyEstimator:
         self.warmup, self.every, self.fraction, self.seed = warmup, every, fraction, seed
         self._fns: Dict[bool, Callable] = {}
         self._occupied: Optional[float] = None
-        self.points = 0  # density evaluations spent on refreshes in this process
+        self.queried_points = 0  # density queries spent on refreshes in this process
 
     # --- sampling --------------------------------------------------------------------
     def sampling(self, field: Field, points: tf.Tensor, z_vals: tf.Tensor,
@@ -238,7 +238,8 @@ class OccupancyEstimator:
         return n - 1 if self.warmup == 0 else n  # step 0 is never trained
 
     def refresh(self, step: int) -> Dict[str, float]:
-        """One refresh after step `step`; returns its statistics (points, occupied_fraction)."""
+        """One refresh after step `step`; returns its statistics (queried_points: the
+        density queries it spent, occupied_fraction)."""
         full = int(self.grid.refreshes.numpy()) == 0
         if full not in self._fns:
             fraction = 1.0 if full else self.fraction
@@ -246,7 +247,7 @@ class OccupancyEstimator:
                 lambda seed: self.grid.refresh(self.density_fn, seed, fraction=fraction))
         seed = tf.constant([self.seed, 1_000_003 + step], tf.int64)
         out = {k: float(v) for k, v in self._fns[full](seed).items()}
-        self.points += int(out["points"])
+        self.queried_points += int(out["queried_points"])
         self._occupied = out["occupied_fraction"]
         return out
 

@@ -1,8 +1,8 @@
 """Whole images from a chunk renderer: every pixel's ray of one camera pose, in chunks.
 
 These functions see a run only through its compiled chunk renderer
-`render_fn(origins [C, 3], directions [C, 3], viewdirs [C, 3]) -> {rgb [C, 3], depth,
-disp, acc [C], points [], kept []}` and a camera (anything with height, width, focal and
+`render_fn(origins [C, 3], directions [C, 3], viewdirs [C, 3]) -> ChunkOutput` (rgb
+[C, 3], depth, disp, acc [C], mlp_points [], composited []) and a camera (anything with height, width, focal and
 ndc, such as a data.Scene), so they work for every method.
 """
 
@@ -15,8 +15,9 @@ import numpy as np
 import tensorflow as tf
 
 from cheaper_nerf_tf.rendering import rays
+from cheaper_nerf_tf.rendering.outputs import ChunkOutput
 
-RenderFn = Callable[..., Dict[str, tf.Tensor]]
+RenderFn = Callable[..., ChunkOutput]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,7 +47,8 @@ def render_image(render_fn: RenderFn, scene, chunk: int,
     """Render one whole image from a camera-to-world pose [4, 4], in chunks of rays.
 
     scene: the camera (a data.Scene or a Camera: height, width, focal, ndc).
-    Returns rgb [H, W, 3], depth, disp, acc [H, W], and points / kept (totals).
+    Returns rgb [H, W, 3], depth, disp, acc [H, W], and mlp_points / composited (the
+    image's totals).
     """
     s = scene
     o, d = rays.image_rays(s.height, s.width, s.focal, c2w)
@@ -58,11 +60,11 @@ def render_image(render_fn: RenderFn, scene, chunk: int,
     parts: Dict[str, list] = {}
     for i in range(0, int(o.shape[0]), chunk):
         res = render_fn(o[i:i + chunk], d[i:i + chunk], v[i:i + chunk])
-        for k, val in res.items():
+        for k, val in res._asdict().items():
             parts.setdefault(k, []).append(val.numpy())
     out = {k: np.concatenate(parts[k]).reshape(s.height, s.width, -1).squeeze(-1)
            for k in ("depth", "disp", "acc")}
     out["rgb"] = np.concatenate(parts["rgb"]).reshape(s.height, s.width, 3)
-    out["points"] = int(sum(parts["points"]))
-    out["kept"] = int(sum(parts["kept"]))
+    out["mlp_points"] = int(sum(parts["mlp_points"]))
+    out["composited"] = int(sum(parts["composited"]))
     return out

@@ -130,7 +130,7 @@ class OccupancyGrid(tf.Module):
                            for i in range(0, total, chunk)], 0)
         sigma = tf.where(tf.math.is_finite(sigma), sigma, tf.fill(tf.shape(sigma), 1e30))
         self._apply(cells, sigma * self.step_size, dilation)
-        return {"points": tf.size(sigma), "occupied_fraction": self.occupied_fraction()}
+        return {"queried_points": tf.size(sigma), "occupied_fraction": self.occupied_fraction()}
 
     def _apply(self, cells: tf.Tensor, opacity: tf.Tensor, dilation: int) -> None:
         visited = tf.scatter_nd(cells[:, None], tf.ones_like(opacity), [self.num_cells]) > 0

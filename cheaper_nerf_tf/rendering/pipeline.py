@@ -18,13 +18,8 @@ from cheaper_nerf_tf.config import RenderConfig
 from cheaper_nerf_tf.fields.base import Field
 from cheaper_nerf_tf.rendering import compositing, marching, sampling
 from cheaper_nerf_tf.rendering.estimators import OccupancyEstimator, query_in_segments
+from cheaper_nerf_tf.rendering.outputs import RayOutputs, StageOutput
 from cheaper_nerf_tf.rendering.rays import clip_to_box
-
-# what every stage returns, whatever its sampler: rgb [R, 3], depth, disp, acc [R] (the
-# composited ray), kept [] (samples composited), points [] (MLP points), live [] (MLP
-# points with sigma > 0), pool [] (the pool factor used: the field's, or larger where a
-# point bound merged more), samples [] (samples before pooling)
-STAGE_KEYS = ("rgb", "depth", "disp", "acc", "kept", "points", "live", "pool", "samples")
 
 
 def query_points(field: Field, points: tf.Tensor, viewdirs: tf.Tensor, **noise
@@ -39,15 +34,15 @@ def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions
                  use_mask: bool, mask_threshold: float = 0.0, noise_std: float = 0.0,
                  noise_seed: Optional[tf.Tensor] = None,
                  estimator: Optional[OccupancyEstimator] = None, early_stop: float = 0.0,
-                 march_segments: int = 1, points_per_ray: int = 0) -> Dict[str, tf.Tensor]:
+                 march_segments: int = 1, points_per_ray: int = 0) -> StageOutput:
     """Render rays [R] at samples z_vals [R, S] with one field.
 
     Deltas are computed on all S samples before pooling or masking; pooling sums them
     in groups of k = field.pool_factor, so the pooled quadrature still spans [near, far].
     With an estimator, the pooled points in empty cells are pruned before the field runs.
 
-    Returns the STAGE_KEYS plus weights [R, S/k] and z_vals [R, S/k] (the pooled
-    parameters, which the fine stage samples from).
+    Returns a StageOutput with weights and z_vals [R, S/k] (the pooled samples, which
+    the fine stage samples from).
     """
     k = field.pool_factor
     deltas = compositing.compute_deltas(z_vals, directions, far)
@@ -69,15 +64,13 @@ def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions
             rgb, sigma = field(points, viewdirs)
         count, pool = tf.size(sigma), tf.constant(k, tf.int32)
     out = compositing.render_samples(rgb, sigma, z_pooled, deltas_pooled, background,
-                                use_mask=use_mask, threshold=mask_threshold)
-    out["z_vals"] = z_pooled
-    out["points"] = count
-    out["pool"] = pool
-    out["samples"] = tf.size(z_vals)
-    # evaluated points with density > 0 (pruned ones have sigma 0 and are not counted in
-    # `points`): 0 on every sample means a dead stage, whatever the method
-    out["live"] = tf.math.count_nonzero(sigma > 0, dtype=tf.int32)
-    return out
+                                     use_mask=use_mask, threshold=mask_threshold)
+    # pruned points have sigma 0 and are not in count, so live <= count
+    return StageOutput(out["rgb"], out["depth"], out["disp"], out["acc"],
+                       composited=out["composited"], mlp_points=count,
+                       live_points=tf.math.count_nonzero(sigma > 0, dtype=tf.int32),
+                       pool=pool, samples=tf.size(z_vals), weights=out["weights"],
+                       z_vals=z_pooled)
 
 
 def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
@@ -87,7 +80,7 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
                         jitter_seed: Optional[tf.Tensor] = None, noise_std: float = 0.0,
                         noise_seed: Optional[tf.Tensor] = None, early_stop: float = 0.0,
                         march_segments: int = 1, points_per_ray: int = 0,
-                        kernel: str = "auto") -> Dict[str, tf.Tensor]:
+                        kernel: str = "auto") -> StageOutput:
     """Render rays [R] with samples that follow the grid, pooled by the field's pool
     factor without crossing empty gaps (the estimator's march).
 
@@ -103,7 +96,8 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
 
     kernel: marching.march_pooled's ("auto", "native", "tf").
 
-    Returns the STAGE_KEYS (samples: the kept samples before pooling).
+    Returns a StageOutput (samples: those in occupied cells, before pooling; no
+    weights or z_vals).
     """
     k = field.pool_factor
     num_rays = tf.shape(origins)[0]
@@ -121,20 +115,16 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
                                tf.boolean_mask(pts.t_points, keep),
                                tf.boolean_mask(deltas, keep),
                                tf.boolean_mask(pts.ray_ids, keep), num_rays, background)
-    out.pop("weights")
-    out["kept"] = tf.reduce_sum(tf.cast(keep, tf.int32))
-    out["points"] = count
-    out["live"] = tf.math.count_nonzero(sigma > 0, dtype=tf.int32)
-    out["samples"] = kept
-    out["pool"] = factor
-    return out
+    return StageOutput(out["rgb"], out["depth"], out["disp"], out["acc"],
+                       composited=tf.reduce_sum(tf.cast(keep, tf.int32)), mlp_points=count,
+                       live_points=tf.math.count_nonzero(sigma > 0, dtype=tf.int32),
+                       pool=factor, samples=kept)
 
 
 def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor],
                 near: tf.Tensor, far: tf.Tensor, background: tf.Tensor, cfg: RenderConfig, *,
                 seed: Optional[tf.Tensor] = None, noise_std: float = 0.0,
-                estimator: Optional[OccupancyEstimator] = None, aabb=None
-                ) -> Dict[str, Dict[str, tf.Tensor]]:
+                estimator: Optional[OccupancyEstimator] = None, aabb=None) -> RayOutputs:
     """Coarse (and fine, with n_importance > 0) rendering of a ray batch.
 
     Args:
@@ -147,7 +137,7 @@ def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor]
         (the grid methods), or None.
       aabb: [2, 3] the scene box; rays are clipped to it when cfg.clips_rays.
     Returns:
-      {'coarse': stage outputs, 'fine': stage outputs (absent without a fine stage)}.
+      RayOutputs: coarse, and fine (None without a fine stage).
     """
     cfg.require_resolved()
     o, d, v = rays["origins"], rays["directions"], rays["viewdirs"]
@@ -163,29 +153,26 @@ def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor]
     jitter = seeds[0] if cfg.perturb else None
     if estimator is not None and cfg.marches(aabb):
         step = marching.step_for(cfg, aabb)
-        return {"coarse": render_stage_packed(
+        return RayOutputs(render_stage_packed(
             coarse, o, d, v, near, far, background, estimator, step=step,
             max_per_ray=marching.max_per_ray(aabb, step), use_mask=cfg.density_mask,
             mask_threshold=cfg.mask_threshold, jitter_seed=jitter,
             noise_std=noise_std if seed is not None else 0.0, noise_seed=seeds[1],
             early_stop=cfg.early_stop, march_segments=cfg.segments(True),
-            points_per_ray=cfg.budget_per_ray(True), kernel=cfg.kernels)}
+            points_per_ray=cfg.budget_per_ray(True), kernel=cfg.kernels))
     z = sampling.stratified_samples(near, far, cfg.n_samples, lindisp=cfg.lindisp, seed=jitter)
     common = dict(use_mask=cfg.density_mask, mask_threshold=cfg.mask_threshold,
                   noise_std=noise_std if seed is not None else 0.0, estimator=estimator,
                   early_stop=cfg.early_stop, march_segments=cfg.segments(False),
                   points_per_ray=cfg.budget_per_ray(False) if seed is not None else 0)
-    out = {"coarse": render_stage(coarse, z, o, d, v, far, background, noise_seed=seeds[1],
-                                  **common)}
-    if cfg.n_importance > 0 and fine is not None:
-        c = out["coarse"]
-        extra = sampling.sample_pdf(_midpoint_bins(c["z_vals"], near, far),
-                                    c["weights"], cfg.n_importance,
-                                    seed=seeds[2] if cfg.perturb else None)
-        z_fine = tf.sort(tf.concat([z, extra], -1), axis=-1)
-        out["fine"] = render_stage(fine, z_fine, o, d, v, far, background,
-                                   noise_seed=seeds[3], **common)
-    return out
+    c = render_stage(coarse, z, o, d, v, far, background, noise_seed=seeds[1], **common)
+    if cfg.n_importance <= 0 or fine is None:
+        return RayOutputs(c)
+    extra = sampling.sample_pdf(_midpoint_bins(c.z_vals, near, far), c.weights,
+                                cfg.n_importance, seed=seeds[2] if cfg.perturb else None)
+    z_fine = tf.sort(tf.concat([z, extra], -1), axis=-1)
+    return RayOutputs(c, render_stage(fine, z_fine, o, d, v, far, background,
+                                      noise_seed=seeds[3], **common))
 
 
 def _midpoint_bins(z: tf.Tensor, near: tf.Tensor, far: tf.Tensor) -> tf.Tensor:
@@ -196,8 +183,3 @@ def _midpoint_bins(z: tf.Tensor, near: tf.Tensor, far: tf.Tensor) -> tf.Tensor:
     """
     mids = 0.5 * (z[:, 1:] + z[:, :-1])
     return tf.concat([near[:, None], mids, far[:, None]], -1)
-
-
-def final(out: Dict[str, Dict[str, tf.Tensor]]) -> Dict[str, tf.Tensor]:
-    """The outputs that count: fine when there is a fine stage, else coarse."""
-    return out.get("fine", out["coarse"])

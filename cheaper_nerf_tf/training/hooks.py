@@ -8,10 +8,11 @@ from __future__ import annotations
 import time
 from typing import Callable, Dict, List, Optional
 
-from cheaper_nerf_tf.methods.hooks import Hook, StepInfo
+from cheaper_nerf_tf.methods.hooks import Hook, StepInfo, StepStats
 from cheaper_nerf_tf.training import summaries
 
-__all__ = ["Hook", "StepInfo", "StageHealth", "Progress", "HeldoutImages", "Checkpoints"]
+__all__ = ["Hook", "StepInfo", "StepStats", "StageHealth", "Progress", "HeldoutImages",
+           "Checkpoints"]
 
 
 class StageHealth(Hook):
@@ -21,7 +22,7 @@ class StageHealth(Hook):
         self.health = health
 
     def after_step(self, info: StepInfo) -> None:
-        self.health.watch(info.step, info.out)
+        self.health.watch(info.step, info.stats)
 
 
 # the longest a training run goes without a progress line (slow steps: a full-size
@@ -32,17 +33,17 @@ QUIET_SECONDS = 30.0
 class Progress(Hook):
     """A progress line and the train/ scalars every log_every steps, at least every
     QUIET_SECONDS, at the last step and when the time is up; `stats` keeps the last
-    window's means."""
+    window's means (line's return: StepStats.scalars and the window's pace)."""
 
     def __init__(self, writer, every: int, line: Callable[..., Dict[str, float]]):
         self.writer, self.every, self.line = writer, every, line
-        self.window: List[Dict[str, float]] = []
+        self.window: List[StepStats] = []
         self.steps = 0
         self.t0 = time.perf_counter()
         self.stats: Dict[str, float] = {}
 
     def after_step(self, info: StepInfo) -> None:
-        self.window.append(info.out)
+        self.window.append(info.stats)
         if (info.step % self.every == 0 or info.step == info.last or info.time_up
                 or time.perf_counter() - self.t0 >= QUIET_SECONDS):
             self.stats = self.line(self.writer, info.step, self.window, self.t0,

@@ -3,30 +3,30 @@
     load_run(config) -> Run    the fields and grid of a run folder's newest readable
                                checkpoint (one-line error when there is none)
 
-A Run resolves the config (its method's defaults, --precision=auto), loads the scene,
-has its method (cheaper_nerf_tf/methods) build the fields, the occupancy grid and the
-optimizer, adds the step counter, and restores them from <run_dir>/checkpoints; it
-renders whole images and scores splits. The Trainer (trainer.py) is a Run that also owns
+A Run builds from a resolved config (setup.py: the method's defaults, the auto
+choices, the scene and its box): its method (cheaper_nerf_tf/methods) builds the
+fields, the occupancy grid and the optimizer; the Run adds the step counter and
+restores them from <run_dir>/checkpoints; it renders whole images and scores splits. The Trainer (trainer.py) is a Run that also owns
 an optimizer, the run folder's lock and the training loop.
 """
 
 from __future__ import annotations
 
 import os
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Callable, Dict, List, Optional, Sequence, Union
 
 import keras
 import numpy as np
 import tensorflow as tf
 
-from cheaper_nerf_tf import methods, native
 from cheaper_nerf_tf.config import Config
-from cheaper_nerf_tf.data import Scene, load_scene
-from cheaper_nerf_tf.errors import CheckpointError, ConfigError, UserError
+from cheaper_nerf_tf.data import Scene
+from cheaper_nerf_tf.errors import CheckpointError, UserError
 from cheaper_nerf_tf.evaluation import scoring
 from cheaper_nerf_tf.rendering import images
 from cheaper_nerf_tf.rendering.estimators import OccupancyEstimator
 from cheaper_nerf_tf.training import checkpoints, devices, precision, rundir, train_step
+from cheaper_nerf_tf.training.setup import RunSetup, resolve
 
 Logger = Callable[[str], None]
 
@@ -36,13 +36,6 @@ VIEW_SIDE = 200
 
 def default_run_dir(cfg: Config) -> str:
     return rundir.default_run_dir(cfg.data.scene, cfg.render.method)
-
-
-def scene_box(cfg: Config, scene: Scene) -> Optional[np.ndarray]:
-    """[2, 3] the box rays are clipped to and the grid covers: --aabb, else the scene's."""
-    if cfg.render.aabb:
-        return np.asarray(cfg.render.aabb, np.float32).reshape(2, 3)
-    return None if scene.aabb is None else np.asarray(scene.aabb, np.float32).reshape(2, 3)
 
 
 class FieldWeights(tf.Module):
@@ -59,42 +52,20 @@ class FieldWeights(tf.Module):
 class Run:
     """The scene, fields, grid and step of one run folder, and their checkpoints."""
 
-    def __init__(self, config: Config, scene: Optional[Scene] = None, log: Logger = print):
-        self.method = methods.get(config.render.method)
-        self.cfg = self.method.resolve(config)
-        self.log = log
-        self.precision_choice = ""
-        self.warm_policy = None  # the MLPs' policy until the grid's first refresh, if another
-        if self.cfg.train.precision == "auto":
-            policy, why = precision.resolve(self.cfg)
-            self.warm_policy = precision.warmup_policy(self.cfg, policy)
-            self.cfg = self.cfg.replace(train={"precision": policy})
-            self.precision_choice = f"--precision=auto: {policy} ({why})"
-            if self.warm_policy:
-                self.precision_choice += (f"; its {self.cfg.render.occ_warmup} warm-up steps "
-                                          f"(nothing pruned yet) in {self.warm_policy}")
-            log(self.precision_choice)
-        try:
-            kernels = native.resolve(self.cfg.render.kernels)
-        except ValueError as e:
-            raise ConfigError(f"--kernels=native: {e}; use --kernels=auto or tf") from None
-        if kernels != self.cfg.render.kernels:
-            log(f"--kernels=auto: {kernels}" + ("" if kernels == "native" else
-                                                f" ({native.why_not()})"))
-            self.cfg = self.cfg.replace(render={"kernels": kernels})
+    def __init__(self, config: Union[Config, RunSetup], scene: Optional[Scene] = None,
+                 log: Logger = print):
+        """Build from a RunSetup (setup.resolve); a Config is resolved first, with scene
+        (None: loaded from the config)."""
+        s = config if isinstance(config, RunSetup) else resolve(config, scene, log)
+        self.method, self.cfg, self.log = s.method, s.cfg, log
+        self.precision_choice = s.precision_choice
+        self.scene, self.aabb = s.scene, s.aabb
         self.run_dir = self.cfg.train.run_dir or default_run_dir(self.cfg)
-        self.scene = scene if scene is not None else load_scene(self.cfg.data)
         self.strategy = devices.make_strategy(self.cfg.train.strategy)
         self.is_chief = devices.is_chief(self.strategy)
         self.background = tf.constant(self.scene.background, tf.float32)
         self.near, self.far = float(self.scene.near), float(self.scene.far)
         r = self.cfg.render
-        self.aabb = scene_box(self.cfg, self.scene)
-        if (self.method.grid or r.clips_rays) and self.aabb is None:
-            why = f"--method={r.method}" if self.method.grid else f"--ray_clip={r.ray_clip}"
-            raise ConfigError(f"{why} needs the scene's bounding box and {self.scene.name} has "
-                              "none: pass --aabb=xmin,ymin,zmin,xmax,ymax,zmax")
-        self.cfg = self.method.for_scene(self.cfg, self.scene, self.aabb, log)
         # one seed fixes the weight initialisation too (ray batches and samples are
         # stateless functions of the seed and the step)
         keras.utils.set_random_seed(self.cfg.train.seed)
@@ -110,7 +81,7 @@ class Run:
             self.grid, self.grid_density, warmup=r.occ_warmup, every=r.occ_update_every,
             fraction=r.occ_update_fraction, seed=self.cfg.train.seed)
         self.checkpoints = self._checkpoint_store()
-        self.policy = precision.PolicySwitch(self.fields, self.warm_policy,
+        self.policy = precision.PolicySwitch(self.fields, s.warm_policy,
                                              self.cfg.train.precision)
         self._chunk_renderer = None
 
@@ -260,7 +231,7 @@ class Run:
         return sigmas[0] if len(sigmas) == 1 else tf.reduce_max(tf.stack(sigmas), 0)
 
 
-def load_run(config: Config, log: Logger = print) -> Run:
+def load_run(config: Union[Config, RunSetup], log: Logger = print) -> Run:
     """The run of config's run folder at its newest readable checkpoint (no optimizer, no
     lock: evaluating or rendering beside a training process is safe)."""
     run = Run(config, log=log)

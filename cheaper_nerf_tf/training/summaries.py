@@ -16,10 +16,13 @@ import tensorflow as tf
 
 from cheaper_nerf_tf.errors import TrainingDiverged
 from cheaper_nerf_tf.evaluation import metrics
+from cheaper_nerf_tf.methods.hooks import StepStats
 from cheaper_nerf_tf.progress import fmt_seconds
 
 STAGES = ("coarse", "fine")
-SCALARS = ("loss", "psnr_coarse", "psnr_fine", "kept_fraction", "live_fraction_coarse",
+# the StepStats.scalars written as train/<name> (finite and coarse_composited drive the
+# watch below instead)
+SCALARS = ("loss", "psnr_coarse", "psnr_fine", "composited_fraction", "live_fraction_coarse",
            "live_fraction_fine", "mlp_points", "occupied_fraction", "pool_factor")
 
 
@@ -133,9 +136,10 @@ class StepHealth:
                 "--precision=float32")
         return bad_run
 
-    def watch(self, step: int, out: Dict[str, float]) -> None:
-        """Say when the mask dropped every coarse sample, or when a stage stopped learning."""
-        if self.use_mask and out["coarse_kept"] == 0:
+    def watch(self, step: int, stats: StepStats) -> None:
+        """Say when the mask dropped every coarse sample, or when a stage stopped learning
+        (stats: the step's, floats)."""
+        if self.use_mask and stats.coarse_composited == 0:
             self.all_masked_steps += 1
             if self.all_masked_steps == 1 or self.all_masked_steps % 100 == 0:
                 why = (" (or the occupancy grid pruned them: see train/occupied_fraction)"
@@ -144,23 +148,13 @@ class StepHealth:
                          f"({self.all_masked_steps} such steps): sigma is 0 everywhere on "
                          "this batch, so the loss has no density gradient; if this persists "
                          "use --density_activation=softplus")
-        stages = self.monitor.stages
-        for line in self.monitor.update(
-                step, {s: out[f"psnr_{s}"] for s in stages if f"psnr_{s}" in out},
-                {s: out[f"live_fraction_{s}"] for s in stages if f"live_fraction_{s}" in out}):
+        for line in self.monitor.update(step, stats.psnr, stats.live_fraction):
             self.log(f"warning: {line}")
 
 
 def _size_hint(stage: str) -> str:
     return (", or a fine network of the coarse one's size (--netwidth_fine=0 "
             "--netdepth_fine=0 follow --netwidth/--netdepth)" if stage == "fine" else "")
-
-
-def window_means(window: List[Dict[str, float]]) -> Dict[str, float]:
-    """Per-key means over a window of per-step stats (keys of the first step)."""
-    if not window:
-        return {}
-    return {k: float(np.mean([w[k] for w in window if k in w])) for k in window[0]}
 
 
 def write_scalars(writer, step: int, mean: Dict[str, float], extra: Dict[str, float]) -> None:
@@ -173,21 +167,22 @@ def write_scalars(writer, step: int, mean: Dict[str, float], extra: Dict[str, fl
             tf.summary.scalar(f"train/{k}", v)
 
 
-def progress_line(step: int, max_steps: int, mean: Dict[str, float], sec_per_step: float,
+def progress_line(step: int, max_steps: int, mean: StepStats, sec_per_step: float,
                   use_mask: bool, use_grid: bool, seconds_left: Optional[float] = None) -> str:
-    """One progress line; seconds_left: a time-limited call's remaining training time
-    (shown instead of the ETA to max_steps, and no max_steps)."""
-    psnr_key = "psnr_fine" if "psnr_fine" in mean else "psnr_coarse"
-    coarse = f" (coarse {mean['psnr_coarse']:.2f})" if psnr_key == "psnr_fine" else ""
-    extra = f" kept {mean['kept_fraction']:.3f}" if use_mask else ""
+    """One progress line of a window's means; seconds_left: a time-limited call's
+    remaining training time (shown instead of the ETA to max_steps, and no max_steps)."""
+    fine = mean.psnr.get("fine")
+    psnr = mean.psnr["coarse"] if fine is None else fine
+    coarse = "" if fine is None else f" (coarse {mean.psnr['coarse']:.2f})"
+    extra = f" composited {mean.composited_fraction:.3f}" if use_mask else ""
     if use_grid:
-        extra += (f" MLP points {mean['mlp_points']:.0f} occupied "
-                  f"{mean.get('occupied_fraction', float('nan')):.3f}")
-        if "pool_factor" in mean:
-            extra += f" pool {mean['pool_factor']:.1f}"
+        occupied = mean.occupied_fraction
+        extra += (f" MLP points {mean.mlp_points:.0f} occupied "
+                  f"{float('nan') if occupied is None else occupied:.3f}"
+                  f" pool {mean.pool_factor:.1f}")
     eta = (max_steps - step) * sec_per_step if seconds_left is None else seconds_left
     total = "" if seconds_left is not None else f"/{max_steps}"
-    return (f"step {step}{total} loss {mean['loss']:.5f} psnr {mean[psnr_key]:.2f}"
+    return (f"step {step}{total} loss {mean.loss:.5f} psnr {psnr:.2f}"
             f"{coarse}{extra} {1 / sec_per_step:.2f} it/s ETA {fmt_seconds(eta)}")
 
 

@@ -16,8 +16,10 @@ import tensorflow as tf
 
 from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.evaluation import metrics
+from cheaper_nerf_tf.methods.hooks import StepStats
 from cheaper_nerf_tf.rendering import pipeline
 from cheaper_nerf_tf.rendering.estimators import OccupancyEstimator
+from cheaper_nerf_tf.rendering.outputs import ChunkOutput, RayOutputs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,7 +37,7 @@ class RenderContext:
     aabb: Optional[np.ndarray] = None
     estimator: Optional[OccupancyEstimator] = None
 
-    def render(self, coarse, fine, rays, cfg: Config, **kwargs):
+    def render(self, coarse, fine, rays, cfg: Config, **kwargs) -> RayOutputs:
         """pipeline.render_rays of a ray batch with this context."""
         return pipeline.render_rays(coarse, fine, rays, self.near, self.far, self.background,
                                     cfg.render, estimator=self.estimator, aabb=self.aabb,
@@ -54,9 +56,7 @@ def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
     (finite = 0 in the returned metrics). Applying in cross-replica context keeps the
     skip a plain tf.cond, with no synchronisation inside a branch.
 
-    Returns step_fn(batch) -> {loss, psnr_<stage>, mlp_points, kept_fraction (samples
-    the mask keeps for compositing / MLP points), live_fraction_<stage> (the stage's MLP
-    points with sigma > 0 / its MLP points), coarse_kept, finite}.
+    Returns step_fn(batch) -> StepStats (methods/hooks.py) of tensors.
     """
     strategy = strategy or tf.distribute.get_strategy()
     replicas = strategy.num_replicas_in_sync
@@ -70,25 +70,25 @@ def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
                          step * replicas + replica + 1])
         with tf.GradientTape() as tape:
             out = ctx.render(coarse, fine, batch, cfg, seed=seed,
-                             noise_std=cfg.model.raw_noise_std)
+                             noise_std=cfg.model.raw_noise_std).stages()
             target = batch["rgb"]
-            losses = {s: tf.reduce_mean(tf.square(o["rgb"] - target)) for s, o in out.items()}
+            losses = {s: tf.reduce_mean(tf.square(o.rgb - target)) for s, o in out.items()}
             loss = tf.add_n(list(losses.values()))
             scaled = loss / replicas
             if float16:
                 scaled = optimizer.scale_loss(scaled)
         grads = tape.gradient(scaled, variables)
-        stats = {"loss": loss}
-        for s, stage_loss in losses.items():
-            stats[f"psnr_{s}"] = metrics.mse_to_psnr(stage_loss)
-            stage_points = tf.maximum(tf.cast(out[s]["points"], tf.float32), 1.0)
-            stats[f"live_fraction_{s}"] = tf.cast(out[s]["live"], tf.float32) / stage_points
-        points = tf.add_n([tf.cast(o["points"], tf.float32) for o in out.values()])
-        kept = tf.add_n([tf.cast(o["kept"], tf.float32) for o in out.values()])
-        stats["mlp_points"] = points
-        stats["kept_fraction"] = kept / tf.maximum(points, 1.0)
-        stats["coarse_kept"] = tf.cast(out["coarse"]["kept"], tf.float32)
-        stats["pool_factor"] = tf.cast(out["coarse"]["pool"], tf.float32)
+        f32 = lambda x: tf.cast(x, tf.float32)  # noqa: E731
+        points = tf.add_n([f32(o.mlp_points) for o in out.values()])
+        composited = tf.add_n([f32(o.composited) for o in out.values()])
+        stats = StepStats(
+            loss=loss, finite=tf.constant(1.0), mlp_points=points,
+            composited_fraction=composited / tf.maximum(points, 1.0),
+            coarse_composited=f32(out["coarse"].composited),
+            pool_factor=f32(out["coarse"].pool),
+            psnr={s: metrics.mse_to_psnr(v) for s, v in losses.items()},
+            live_fraction={s: f32(o.live_points) / tf.maximum(f32(o.mlp_points), 1.0)
+                           for s, o in out.items()})
         return stats, grads
 
     def apply(grads):
@@ -97,37 +97,36 @@ def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
 
     def step_fn(batch):
         per_replica, per_replica_grads = strategy.run(replica_step, args=(batch,))
-        stats = {k: strategy.reduce(tf.distribute.ReduceOp.MEAN, v, axis=None)
-                 for k, v in per_replica.items()}
-        for k in ("mlp_points", "coarse_kept"):  # totals over replicas, not means
-            stats[k] = stats[k] * replicas
+        stats = tf.nest.map_structure(
+            lambda v: None if v is None else strategy.reduce(tf.distribute.ReduceOp.MEAN, v,
+                                                             axis=None), per_replica)
+        # totals over replicas, not means
+        stats = stats._replace(mlp_points=stats.mlp_points * replicas,
+                               coarse_composited=stats.coarse_composited * replicas)
         grads = [strategy.reduce(tf.distribute.ReduceOp.SUM, g, axis=None)
                  for g in per_replica_grads]
-        finite = tf.math.is_finite(stats["loss"])
+        finite = tf.math.is_finite(stats.loss)
         if not float16:  # LossScaleOptimizer checks (and skips) scaled gradients itself
             for g in grads:
                 finite = tf.logical_and(finite, tf.reduce_all(tf.math.is_finite(g)))
         tf.cond(finite, lambda: apply(grads), lambda: tf.no_op())
-        stats["finite"] = tf.cast(finite, tf.float32)
         step.assign_add(1)
-        return stats
+        return stats._replace(finite=tf.cast(finite, tf.float32))
 
     return tf.function(step_fn, reduce_retracing=True)
 
 
 def make_chunk_renderer(cfg: Config, coarse, fine, ctx: RenderContext) -> Callable:
     """Compiled deterministic rendering of a chunk of rays [C, 3] (no retracing):
-    render_chunk(origins, directions, viewdirs) -> rgb [C, 3], depth, disp, acc [C],
-    points [] and kept [] (summed over the stages)."""
+    render_chunk(origins, directions, viewdirs) -> ChunkOutput."""
     spec = tf.TensorSpec([None, 3], tf.float32)
 
     @tf.function(input_signature=[spec, spec, spec])
     def render_chunk(origins, directions, viewdirs):
         out = ctx.render(coarse, fine, {"origins": origins, "directions": directions,
                                         "viewdirs": viewdirs}, cfg)
-        res = dict(pipeline.final(out))
-        res["points"] = tf.add_n([tf.cast(o["points"], tf.int64) for o in out.values()])
-        res["kept"] = tf.add_n([tf.cast(o["kept"], tf.int64) for o in out.values()])
-        return {k: res[k] for k in ("rgb", "depth", "disp", "acc", "points", "kept")}
+        f = out.final
+        return ChunkOutput(f.rgb, f.depth, f.disp, f.acc, mlp_points=out.total("mlp_points"),
+                           composited=out.total("composited"))
 
     return render_chunk

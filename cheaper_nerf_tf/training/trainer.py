@@ -9,7 +9,7 @@ images and checkpoints. The training rays come from data/batching.py.
 from __future__ import annotations
 
 import time
-from typing import Callable, Dict, List, Optional, Tuple
+from typing import Callable, Dict, List, Optional, Tuple, Union
 
 import tensorflow as tf
 
@@ -18,12 +18,14 @@ from cheaper_nerf_tf.data import Scene, batching
 from cheaper_nerf_tf.training import checkpoints, devices, hooks, rundir, summaries, train_step
 from cheaper_nerf_tf.training.run import Logger, Run
 from cheaper_nerf_tf.training.runlock import RunLock
+from cheaper_nerf_tf.training.setup import RunSetup
 
 
 class Trainer(Run):
     """Owns a run: a Run plus its optimizer, lock and training loop."""
 
-    def __init__(self, config: Config, scene: Optional[Scene] = None, log: Logger = print):
+    def __init__(self, config: Union[Config, RunSetup], scene: Optional[Scene] = None,
+                 log: Logger = print):
         super().__init__(config, scene, log)
         with self.strategy.scope():
             self.optimizer = self.method.make_optimizer(self.cfg, self.trainable_variables)
@@ -87,7 +89,7 @@ class Trainer(Run):
     @property
     def grid_points(self) -> int:
         """Density evaluations spent on grid refreshes in this process."""
-        return 0 if self.estimator is None else self.estimator.points
+        return 0 if self.estimator is None else self.estimator.queried_points
 
     # --- training ------------------------------------------------------------------------
     def train(self, until: Optional[int] = None,
@@ -170,8 +172,8 @@ class Trainer(Run):
                     batch = next(batches)
                 except StopIteration:
                     break
-                out = {k: float(v) for k, v in self._train_step(batch).items()}
-                info = hooks.StepInfo(self.step_value, out, end, finite=out["finite"] >= 1)
+                stats = self._train_step(batch).to_floats()
+                info = hooks.StepInfo(self.step_value, stats, end, finite=stats.finite >= 1)
                 for h in in_step:  # part of the step's cost
                     h.after_step(info)
                 dt = time.perf_counter() - t0
@@ -206,19 +208,22 @@ class Trainer(Run):
             self._batcher = batching.scene_batcher(self.scene, self.cfg.train, batch_size)
         return self._batcher
 
-    def _log_window(self, writer, step, window, t_start, n_steps,
+    def _log_window(self, writer, step, window: List[hooks.StepStats], t_start, n_steps,
                     seconds_left: Optional[float] = None) -> Dict[str, float]:
+        """The window's progress line and train/ scalars; returns the window's means by
+        their TensorBoard names, with seconds_per_step and lr."""
         t = self.cfg.train
         sec_per_step = max(time.perf_counter() - t_start, 1e-9) / max(n_steps, 1)
-        mean = summaries.window_means(window)
+        mean = hooks.StepStats.mean(window) if window else None
+        scalars = mean.scalars() if mean else {}
         lr = float(self.optimizer.learning_rate)
-        summaries.write_scalars(writer, step, mean, {
+        summaries.write_scalars(writer, step, scalars, {
             "lr": lr, "seconds_per_step": sec_per_step,
             "rays_per_second": t.batch_size / sec_per_step, **self.health.counters()})
         if mean:
             self.log(summaries.progress_line(step, t.max_steps, mean, sec_per_step,
                                              self.cfg.render.density_mask, self.grid is not None,
                                              seconds_left))
-        mean.update(seconds_per_step=sec_per_step, lr=lr)
+        scalars.update(seconds_per_step=sec_per_step, lr=lr)
         self.rays_per_second = t.batch_size / sec_per_step
-        return mean
+        return scalars

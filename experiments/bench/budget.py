@@ -189,7 +189,7 @@ def train_round(trainer, run: Dict, i: int, t_end: float, log: Callable) -> bool
             f"is charged {charged:.3f} s, its last round's seconds per step")
     run["rounds"].append({"round": i, "steps": steps, "seconds": seconds,
                           "mlp_points": stats.get("mlp_points", float("nan")),
-                          "kept_fraction": stats.get("kept_fraction", 1.0),
+                          "composited_fraction": stats.get("composited_fraction", 1.0),
                           "grid_points": trainer.grid_points - grid0,
                           "all_masked_steps": trainer.health.all_masked_steps - masked0,
                           "bad_steps": trainer.health.bad_steps - bad0})
@@ -331,6 +331,12 @@ def empty_psnr(scene, positions) -> float:
                                        scene.images[i]) for i in views]))
 
 
+
+def composited_fraction(record: dict) -> float:
+    """A round's or a run's samples composited per MLP point (records written before
+    18 Dec 2026 name it kept_fraction)."""
+    return record.get("composited_fraction", record.get("kept_fraction", 1.0))
+
 def summarize(run: Dict, trainer) -> Dict:
     """A run's entry in benchmark.json (today's schema plus converged and stop)."""
     rounds = [r for r in run["rounds"] if r["steps"] > 0]
@@ -344,7 +350,8 @@ def summarize(run: Dict, trainer) -> Dict:
            "mlp_points_per_step": (float(np.average([a for a, _ in mlp],
                                                     weights=[w for _, w in mlp]))
                                    if mlp else float("nan")),
-           "kept_fraction": float(np.mean([r["kept_fraction"] for r in rounds] or [1.0])),
+           "composited_fraction": float(np.mean([composited_fraction(r) for r in rounds]
+                                                 or [1.0])),
            "final": {k: run["curve"][-1][k] for k in ("psnr", "ssim", "lpips_vgg")},
            "converged": run["stop"] == "converged", "stop": run["stop"],
            "final_views": run.get("final_views"), "scored": run.get("scored", []),

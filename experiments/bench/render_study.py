@@ -36,16 +36,16 @@ def render_study(quick: bool, log: Callable = print) -> Dict:
                                pool_factor=k, perturb=False)
             field = PooledField(scene.field, k)
             fn = tf.function(lambda b, cfg=cfg, field=field: pipeline.render_rays(
-                field, None, b, procedural.NEAR, procedural.FAR, tf.zeros(3), cfg)["coarse"])
+                field, None, b, procedural.NEAR, procedural.FAR, tf.zeros(3), cfg).coarse)
             out = fn(batch)  # trace
             times = []
             for _ in range(3):
                 t0 = time.perf_counter()
                 out = fn(batch)
-                out["rgb"].numpy()
+                out.rgb.numpy()
                 times.append(time.perf_counter() - t0)
-            err_rgb = np.abs(out["rgb"].numpy() - ex_rgb)
-            err_depth = np.abs(out["depth"].numpy() - ex_depth)
+            err_rgb = np.abs(out.rgb.numpy() - ex_rgb)
+            err_depth = np.abs(out.depth.numpy() - ex_depth)
             results.append({"n_samples": n, "pool_factor": k, "field_points_per_ray": n // k,
                             "seconds": float(np.median(times)),
                             "rgb_mean_abs_error": float(err_rgb.mean()),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from typing import Dict, List, Optional
 
+from experiments.bench import budget as budget_mode
 from experiments.bench.curves import value_at
 from experiments.bench.report_steps import plot_quality
 
@@ -88,7 +89,7 @@ def write_markdown(out_dir: str, report: Dict) -> None:
           if views else f"on the test images {cfg['eval_indices']}")
     lines += ["## Final quality", "", f"Each run's final state, scored {on}.", "",
               "| method | stopped | steps | training s | PSNR | SSIM | LPIPS (VGG) | "
-              "MLP points/step | s/step | grid refresh points/step | kept by mask | peak MB |",
+              "MLP points/step | s/step | grid refresh points/step | composited / MLP point | peak MB |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
         f = r.get("final_views") or r["final"]
@@ -96,7 +97,7 @@ def write_markdown(out_dir: str, report: Dict) -> None:
         lines.append(f"| {r['method']} | {stop} | {r['steps']} | {r['train_seconds']:.0f} | "
                      f"{f['psnr']:.2f} | {f['ssim']:.4f} | {f['lpips_vgg']:.4f} | "
                      f"{r['mlp_points_per_step']:.0f} | {r['seconds_per_step']:.3f} | "
-                     f"{r['grid_points_per_step']:.0f} | {r['kept_fraction']:.3f} | "
+                     f"{r['grid_points_per_step']:.0f} | {budget_mode.composited_fraction(r):.3f} | "
                      f"{r.get('peak_memory_mb', float('nan')):.0f} |")
     scored = [r for r in runs if r.get("scored")]
     if scored:

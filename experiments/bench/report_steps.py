@@ -7,6 +7,8 @@ from typing import Dict
 
 import numpy as np
 
+from experiments.bench import budget as budget_mode
+
 
 def plot_quality(axes, run: Dict) -> None:
     """PSNR, 1 - SSIM and LPIPS of a run's curve against training seconds on three axes."""
@@ -153,7 +155,7 @@ def write_markdown(out_dir: str, report: Dict) -> None:
         lines += ["Peak memory re-measured (per method, in a fresh process) with:", "",
                   f"    {report['memory_command']}", ""]
     lines += ["| method | samples/ray | MLP points/step | grid refresh points/step | s/step | "
-              "training s | PSNR | SSIM | LPIPS (VGG) | kept by mask | peak MB |",
+              "training s | PSNR | SSIM | LPIPS (VGG) | composited / MLP point | peak MB |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in report["runs"]:
         f = r["final"]
@@ -162,7 +164,7 @@ def write_markdown(out_dir: str, report: Dict) -> None:
                      f"{r['mlp_points_per_step']:.0f} | {grid:.0f} | "
                      f"{r['seconds_per_step']:.3f} | "
                      f"{r['train_seconds']:.0f} | {f['psnr']:.2f} | {f['ssim']:.4f} | "
-                     f"{f['lpips_vgg']:.4f} | {r['kept_fraction']:.3f} | "
+                     f"{f['lpips_vgg']:.4f} | {budget_mode.composited_fraction(r):.3f} | "
                      f"{r['peak_memory_mb']:.0f} |")
     if any(r.get("occupied_fraction") is not None for r in report["runs"]):
         lines += ["", "MLP points per step (mean over the steps since the previous "

@@ -98,7 +98,7 @@ def train_round(trainer, run: Dict, r: int, stop: int, log: Callable) -> None:
             f"the tracing) is charged {charged:.3f} s")
     run["rounds"].append({"round": r, "steps": steps, "seconds": seconds,
                           "mlp_points": stats.get("mlp_points", float("nan")),
-                          "kept_fraction": stats.get("kept_fraction", 1.0),
+                          "composited_fraction": stats.get("composited_fraction", 1.0),
                           "grid_points": trainer.grid_points - grid0})
     run["train_seconds"] += seconds
     run["step"] = trainer.step_value
