@@ -79,7 +79,9 @@ flags.DEFINE_bool("hierarchical", False, "The hierarchical study: NeRF's two pas
                   "equal-cost controls (experiments/bench/configs.py HIERARCHICAL), --steps "
                   "each in rounds of --eval_every, resumable in --run_root (default "
                   "runs/benchmark/<scene>-hierarchical); the final states scored on every "
-                  "--final_stride-th test view. Writes experiments/results/<scene>-hierarchical.")
+                  "--final_stride-th test view. Writes experiments/results/<scene>-hierarchical. "
+                  "With --budget the same runs at equal training time instead (the budget "
+                  "benchmark's constant learning rate), in <scene>-hierarchical-budget.")
 flags.DEFINE_list("methods", [], "Runs to compare (default: " + ", ".join(STEP_METHODS) +
                   " in steps mode; "
                   + ", ".join(BUDGET_METHODS) + " in budget mode).")
@@ -117,8 +119,8 @@ def settings() -> Settings:
         raise_user("give the budget once: --budget or --budget_seconds")
     seconds = (budget_mode.parse_budget(FLAGS.budget) if FLAGS.budget
                else FLAGS.budget_seconds)
-    if FLAGS.hierarchical and (seconds or FLAGS.converge):
-        raise_user("--hierarchical is a step-count study: leave out --budget and --converge")
+    if FLAGS.hierarchical and FLAGS.converge:
+        raise_user("--hierarchical runs to --steps or for --budget: leave out --converge")
     if FLAGS.converge and not seconds:
         seconds = budget_mode.parse_budget(CONVERGE_BUDGET)
     if seconds < 0 or not np.isfinite(seconds):
@@ -297,8 +299,8 @@ def main(argv):
             raise_user(f"unknown --methods {sorted(unknown)}: use {', '.join(METHODS)} or a "
                        "--variant's label")
         suffix = ("" if FLAGS.precision == "float32" else f"-{FLAGS.precision}") + (
-            "-converge" if FLAGS.converge else "-budget" if s.budget else
-            "-hierarchical" if FLAGS.hierarchical else "")
+            "-hierarchical" if FLAGS.hierarchical else "") + (
+            "-converge" if FLAGS.converge else "-budget" if s.budget else "")
         out_dir = FLAGS.out_dir or os.path.join(
             ROOT, "runs" if s.quick else "experiments",
             f"benchmark-quick{suffix}" if s.quick else os.path.join("results", s.scene + suffix))
