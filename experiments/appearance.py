@@ -20,6 +20,7 @@ import numpy as np  # noqa: E402
 from absl import app, flags  # noqa: E402
 
 from experiments.bench import commands  # noqa: E402
+from experiments.bench.configs import config_of_run  # noqa: E402
 
 flags.DEFINE_string("run", "", "A trained run folder (its config.json and checkpoints).")
 flags.DEFINE_string("out", "", "Folder for appearance.json and appearance.md.")
@@ -37,14 +38,10 @@ def best_affine(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 
 def main(argv) -> None:
-    from cheaper_nerf_tf.config import Config
     from cheaper_nerf_tf.evaluation.metrics import psnr
     from cheaper_nerf_tf.training.run import load_run
 
-    with open(os.path.join(FLAGS.run, "config.json")) as f:
-        saved = json.load(f)
-    cfg = Config.from_dict({k: saved[k] for k in ("data", "model", "render", "train")})
-    run = load_run(cfg.replace(train={"run_dir": FLAGS.run}), log=print)
+    run = load_run(config_of_run(FLAGS.run), log=print)
     s = run.scene
     views = []
     for pos in run.score_positions("test"):

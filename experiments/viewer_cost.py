@@ -24,6 +24,7 @@ import numpy as np
 from absl import app, flags
 
 from experiments.bench import commands
+from experiments.bench.configs import config_of_run
 
 flags.DEFINE_list("runs", [], "Run folders (each with config.json and checkpoints).")
 flags.DEFINE_string("train_run", "", "A run folder to continue training in the throughput "
@@ -39,21 +40,12 @@ FLAGS = flags.FLAGS
 CHROMIUM = "/usr/bin/chromium"
 
 
-def config_of(run_dir: str):
-    from cheaper_nerf_tf.config import Config
-
-    with open(os.path.join(run_dir, "config.json")) as f:
-        saved = json.load(f)
-    cfg = Config.from_dict({k: saved[k] for k in ("data", "model", "render", "train")})
-    return cfg.replace(train={"run_dir": run_dir})
-
-
 def latency(run_dir: str, repeats: int):
     from cheaper_nerf_tf.training.run import load_run
     from cheaper_nerf_tf.viewer import cameras
     from cheaper_nerf_tf.viewer.server import Viewer
 
-    run = load_run(config_of(run_dir), log=lambda s: None)
+    run = load_run(config_of_run(run_dir), log=lambda s: None)
     s = run.scene
     viewer = Viewer(run)
     wxyz, pos = cameras.viewer_from_c2w(s.poses[s.splits["test"][0]])
@@ -85,7 +77,7 @@ def throughput(run_dir: str, window: int):
     from cheaper_nerf_tf.training.trainer import Trainer
     from cheaper_nerf_tf.viewer.server import Viewer
 
-    trainer = Trainer(config_of(run_dir).replace(train={"max_steps": 10 ** 7,
+    trainer = Trainer(config_of_run(run_dir).replace(train={"max_steps": 10 ** 7,
                                                         "image_every": 0}),
                       log=lambda s: None)
     trainer.train(until=trainer.restore() + 20)  # traced, compiled, warm

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 from typing import List, Tuple
 
@@ -168,3 +169,13 @@ def run_summary(trainer) -> dict:
                 grid_points_per_step=t.grid_points / max(t.step_value, 1),
                 occupied_fraction=(None if t.grid is None
                                    else float(t.grid.occupied_fraction())))
+
+
+def config_of_run(run_dir: str):
+    """The Config a trained run folder was trained with (its config.json), run_dir set."""
+    from cheaper_nerf_tf.config import Config
+
+    with open(os.path.join(run_dir, "config.json")) as f:
+        saved = json.load(f)
+    cfg = Config.from_dict({k: saved[k] for k in ("data", "model", "render", "train")})
+    return cfg.replace(train={"run_dir": run_dir})
