@@ -10,7 +10,6 @@ median, as a first look at how much the capture's exposure moves.
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 
@@ -66,12 +65,7 @@ def main(argv) -> None:
     lines += [f"| mean | {report['psnr']:.2f} | {report['psnr_affine']:.2f} |", "",
               f"Training photos' mean brightness relative to their median: "
               f"{rel.min():.3f} to {rel.max():.3f} (std {rel.std():.3f})."]
-    os.makedirs(FLAGS.out, exist_ok=True)
-    with open(os.path.join(FLAGS.out, "appearance.json"), "w") as f:
-        json.dump(report, f, indent=2)
-    with open(os.path.join(FLAGS.out, "appearance.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    commands.write_result(FLAGS.out, "appearance", report, lines)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,6 @@ forward-facing cameras share to within their small offsets.
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 
@@ -91,12 +90,7 @@ def main(argv) -> None:
         lines.append(f"| {v['view']} | {v['psnr']:.2f} | {cells} |")
     lines += ["", "Error share: the floater pixels' part of the view's squared error (PSNR "
               "would gain at most -10 log10(1 - share) without it)."]
-    os.makedirs(FLAGS.out, exist_ok=True)
-    with open(os.path.join(FLAGS.out, "floaters.json"), "w") as f:
-        json.dump(report, f, indent=2)
-    with open(os.path.join(FLAGS.out, "floaters.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    commands.write_result(FLAGS.out, "floaters", report, lines)
 
 
 if __name__ == "__main__":

@@ -48,3 +48,16 @@ def command(program: str, argv: Sequence[str]) -> str:
     args = (portable_arg(a) for a in argv)
     return " ".join(["python -m", program,
                      *(a if _PLAIN.match(a) else shlex.quote(a) for a in args)])
+
+
+def write_result(out_dir: str, stem: str, report: dict, lines: Sequence[str]) -> None:
+    """A result folder's <stem>.json (report, with its command) and <stem>.md (lines),
+    and the table on stdout."""
+    import json
+
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, f"{stem}.json"), "w") as f:
+        json.dump(report, f, indent=2)
+    with open(os.path.join(out_dir, f"{stem}.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
