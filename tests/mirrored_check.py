@@ -66,7 +66,7 @@ def main(method: str) -> None:
             stats = step(batch)
         results[strategy] = {
             "replicas": trainer.strategy.num_replicas_in_sync,
-            "loss": float(stats["loss"]),
+            "loss": float(stats.loss),
             "before": before,
             "after": [np.asarray(v.numpy()) for v in trainer.trainable_variables],
         }
