@@ -6,8 +6,9 @@
 A Run builds from a resolved config (setup.py: the method's defaults, the auto
 choices, the scene and its box): its method (cheaper_nerf_tf/methods) builds the
 fields, the occupancy grid and the optimizer; the Run adds the step counter and
-restores them from <run_dir>/checkpoints; it renders whole images and scores splits. The Trainer (trainer.py) is a Run that also owns
-an optimizer, the run folder's lock and the training loop.
+restores them from <run_dir>/checkpoints; it renders whole images and scores splits.
+The Trainer (trainer.py) is a Run that also owns an optimizer, the run folder's lock
+and the training loop.
 """
 
 from __future__ import annotations
