@@ -11,7 +11,7 @@ the marcher, the encoding forward and backward (each --kernels choice), the MLPs
 and backward, compositing forward and backward, Adam, the grid refresh (per step), and
 the whole compiled step. Each part's "ceiling" is the time the measured ceiling allows
 for its work (gathers for the encoding, FLOPs for the MLPs, bytes for the rest).
-Writes roofline.json and roofline.md into --out, with the CPU model read from lscpu.
+Writes roofline.json and roofline.md into --out, with the CPU model (/proc/cpuinfo, as lscpu shows it).
 """
 
 from __future__ import annotations
@@ -19,8 +19,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import platform
-import subprocess
 import sys
 import tempfile
 import time
@@ -44,15 +42,6 @@ flags.DEFINE_string("precision", "float32", "The MLPs' policy (auto: what a run 
 flags.DEFINE_list("extra", [], "Further --flag=value settings of the run.")
 flags.DEFINE_string("out", "", "Output folder (default: print only).")
 FLAGS = flags.FLAGS
-
-
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        line = next(x for x in out.splitlines() if x.startswith("Model name"))
-        return line.split(":", 1)[1].strip()
-    except (OSError, StopIteration):
-        return platform.processor() or "unknown CPU"
 
 
 def median_time(fn: Callable[[], object], repeats: int) -> float:
@@ -284,7 +273,9 @@ def markdown(results: List[Dict], c: Dict[str, float], cmd: str, model: str) -> 
 
 
 def main(argv):
-    model = cpu_model()
+    from cheaper_nerf_tf.training import devices
+
+    model = devices.cpu_info()[0]
     print(f"CPU: {model}", flush=True)
     c = ceilings(FLAGS.repeats)
     print(json.dumps(c), flush=True)

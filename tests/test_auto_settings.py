@@ -2,6 +2,9 @@
 max_steps."""
 
 import json
+import os
+import shutil
+import subprocess
 
 import numpy as np
 import pytest
@@ -9,7 +12,7 @@ import pytest
 from cheaper_nerf_tf import methods
 from cheaper_nerf_tf.config import Config, RenderConfig, TrainConfig
 from cheaper_nerf_tf.methods.optimizers import lr_schedule
-from cheaper_nerf_tf.training import precision
+from cheaper_nerf_tf.training import devices, precision
 from cheaper_nerf_tf.training.trainer import Trainer
 from conftest import tiny_config
 
@@ -102,6 +105,22 @@ def test_cpu_flags_are_read_from_cpuinfo():
     expect = ("AMX-BF16" if "amx_bf16" in flags
               else "AVX512-BF16" if "avx512_bf16" in flags else None)
     assert precision.cpu_bf16() == expect
+
+
+@pytest.mark.skipif(not shutil.which("lscpu"), reason="no lscpu to compare with")
+def test_the_cpu_model_is_the_one_lscpu_shows():
+    out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+    model = next(ln.split(":", 1)[1].strip() for ln in out.splitlines()
+                 if ln.startswith("Model name"))
+    assert devices.cpu_info()[0] == model
+
+
+@pytest.mark.parametrize("flags, unit", [(["avx2", "fma"], "no bfloat16 unit"),
+                                         (["avx512_bf16", "amx_bf16"], "AMX-BF16")])
+def test_the_device_line_names_the_cpu_and_its_bfloat16_unit(monkeypatch, flags, unit):
+    monkeypatch.setattr(devices, "cpu_info", lambda: ("AMD EPYC 7B13", flags))
+    monkeypatch.setattr(devices.tf.config, "list_physical_devices", lambda kind=None: [])
+    assert devices.describe() == f"CPU (AMD EPYC 7B13, {os.cpu_count()} cores, {unit})"
 
 
 def test_auto_is_resolved_logged_and_written_to_config_json(tiny_embedded, tmp_path,

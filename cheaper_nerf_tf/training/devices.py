@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+from typing import List, Tuple
 
 import tensorflow as tf
 
@@ -30,8 +31,27 @@ def configure_gpus() -> None:
     _configured = True
 
 
+def cpu_info() -> Tuple[str, List[str]]:
+    """The CPU's model name and feature flags as lscpu shows them (Linux /proc/cpuinfo;
+    elsewhere platform's processor name and no flags)."""
+    model, flags = "", []
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name" and not model:
+                    model = value.strip()
+                elif key.strip() == "flags" and not flags:
+                    flags = value.split()
+    except OSError:
+        pass
+    return model or platform.processor() or platform.machine(), flags
+
+
 def describe() -> str:
-    """A one-line description of the compute devices, for configs and benchmarks."""
+    """A one-line description of the compute devices, for configs and benchmarks: on a
+    CPU its model, cores and bfloat16 unit, since the same figure differs by 5x between
+    the project's machines (an AMX Xeon and an AVX2-only EPYC)."""
     gpus = tf.config.list_physical_devices("GPU")
     if gpus:
         names = []
@@ -39,8 +59,10 @@ def describe() -> str:
             details = tf.config.experimental.get_device_details(g)
             names.append(details.get("device_name", g.name))
         return f"{len(gpus)} GPU: {', '.join(names)}"
-    cpu = platform.processor() or platform.machine()
-    return f"CPU ({cpu}, {os.cpu_count()} cores)"
+    from cheaper_nerf_tf.training import precision  # precision imports the methods
+    model, _ = cpu_info()
+    unit = precision.cpu_bf16() or "no bfloat16 unit"
+    return f"CPU ({model}, {os.cpu_count()} cores, {unit})"
 
 
 def make_strategy(name: str) -> tf.distribute.Strategy:

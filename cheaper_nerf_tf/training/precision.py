@@ -19,6 +19,7 @@ from typing import Optional, Sequence, Tuple
 import tensorflow as tf
 
 from cheaper_nerf_tf import methods
+from cheaper_nerf_tf.training import devices
 
 # MLP points per train step from which mixed_bfloat16 is chosen (see above)
 MIN_POINTS = 8192
@@ -29,12 +30,7 @@ GRID_KEEP = 0.15
 
 def cpu_bf16() -> Optional[str]:
     """'AMX-BF16' or 'AVX512-BF16' when the CPU (Linux /proc/cpuinfo) has it, else None."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = next((line.split(":", 1)[1].split() for line in f
-                          if line.startswith("flags")), [])
-    except OSError:
-        return None
+    flags = devices.cpu_info()[1]
     if "amx_bf16" in flags:
         return "AMX-BF16"
     return "AVX512-BF16" if "avx512_bf16" in flags else None
