@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import os
 import platform
-from typing import List, Tuple
+from typing import List, Optional, Tuple
 
 import tensorflow as tf
 
@@ -48,6 +48,14 @@ def cpu_info() -> Tuple[str, List[str]]:
     return model or platform.processor() or platform.machine(), flags
 
 
+def cpu_bf16() -> Optional[str]:
+    """'AMX-BF16' or 'AVX512-BF16' when the CPU has it, else None."""
+    flags = cpu_info()[1]
+    if "amx_bf16" in flags:
+        return "AMX-BF16"
+    return "AVX512-BF16" if "avx512_bf16" in flags else None
+
+
 def describe() -> str:
     """A one-line description of the compute devices, for configs and benchmarks: on a
     CPU its model, cores and bfloat16 unit, since the same figure differs by 5x between
@@ -59,9 +67,8 @@ def describe() -> str:
             details = tf.config.experimental.get_device_details(g)
             names.append(details.get("device_name", g.name))
         return f"{len(gpus)} GPU: {', '.join(names)}"
-    from cheaper_nerf_tf.training import precision  # precision imports the methods
     model, _ = cpu_info()
-    unit = precision.cpu_bf16() or "no bfloat16 unit"
+    unit = cpu_bf16() or "no bfloat16 unit"
     return f"CPU ({model}, {os.cpu_count()} cores, {unit})"
 
 

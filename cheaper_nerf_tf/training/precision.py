@@ -19,21 +19,13 @@ from typing import Optional, Sequence, Tuple
 import tensorflow as tf
 
 from cheaper_nerf_tf import methods
-from cheaper_nerf_tf.training import devices
+from cheaper_nerf_tf.training.devices import cpu_bf16
 
 # MLP points per train step from which mixed_bfloat16 is chosen (see above)
 MIN_POINTS = 8192
 # the fraction of pooled points an occupancy grid keeps once it prunes: 2200 of 16384 on
 # lego_100 and about as few on the embedded scene (the grid runs prune from step 200 on)
 GRID_KEEP = 0.15
-
-
-def cpu_bf16() -> Optional[str]:
-    """'AMX-BF16' or 'AVX512-BF16' when the CPU (Linux /proc/cpuinfo) has it, else None."""
-    flags = devices.cpu_info()[1]
-    if "amx_bf16" in flags:
-        return "AMX-BF16"
-    return "AVX512-BF16" if "avx512_bf16" in flags else None
 
 
 def gpu_bf16() -> Optional[str]:
