@@ -110,8 +110,10 @@ def test_cpu_flags_are_read_from_cpuinfo():
 @pytest.mark.skipif(not shutil.which("lscpu"), reason="no lscpu to compare with")
 def test_the_cpu_model_is_the_one_lscpu_shows():
     out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-    model = next(ln.split(":", 1)[1].strip() for ln in out.splitlines()
-                 if ln.startswith("Model name"))
+    model = next((ln.split(":", 1)[1].strip() for ln in out.splitlines()
+                  if ln.startswith("Model name")), None)
+    if model is None:
+        pytest.skip("lscpu shows no model name here")
     assert devices.cpu_info()[0] == model
 
 
