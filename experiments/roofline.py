@@ -11,7 +11,8 @@ the marcher, the encoding forward and backward (each --kernels choice), the MLPs
 and backward, compositing forward and backward, Adam, the grid refresh (per step), and
 the whole compiled step. Each part's "ceiling" is the time the measured ceiling allows
 for its work (gathers for the encoding, FLOPs for the MLPs, bytes for the rest).
-Writes roofline.json and roofline.md into --out, with the CPU model (/proc/cpuinfo, as lscpu shows it).
+Writes roofline.json and roofline.md into --out, with the CPU model (/proc/cpuinfo, as
+lscpu shows it).
 """
 
 from __future__ import annotations
