@@ -38,6 +38,24 @@ def test_a_stalled_stage_is_reported_while_another_improves():
     assert "coarse stage's rose" in lines[0]
 
 
+def test_batch_noise_on_a_plateau_is_not_a_stall_but_a_noisy_stall_is():
+    # a 256-ray batch's PSNR scatters by about 1 dB a step (a 16 + 32 hierarchical run at
+    # step 4600: fine 24.4 +- 1.1, coarse 20.8 +- 0.5); 10-step means called that a stall
+    rng = np.random.default_rng(0)
+    noise = {"coarse": 0.5, "fine": 1.1}
+
+    def run(monitor, level):
+        return feed(monitor, 3000, lambda s, t: level(s, t) + noise[s] * rng.standard_normal(),
+                    lambda s, t: 0.5)
+
+    flat = lambda s, t: 20.8 if s == "coarse" else 24.4  # noqa: E731
+    assert run(StageMonitor(["coarse", "fine"], patience=200), flat) == []
+    assert run(StageMonitor(["coarse", "fine"], patience=200, smooth=10), flat) != []
+    stuck = lambda s, t: 9.2 if s == "fine" else 10 + min(t, 1000) / 100  # noqa: E731
+    lines = run(StageMonitor(["coarse", "fine"], patience=200), stuck)
+    assert len(lines) == 1 and "fine stage's PSNR has stayed at 9." in lines[0]
+
+
 def test_no_warning_when_stages_learn_or_plateau_together():
     m = StageMonitor(["coarse", "fine"], patience=40)
     assert feed(m, 200, lambda s, t: 10 + 5 * (1 - np.exp(-t / 30)), lambda s, t: 0.4) == []

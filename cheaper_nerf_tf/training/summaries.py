@@ -33,19 +33,23 @@ class StageMonitor:
     `patience` consecutive steps (a dead ReLU: no gradient reaches its density, so it
     cannot recover by itself). A stage is *stalled* when, over the last `patience`
     steps, its PSNR rose less than `still_db` while another stage's rose more than
-    `moving_db` (PSNRs are averaged over `smooth` steps at each end of the window).
-    A warning is given again only after the stage has recovered.
+    `moving_db` (PSNRs are averaged over `smooth` steps at each end of the window,
+    default a quarter of it: a 256-ray batch's PSNR scatters by about 1 dB a step, and
+    10-step means still differed by 1.1 dB on a flat stretch of a hierarchical run).
+    A warning is given again only after the stage has recovered (a dead stage: some
+    density again; a stalled one: risen by `moving_db`, as the mover did).
 
     update() takes per-step {stage: psnr} and {stage: live fraction} (the fraction of
     the stage's MLP points with density > 0) and returns the warning lines of this step.
     """
 
     def __init__(self, stages: Sequence[str], patience: int = 200, still_db: float = 0.1,
-                 moving_db: float = 1.0, smooth: int = 10):
+                 moving_db: float = 1.0, smooth: Optional[int] = None):
         self.stages = list(stages)
         self.patience = int(patience)
         self.still_db, self.moving_db = still_db, moving_db
-        self.smooth = max(1, min(int(smooth), max(1, self.patience // 4)))
+        quarter = max(1, self.patience // 4)
+        self.smooth = quarter if smooth is None else max(1, min(int(smooth), quarter))
         self.history: Dict[str, Deque[float]] = {
             s: collections.deque(maxlen=self.patience + 1) for s in self.stages}
         self.zero_run = {s: 0 for s in self.stages}
@@ -88,13 +92,13 @@ class StageMonitor:
                        and gains[mover] > self.moving_db)
             if stalled and not self.warned[(s, "stalled")] and not self.warned[(s, "dead")]:
                 self.warned[(s, "stalled")] = True
-                h = self.history[s]
+                level = float(np.mean(list(self.history[s])[-self.smooth:]))
                 lines.append(
-                    f"step {step}: the {s} stage's PSNR has stayed at {h[-1]:.2f} dB for "
+                    f"step {step}: the {s} stage's PSNR has stayed at {level:.2f} dB for "
                     f"{self.patience} steps while the {mover} stage's rose "
                     f"{gains[mover]:.1f} dB: the {s} stage is not learning; try a lower "
                     "--lrate or --density_activation=softplus" + _size_hint(s))
-            elif gains[s] is not None and gains[s] >= self.still_db:
+            elif gains[s] is not None and gains[s] >= self.moving_db:  # not noise: risen
                 self.warned[(s, "stalled")] = False
         self.warnings += len(lines)
         return lines
