@@ -135,6 +135,20 @@ def test_progress_of_other_settings_is_refused_in_one_line(tmp_path):
         budget.Progress(str(tmp_path), {"budget_seconds": 60}, ["vanilla"], print)
 
 
+def test_a_larger_budget_extends_a_fixed_schedule_and_nothing_else_does(tmp_path):
+    old = {"scene": "lego", "budget_seconds": 60.0, "eval_times": [7.5, 21.2, 60.0]}
+    p = budget.Progress(str(tmp_path), old, ["a", "b"], print)
+    p.runs["a"]["stop"], p.runs["b"]["stop"] = "budget", "converged"
+    p.save()
+    grown = {**old, "budget_seconds": 90.0, "eval_times": budget.eval_times(90.0, 3)}
+    again = budget.Progress(str(tmp_path), grown, ["a", "b"], print)
+    assert again.settings["eval_times"] == [7.5, 21.2, 60.0, 90.0]
+    assert again.runs["a"]["stop"] is None and again.runs["b"]["stop"] == "converged"
+    assert budget.extended_schedule(old, {**grown, "budget_seconds": 30.0}) is None
+    assert budget.extended_schedule(old, {**grown, "scene": "fern"}) is None
+    assert budget.extended_schedule({"budget_seconds": 60}, {"budget_seconds": 90}) is None
+
+
 def bench_cmd(out, runs):
     return [sys.executable, "-m", "experiments.benchmark", "--quick", "--budget=12s",
             f"--out_dir={out}", f"--run_root={runs}", "--memory_probe_steps=0"]

@@ -105,9 +105,18 @@ class Progress:
             except (OSError, ValueError) as e:
                 raise UserError(f"{self.path} cannot be read ({e}): pass --fresh to start "
                                 "the benchmark's runs over") from None
-            if saved.get("settings") != settings:
-                changed = sorted(k for k in set(settings) | set(saved.get("settings", {}))
-                                 if saved.get("settings", {}).get(k) != settings.get(k))
+            old = saved.get("settings", {})
+            extended = extended_schedule(old, settings)
+            if extended is not None:
+                log(f"--budget grew from {old['budget_seconds']:.0f} to "
+                    f"{settings['budget_seconds']:.0f} s: the runs stopped by the budget go "
+                    "on, their evaluations so far kept")
+                self.settings = settings = extended
+                for r in saved["runs"].values():
+                    r["stop"] = None if r["stop"] == "budget" else r["stop"]
+            elif old != settings:
+                changed = sorted(k for k in set(settings) | set(old)
+                                 if old.get(k) != settings.get(k))
                 raise UserError(f"the runs in {run_root} belong to a benchmark with other "
                                 f"settings ({', '.join(changed)}): run it with its own "
                                 "command again, pass --fresh to start over, or choose "
@@ -132,6 +141,20 @@ class Progress:
         with open(tmp, "w") as f:
             json.dump({"settings": self.settings, "runs": self.runs}, f, indent=1)
         os.replace(tmp, self.path)
+
+
+def extended_schedule(old: Dict, new: Dict) -> Optional[Dict]:
+    """The settings of a fixed-schedule benchmark whose budget grew, or None if new is
+    not that: every setting but the budget and its evaluation times equal, a larger budget.
+    The old evaluation times are kept and the new budget is appended; the training does
+    not depend on the budget (a budget run's learning rate does not follow it), so the
+    longer runs are the ones a fresh start would train, evaluated at other times."""
+    same = {k: v for k, v in old.items() if k not in ("budget_seconds", "eval_times")}
+    if ("eval_times" not in old or "eval_times" not in new or same != {
+            k: v for k, v in new.items() if k not in ("budget_seconds", "eval_times")}
+            or new["budget_seconds"] <= old["budget_seconds"]):
+        return None
+    return {**new, "eval_times": list(old["eval_times"]) + [float(new["budget_seconds"])]}
 
 
 def reconcile(trainer, run: Dict, log: Callable) -> None:
@@ -219,10 +242,12 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
         settings["final_stride"] = s.final_stride
     if s.score_at:
         settings["score_at"] = list(s.score_at)
-        times = sorted(set(times) | {t for t in s.score_at if t <= s.budget_seconds})
     if s.variants:
         settings["variants"] = [[label, base, list(f)] for label, base, f in s.variants]
     progress = Progress(run_root, settings, methods, log)
+    times = progress.settings.get("eval_times", times)  # a grown budget keeps the old ones
+    if s.score_at:
+        times = sorted(set(times) | {t for t in s.score_at if t <= s.budget_seconds})
     trainers = {m: Trainer(make_config(s, run_root, m), log=log) for m in methods}
     first = trainers[methods[0]].scene
     n_test = len(first.splits["test"])
