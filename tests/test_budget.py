@@ -10,7 +10,7 @@ import pytest
 
 from cheaper_nerf_tf.errors import UserError
 from conftest import ROOT
-from experiments.bench import budget, curves
+from experiments.bench import budget, curves, report_budget
 
 
 @pytest.mark.parametrize("text,seconds", [("15m", 900), ("900s", 900), ("900", 900),
@@ -100,7 +100,8 @@ class FakeTrainer:
 def recorded_run(step=300, seconds=30.0):
     r = {"method": "m", "step": step, "train_seconds": seconds, "seconds_estimated": 0.0,
          "curve": curve([(10, 15), (20, 16), (30, 17)]), "eval_rounds": [0, 1, 2],
-         "done": [0, 1, 2], "rounds": [{"steps": 100, "seconds": 10.0}] * 3, "stop": None}
+         "done": [0, 1, 2], "rounds": [{"steps": 100, "seconds": 10.0, "mlp_points": 1e3}] * 3,
+         "stop": None}
     for p, s in zip(r["curve"], (100, 200, 300)):
         p["step"] = s
     return r
@@ -111,6 +112,11 @@ def test_reconcile_charges_steps_the_progress_file_did_not_record():
     budget.reconcile(FakeTrainer(350), r, lambda s: None)  # Ctrl-C saved 50 steps more
     assert r["step"] == 350 and r["train_seconds"] == pytest.approx(35.0)
     assert r["seconds_estimated"] == pytest.approx(5.0) and len(r["curve"]) == 3
+    # the charged stretch is a round of its own: the rounds add up to the time, and the
+    # report's rates leave it out
+    assert sum(x["seconds"] for x in r["rounds"]) == pytest.approx(35.0)
+    assert r["rounds"][-1]["estimated"] and r["rounds"][-1]["steps"] == 50
+    assert [t for t, _, _ in report_budget.round_rates(r)] == pytest.approx([10, 20, 30])
     r = recorded_run()
     budget.reconcile(FakeTrainer(200), r, lambda s: None)  # an older checkpoint survived
     assert r["step"] == 200 and r["train_seconds"] == pytest.approx(20.0)

@@ -185,6 +185,12 @@ def reconcile(trainer, run: Dict, log: Callable) -> None:
     run["eval_rounds"] = [run["eval_rounds"][i] for i in kept]
     last = max(run["eval_rounds"], default=-1)
     run["done"] = [i for i in run["done"] if i <= last]
+    if delta > 0 and rounds:  # the stretch, as a round, so that rounds add up to the time
+        last = rounds[-1]
+        rounds.append({**last, "steps": step - run["step"], "seconds": delta,
+                       "grid_points": last.get("grid_points", 0) * (step - run["step"])
+                       // max(last["steps"], 1), "all_masked_steps": 0, "bad_steps": 0,
+                       "estimated": True})
     run.update(step=step, train_seconds=run["train_seconds"] + delta,
                seconds_estimated=run["seconds_estimated"] + abs(delta), stop=None)
 
@@ -356,18 +362,20 @@ def empty_psnr(scene, positions) -> float:
                                        scene.images[i]) for i in views]))
 
 
-
 def composited_fraction(record: dict) -> float:
     """A round's or a run's samples composited per MLP point (records written before
     18 Dec 2026 name it kept_fraction)."""
     return record.get("composited_fraction", record.get("kept_fraction", 1.0))
 
+
 def summarize(run: Dict, trainer) -> Dict:
     """A run's entry in benchmark.json (today's schema plus converged and stop)."""
     rounds = [r for r in run["rounds"] if r["steps"] > 0]
     steps = max(sum(r["steps"] for r in rounds), 1)
-    # the first round holds the tracing of the step: the median is over the later ones
-    per_step = [r["seconds"] / r["steps"] for r in rounds[1:] or rounds]
+    # the first round holds the tracing of the step: the median is over the later ones;
+    # a stretch reconcile() charged is an estimate, not a measurement
+    measured = [r for r in rounds if not r.get("estimated")]
+    per_step = [r["seconds"] / r["steps"] for r in measured[1:] or measured]
     mlp = [(r["mlp_points"], r["steps"]) for r in rounds if np.isfinite(r["mlp_points"])]
     out = {"method": run["method"], "curve": run["curve"],
            "train_seconds": run["train_seconds"], "steps": run["step"],
@@ -375,7 +383,7 @@ def summarize(run: Dict, trainer) -> Dict:
            "mlp_points_per_step": (float(np.average([a for a, _ in mlp],
                                                     weights=[w for _, w in mlp]))
                                    if mlp else float("nan")),
-           "composited_fraction": float(np.mean([composited_fraction(r) for r in rounds]
+           "composited_fraction": float(np.mean([composited_fraction(r) for r in measured]
                                                  or [1.0])),
            "final": {k: run["curve"][-1][k] for k in ("psnr", "ssim", "lpips_vgg")},
            "converged": run["stop"] == "converged", "stop": run["stop"],

@@ -15,11 +15,12 @@ def _s(x: Optional[float]) -> str:
 
 
 def round_rates(run: Dict) -> List[tuple]:
-    """(training seconds at the round's end, seconds per step, MLP points per step)."""
+    """(training seconds at the round's end, seconds per step, MLP points per step) of the
+    measured rounds (a charged stretch counts in the time, not as a rate)."""
     out, total = [], run["train_seconds"] - sum(r["seconds"] for r in run["rounds"])
     for r in run["rounds"]:
         total += r["seconds"]
-        if r["steps"] > 0:
+        if r["steps"] > 0 and not r.get("estimated"):
             out.append((total, r["seconds"] / r["steps"], r["mlp_points"]))
     return out
 
