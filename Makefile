@@ -24,7 +24,7 @@ NATIVE_STAMP := $(VENV)/.native-built
 NATIVE_SRC := $(wildcard cheaper_nerf_tf/native/*.cc cheaper_nerf_tf/native/*.h)
 RUN_ARGS = --flagfile=$(FLAGFILE) --method=$(METHOD) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(ARGS)
 # without SCENE on the command line the benchmark picks lego_100 when ../shared has it
-BENCH_ARGS = $(if $(filter command line environment,$(origin SCENE)),--scene=$(SCENE)) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(if $(STEPS),--steps=$(STEPS)) $(if $(BUDGET),--budget=$(BUDGET)) $(if $(CONVERGE),--converge) $(if $(RUN_ROOT),--run_root=$(RUN_ROOT)) $(ARGS)
+BENCH_ARGS = $(if $(filter command line environment,$(origin SCENE)),--scene=$(SCENE)) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(if $(STEPS),--steps=$(STEPS)) $(if $(BUDGET),--budget=$(BUDGET)) $(if $(CONVERGE),--converge) $(if $(HIERARCHICAL),--hierarchical) $(if $(RUN_ROOT),--run_root=$(RUN_ROOT)) $(ARGS)
 
 POSES_ARGS = --images=$(IMAGES) $(if $(OUT),--out=$(OUT)) $(if $(FACTOR),--factor=$(FACTOR)) $(ARGS)
 
@@ -37,6 +37,8 @@ help:  ## list the targets
 	@echo "make poses IMAGES=photos/ [OUT=data/nerf_llff_data/<name>]   your photos -> an LLFF scene"
 	@echo "make benchmark [SCENE=...] [STEPS=1000]   vanilla vs Cheaper-NeRF, error against time"
 	@echo "make benchmark SCENE=lego CONVERGE=1 [BUDGET=90m] [RUN_ROOT=...]   pool 1 vs 4 trained to convergence (hours; resumable)"
+	@echo "make benchmark HIERARCHICAL=1 [STEPS=1000|BUDGET=45m] [ARGS=--extra=batch_size=256]   NeRF's two passes pooled on neither, one or both (hours; resumable)"
+	@echo "make benchmark-hierarchical-gpu   the same at lego_200 with 1024 rays a step, sized for one GPU"
 	@echo "make benchmark-quick      the same pipeline in under 2 minutes"
 	@echo "make tensorboard [HOST=0.0.0.0]  serve runs/ on localhost:6006 (HOST: share it)"
 	@echo "make test | make lint | make install | make clean"
