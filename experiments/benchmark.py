@@ -30,6 +30,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 import numpy as np  # noqa: E402
 from absl import app, flags  # noqa: E402
 
+from cheaper_nerf_tf.cli import sigterm_as_interrupt  # noqa: E402
 from cheaper_nerf_tf.cli.flags import define_setting  # noqa: E402
 from experiments.bench import budget as budget_mode  # noqa: E402
 from experiments.bench import commands, curves, report_budget, report_steps, steps  # noqa: E402
@@ -285,6 +286,7 @@ def main(argv):
     from cheaper_nerf_tf.errors import UserError
 
     logging.set_verbosity(logging.WARNING)
+    sigterm_as_interrupt()  # a stop during an evaluation says so too
     if FLAGS.probe:
         probe_memory(FLAGS.probe)
         return

@@ -316,3 +316,16 @@ def test_tensorboard_serves_localhost_unless_host_is_given():
     assert "--host 0.0.0.0" in command("HOST=0.0.0.0")
     # an exported HOST (zsh and tcsh set it to the machine's name) does not widen it
     assert "--host localhost" in command(env={**os.environ, "HOST": "example-host"})
+
+
+def test_sigterm_outside_training_is_an_interrupt_with_a_message():
+    # an entry point's work outside the training loop's own handler (make eval, the final
+    # views): a stop there used to be a silent exit 143
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "import time, sys; from cheaper_nerf_tf.cli import run_main; "
+         "run_main(lambda argv: (print('ready', flush=True), time.sleep(60)))"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err

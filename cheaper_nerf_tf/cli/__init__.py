@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
 from typing import Callable
 
@@ -11,6 +12,17 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 def log(msg: str) -> None:
     print(msg, flush=True)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def sigterm_as_interrupt() -> None:
+    """SIGTERM (kill, a scheduler's stop) raises KeyboardInterrupt in the main thread, as
+    Ctrl-C does, for the whole process: training already saved on it, but a stop during an
+    evaluation or the final views was a silent exit 143."""
+    signal.signal(signal.SIGTERM, _interrupt)
 
 
 def run_main(main: Callable) -> None:
@@ -27,6 +39,7 @@ def run_main(main: Callable) -> None:
             print(f"error: unexpected arguments {argv[1:]}: flags look like --name=value",
                   file=sys.stderr)
             sys.exit(2)
+        sigterm_as_interrupt()
         try:
             main(argv)
         except UserError as e:
@@ -38,6 +51,8 @@ def run_main(main: Callable) -> None:
                   "permissions and the free disk space)", file=sys.stderr)
             sys.exit(2)
         except KeyboardInterrupt:
+            print("interrupted: what a checkpoint holds is kept; the same command resumes or "
+                  "scores it again", file=sys.stderr)
             sys.exit(130)
 
     app.run(wrapped)
