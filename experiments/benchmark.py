@@ -38,6 +38,7 @@ from experiments.bench.configs import (  # noqa: E402
     BUDGET_METHODS,
     CONVERGE_METHODS,
     HIERARCHICAL,
+    HIERARCHICAL_CONVERGE,
     METHODS,
     ROOT,
     STEP_METHODS,
@@ -82,7 +83,10 @@ flags.DEFINE_bool("hierarchical", False, "The hierarchical study: NeRF's two pas
                   "runs/benchmark/<scene>-hierarchical); the final states scored on every "
                   "--final_stride-th test view. Writes experiments/results/<scene>-hierarchical. "
                   "With --budget the same runs at equal training time instead (the budget "
-                  "benchmark's constant learning rate), in <scene>-hierarchical-budget.")
+                  "benchmark's constant learning rate), in <scene>-hierarchical-budget; "
+                  "with --converge the convergence study on both passes (h_vanilla_occ "
+                  "against h_cheaper_occ, HIERARCHICAL_CONVERGE), in "
+                  "<scene>-hierarchical-converge.")
 flags.DEFINE_list("methods", [], "Runs to compare (default: " + ", ".join(STEP_METHODS) +
                   " in steps mode; "
                   + ", ".join(BUDGET_METHODS) + " in budget mode).")
@@ -120,8 +124,6 @@ def settings() -> Settings:
         raise_user("give the budget once: --budget or --budget_seconds")
     seconds = (budget_mode.parse_budget(FLAGS.budget) if FLAGS.budget
                else FLAGS.budget_seconds)
-    if FLAGS.hierarchical and FLAGS.converge:
-        raise_user("--hierarchical runs to --steps or for --budget: leave out --converge")
     if FLAGS.converge and not seconds:
         seconds = budget_mode.parse_budget(CONVERGE_BUDGET)
     if seconds < 0 or not np.isfinite(seconds):
@@ -130,13 +132,21 @@ def settings() -> Settings:
                     eval_every=FLAGS.eval_every, eval_images=FLAGS.eval_images,
                     quick=FLAGS.quick, seed=FLAGS.seed, precision=FLAGS.precision,
                     extra=tuple(FLAGS.extra), budget_seconds=seconds,
-                    variants=(HIERARCHICAL if FLAGS.hierarchical else ()) + tuple(
+                    variants=hierarchical_runs() + tuple(
                         parse_variant(v) for v in FLAGS.variant),
                     eval_ratio=CONVERGE_RATIO if FLAGS.converge else 0.0,
                     eval_stride=FLAGS.eval_stride or (8 if FLAGS.converge else 0),
                     final_stride=0 if FLAGS.converge or FLAGS.quick else FLAGS.final_stride,
                     score_at=tuple(sorted(float(budget_mode.parse_budget(t))
                                           for t in FLAGS.score_at)))
+
+
+def hierarchical_runs() -> tuple:
+    """The --hierarchical study's runs: the passes pooled and their controls, or with
+    --converge pool 1 against pool 4 on both passes on the grid."""
+    if not FLAGS.hierarchical:
+        return ()
+    return HIERARCHICAL_CONVERGE if FLAGS.converge else HIERARCHICAL
 
 
 def raise_user(msg: str) -> None:
@@ -276,7 +286,9 @@ def run_budget(s: Settings, methods, out_dir: str, command: str) -> dict:
     if FLAGS.converge:
         from experiments.bench import converge
 
-        report["converge"] = converge.analyse(cmp["runs"], cmp["empty_psnr"])
+        pair = (tuple(label for label, _, _ in HIERARCHICAL_CONVERGE) if FLAGS.hierarchical
+                else (converge.REFERENCE, converge.POOLED))
+        report["converge"] = converge.analyse(cmp["runs"], cmp["empty_psnr"], pair)
     return report, cmp
 
 

@@ -141,3 +141,36 @@ def test_the_gpu_command_runs_end_to_end_at_a_toy_size(tmp_path):
     assert [r["method"] for r in report["runs"]] == [label for label, _, _ in HIERARCHICAL]
     assert all(r["steps"] == 2 for r in report["runs"])
     assert (out / "progression.png").is_file()
+
+
+@pytest.mark.slow
+@pytest.mark.heavy
+def test_the_two_pass_convergence_study_runs_and_scores_a_run_still_unpruned(tmp_path):
+    """--hierarchical --converge: pool 1 against pool 4 on both passes on the grid, at a
+    toy size. A warm-up longer than the budget keeps both unpruned throughout: the
+    open-ended schedule skips evaluations until the grid prunes, but the budget's last
+    one is made all the same (a run had no state to report and the report crashed)."""
+    import json
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+    from experiments.bench.configs import HIERARCHICAL_CONVERGE
+
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "experiments.benchmark", "--hierarchical", "--converge",
+         "--quick", "--budget=3s", "--extra=occ_warmup=100000", "--memory_probe_steps=0",
+         f"--run_root={tmp_path / 'runs'}", f"--out_dir={out}"],
+        cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads((out / "benchmark.json").read_text())
+    labels = [label for label, _, _ in HIERARCHICAL_CONVERGE]
+    assert [r["method"] for r in report["runs"]] == labels
+    for r in report["runs"]:
+        cfg = report["config"]["runs"][r["method"]]
+        assert cfg["render"]["n_importance"] == 128 and cfg["render"]["method"] == "cheaper_occ"
+        assert len(r["curve"]) == 1 and r["curve"][0]["seconds"] >= 3
+    assert [report["config"]["runs"][m]["render"]["pool_factor"] for m in labels] == [1, 4]
+    assert set(report["converge"]["runs"]) == set(labels) and "paper" in report["converge"]
+    assert "At convergence" in (out / "benchmark.md").read_text()

@@ -50,13 +50,13 @@ def eval_times(budget: float, n: int) -> List[float]:
 SERIES_FIRST = 60.0
 
 
-def series_times(budget: float, ratio: float) -> List[float]:
-    """60 s * ratio ** k for k = 0, 1, ... up to the first at or past the budget. The
+def series_times(budget: float, ratio: float, first: float = SERIES_FIRST) -> List[float]:
+    """first * ratio ** k for k = 0, 1, ... up to the first at or past the budget. The
     times do not depend on the budget, so a larger budget later extends the same
     schedule (the study resumes where it stopped)."""
     times, k = [], 0
     while True:
-        t = float(SERIES_FIRST * ratio ** k)
+        t = float(first * ratio ** k)
         times.append(round(t, 3))
         if t >= budget:
             return times
@@ -237,8 +237,9 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
                 "seed": s.seed, "precision": s.precision, "extra": list(s.extra),
                 "quick": s.quick, "converge_db": converge_db}
     if s.eval_ratio > 0:  # an open-ended schedule: the budget may grow between runs
-        times = series_times(s.budget_seconds, s.eval_ratio)
-        settings.update(eval_series=[SERIES_FIRST, s.eval_ratio], eval_stride=s.eval_stride)
+        first = 1.0 if s.quick else SERIES_FIRST  # --quick: seconds, not minutes
+        times = series_times(s.budget_seconds, s.eval_ratio, first)
+        settings.update(eval_series=[first, s.eval_ratio], eval_stride=s.eval_stride)
     else:
         times = eval_times(s.budget_seconds, n_evals)
         settings.update(budget_seconds=s.budget_seconds, eval_times=times)
@@ -284,8 +285,10 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
             if run["curve"] and run["curve"][-1]["step"] == run["step"]:
                 run["done"].append(i)  # one step overshot this round's time: no new state
                 continue
-            if s.eval_ratio > 0 and in_warmup(trainer):
-                run["done"].append(i)  # the open-ended study's curves start once pruned
+            if s.eval_ratio > 0 and in_warmup(trainer) and i < len(times) - 1:
+                # the open-ended study's curves start once pruned; a run still unpruned
+                # at the budget's end is scored there all the same (it has no other state)
+                run["done"].append(i)
                 continue
             res = trainer.evaluate("test", indices=eval_pos, write=False, nets=("vgg",))
             np.save(os.path.join(trainer.run_dir, "last_view.npy"), res["images"][0])

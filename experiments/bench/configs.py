@@ -39,6 +39,12 @@ HIERARCHICAL = (("h_vanilla", "vanilla", ("--n_importance=128",)),
                 ("h_pool_fine", "cheaper", ("--n_importance=128", "--pool_coarse=false")),
                 ("h_equal_cost", "vanilla_equal_cost", ("--n_importance=128",)),
                 ("h_equal_cost_coarse", "vanilla", ("--n_samples=16", "--n_importance=176")))
+# the two-pass convergence study (--hierarchical --converge): pool 1 against pool 4 on
+# both passes, on the occupancy grid, which prunes pooled points in empty cells on both
+# passes (after pooling, so the groups of 4 are NeRF's own); at 1000 equal steps it moved
+# neither run by more than the one-pass check did (experiments/results/lego-hierarchical-grid)
+HIERARCHICAL_CONVERGE = (("h_vanilla_occ", "vanilla_occ", ("--n_importance=128",)),
+                         ("h_cheaper_occ", "cheaper_occ", ("--n_importance=128",)))
 # a budget run stops on time, not on a step count
 BUDGET_MAX_STEPS = 100_000_000
 

@@ -17,7 +17,7 @@ curve:
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 FRACTIONS = (0.95, 0.99)
 REFERENCE, POOLED = "vanilla_occ", "cheaper_occ"
@@ -44,9 +44,10 @@ def gain_time(curve: List[Dict], fraction: float, p0: float) -> Optional[Dict[st
     return None
 
 
-def analyse(runs: List[Dict], empty_psnr: float) -> Dict:
+def analyse(runs: List[Dict], empty_psnr: float,
+            pair: Tuple[str, str] = (REFERENCE, POOLED)) -> Dict:
     """Per run: its final scores and gain times over empty_psnr; and the paper's two
-    figures restated (when both the pool-1 and the pool-4 run are there)."""
+    figures restated (when both runs of pair, pool 1 and pool 4, are there)."""
     out: Dict = {"empty_psnr": empty_psnr, "runs": {}}
     for r in runs:
         out["runs"][r["method"]] = {
@@ -54,7 +55,7 @@ def analyse(runs: List[Dict], empty_psnr: float) -> Dict:
             "converged": r["converged"],
             **{f"gain_{round(f * 100)}": gain_time(r["curve"], f, empty_psnr)
                for f in FRACTIONS}}
-    ref, pooled = out["runs"].get(REFERENCE), out["runs"].get(POOLED)
+    ref, pooled = (out["runs"].get(m) for m in pair)
     if ref and pooled:
         paper = {"psnr_lost_db": ref["final"]["psnr"] - pooled["final"]["psnr"],
                  "both_converged": ref["converged"] and pooled["converged"]}
