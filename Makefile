@@ -38,7 +38,7 @@ help:  ## list the targets
 	@echo "make benchmark [SCENE=...] [STEPS=1000]   vanilla vs Cheaper-NeRF, error against time"
 	@echo "make benchmark-quick      the benchmark's pipeline at a toy size, in under 2 minutes"
 	@echo "make benchmark SCENE=lego CONVERGE=1 [BUDGET=90m] [RUN_ROOT=...]   pool 1 vs 4 trained to convergence (hours; resumable)"
-	@echo "make benchmark HIERARCHICAL=1 [STEPS=1000|BUDGET=45m] [ARGS=--extra=batch_size=256]   NeRF's two passes pooled on neither, one or both (hours; resumable)"
+	@echo "make benchmark HIERARCHICAL=1 [STEPS=1000|BUDGET=45m|CONVERGE=1] [ARGS=--extra=batch_size=256]   NeRF's two passes pooled on neither, one or both (hours; resumable)"
 	@echo "make benchmark-hierarchical-gpu   the same at lego_200 with 1024 rays a step, sized for one GPU"
 	@echo "make tensorboard [HOST=0.0.0.0]  serve runs/ on localhost:6006 (HOST: share it)"
 	@echo "make test | make lint | make install | make clean"
