@@ -32,8 +32,15 @@ from absl import app, flags  # noqa: E402
 
 from cheaper_nerf_tf.cli import sigterm_as_interrupt  # noqa: E402
 from cheaper_nerf_tf.cli.flags import define_setting  # noqa: E402
+from experiments.bench import (  # noqa: E402
+    bookkeeping,
+    commands,
+    curves,
+    report_budget,
+    report_steps,
+    steps,
+)
 from experiments.bench import budget as budget_mode  # noqa: E402
-from experiments.bench import commands, curves, report_budget, report_steps, steps  # noqa: E402
 from experiments.bench.configs import (  # noqa: E402
     BUDGET_METHODS,
     CONVERGE_METHODS,
@@ -244,9 +251,9 @@ def run_steps(s: Settings, methods, out_dir: str, command: str) -> dict:
         # the study's runs belong to its scene, not to the folder a report is written to
         run_root = FLAGS.run_root or (
             os.path.join(ROOT, "runs", "benchmark", f"{s.scene}-hierarchical")
-            if FLAGS.hierarchical else budget_mode.run_root_default(ROOT, out_dir))
+            if FLAGS.hierarchical else bookkeeping.run_root_default(ROOT, out_dir))
         if FLAGS.fresh:
-            budget_mode.move_aside(run_root, log)
+            bookkeeping.move_aside(run_root, log)
         os.makedirs(run_root, exist_ok=True)
         cmp = steps.compare(s, run_root, methods, log, resumable=True)
     else:
@@ -267,9 +274,9 @@ def run_steps(s: Settings, methods, out_dir: str, command: str) -> dict:
 
 
 def run_budget(s: Settings, methods, out_dir: str, command: str) -> dict:
-    run_root = FLAGS.run_root or budget_mode.run_root_default(ROOT, out_dir)
+    run_root = FLAGS.run_root or bookkeeping.run_root_default(ROOT, out_dir)
     if FLAGS.fresh:
-        budget_mode.move_aside(run_root, log)
+        bookkeeping.move_aside(run_root, log)
     cmp = budget_mode.compare_budget(s, run_root, methods, FLAGS.budget_evals,
                                      FLAGS.converge_db, log)
     for run in cmp["runs"]:

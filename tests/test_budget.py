@@ -10,7 +10,7 @@ import pytest
 
 from cheaper_nerf_tf.errors import UserError
 from conftest import ROOT
-from experiments.bench import budget, curves, report_budget
+from experiments.bench import bookkeeping, budget, curves, report_budget
 
 
 @pytest.mark.parametrize("text,seconds", [("15m", 900), ("900s", 900), ("900", 900),
@@ -109,7 +109,7 @@ def recorded_run(step=300, seconds=30.0):
 
 def test_reconcile_charges_steps_the_progress_file_did_not_record():
     r = recorded_run()
-    budget.reconcile(FakeTrainer(350), r, lambda s: None)  # Ctrl-C saved 50 steps more
+    bookkeeping.reconcile(FakeTrainer(350), r, lambda s: None)  # Ctrl-C saved 50 steps more
     assert r["step"] == 350 and r["train_seconds"] == pytest.approx(35.0)
     assert r["seconds_estimated"] == pytest.approx(5.0) and len(r["curve"]) == 3
     # the charged stretch is a round of its own: the rounds add up to the time, and the
@@ -118,41 +118,41 @@ def test_reconcile_charges_steps_the_progress_file_did_not_record():
     assert r["rounds"][-1]["estimated"] and r["rounds"][-1]["steps"] == 50
     assert [t for t, _, _ in report_budget.round_rates(r)] == pytest.approx([10, 20, 30])
     r = recorded_run()
-    budget.reconcile(FakeTrainer(200), r, lambda s: None)  # an older checkpoint survived
+    bookkeeping.reconcile(FakeTrainer(200), r, lambda s: None)  # an older checkpoint survived
     assert r["step"] == 200 and r["train_seconds"] == pytest.approx(20.0)
     assert [p["step"] for p in r["curve"]] == [100, 200] and r["done"] == [0, 1]
     r = recorded_run()
-    budget.reconcile(FakeTrainer(0), r, lambda s: None)  # no checkpoint left
+    bookkeeping.reconcile(FakeTrainer(0), r, lambda s: None)  # no checkpoint left
     assert r["step"] == 0 and r["train_seconds"] == 0 and r["curve"] == []
     r = recorded_run()
-    budget.reconcile(FakeTrainer(300), r, lambda s: None)
+    bookkeeping.reconcile(FakeTrainer(300), r, lambda s: None)
     assert r == recorded_run()
 
 
 def test_progress_of_other_settings_is_refused_in_one_line(tmp_path):
-    p = budget.Progress(str(tmp_path), {"budget_seconds": 60}, ["vanilla"], print)
+    p = bookkeeping.Progress(str(tmp_path), {"budget_seconds": 60}, ["vanilla"], print)
     p.save()
-    again = budget.Progress(str(tmp_path), {"budget_seconds": 60}, ["vanilla"], print)
+    again = bookkeeping.Progress(str(tmp_path), {"budget_seconds": 60}, ["vanilla"], print)
     assert again.runs == p.runs
     with pytest.raises(UserError, match=r"other settings \(budget_seconds\).*--fresh"):
-        budget.Progress(str(tmp_path), {"budget_seconds": 90}, ["vanilla"], print)
-    (tmp_path / budget.PROGRESS).write_text("{not json")
+        bookkeeping.Progress(str(tmp_path), {"budget_seconds": 90}, ["vanilla"], print)
+    (tmp_path / bookkeeping.PROGRESS).write_text("{not json")
     with pytest.raises(UserError, match="cannot be read.*--fresh"):
-        budget.Progress(str(tmp_path), {"budget_seconds": 60}, ["vanilla"], print)
+        bookkeeping.Progress(str(tmp_path), {"budget_seconds": 60}, ["vanilla"], print)
 
 
 def test_a_larger_budget_extends_a_fixed_schedule_and_nothing_else_does(tmp_path):
     old = {"scene": "lego", "budget_seconds": 60.0, "eval_times": [7.5, 21.2, 60.0]}
-    p = budget.Progress(str(tmp_path), old, ["a", "b"], print)
+    p = bookkeeping.Progress(str(tmp_path), old, ["a", "b"], print)
     p.runs["a"]["stop"], p.runs["b"]["stop"] = "budget", "converged"
     p.save()
     grown = {**old, "budget_seconds": 90.0, "eval_times": budget.eval_times(90.0, 3)}
-    again = budget.Progress(str(tmp_path), grown, ["a", "b"], print)
+    again = bookkeeping.Progress(str(tmp_path), grown, ["a", "b"], print)
     assert again.settings["eval_times"] == [7.5, 21.2, 60.0, 90.0]
     assert again.runs["a"]["stop"] is None and again.runs["b"]["stop"] == "converged"
-    assert budget.extended_schedule(old, {**grown, "budget_seconds": 30.0}) is None
-    assert budget.extended_schedule(old, {**grown, "scene": "fern"}) is None
-    assert budget.extended_schedule({"budget_seconds": 60}, {"budget_seconds": 90}) is None
+    assert bookkeeping.extended_schedule(old, {**grown, "budget_seconds": 30.0}) is None
+    assert bookkeeping.extended_schedule(old, {**grown, "scene": "fern"}) is None
+    assert bookkeeping.extended_schedule({"budget_seconds": 60}, {"budget_seconds": 90}) is None
 
 
 def bench_cmd(out, runs):
@@ -175,7 +175,7 @@ def test_budget_benchmark_killed_between_rounds_resumes_and_reports(tmp_path):
             break
     proc.wait(timeout=60)
     assert evals == 5 and not (out / "benchmark.json").exists()
-    before = json.loads((runs / budget.PROGRESS).read_text())["runs"]
+    before = json.loads((runs / bookkeeping.PROGRESS).read_text())["runs"]
     kept = {m: r["curve"] for m, r in before.items()}
     assert sum(len(c) for c in kept.values()) >= 4
 
@@ -218,11 +218,11 @@ def test_budget_benchmark_killed_between_rounds_resumes_and_reports(tmp_path):
         a.pop("peak_memory_mb"), b.pop("peak_memory_mb")  # NaN: not probed
         assert a == b
     # a stop is derived from the curve: one recorded by an older, looser rule is undone
-    progress = json.loads((runs / budget.PROGRESS).read_text())
+    progress = json.loads((runs / bookkeeping.PROGRESS).read_text())
     name = next(m for m, r in progress["runs"].items()
                 if not budget.has_converged(r["curve"], 0.1))
     progress["runs"][name]["stop"] = "converged"
-    (runs / budget.PROGRESS).write_text(json.dumps(progress))
+    (runs / bookkeeping.PROGRESS).write_text(json.dumps(progress))
     undone = subprocess.run(bench_cmd(out, runs), cwd=ROOT, capture_output=True, text=True,
                             timeout=300)
     assert undone.returncode == 0 and f"[{name}] was stopped as converged" in undone.stdout

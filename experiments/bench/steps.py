@@ -12,7 +12,7 @@ from typing import Callable, Dict, List
 
 import numpy as np
 
-from experiments.bench import budget
+from experiments.bench import bookkeeping, budget
 from experiments.bench.configs import Settings, eval_positions, make_config
 
 
@@ -41,8 +41,8 @@ def compare(s: Settings, run_root: str, methods: List[str], log: Callable,
                 "eval_stride": s.eval_stride, "seed": s.seed, "precision": s.precision,
                 "extra": list(s.extra), "quick": s.quick,
                 "variants": [[label, base, list(f)] for label, base, f in s.variants]}
-    progress = (budget.Progress(run_root, settings, methods, log) if resumable
-                else budget.Progress.in_memory(settings, methods))
+    progress = (bookkeeping.Progress(run_root, settings, methods, log) if resumable
+                else bookkeeping.Progress.in_memory(settings, methods))
     trainers = {m: Trainer(make_config(s, run_root, m), log=log) for m in methods}
     first = trainers[methods[0]].scene
     n_test = len(first.splits["test"])
@@ -52,7 +52,7 @@ def compare(s: Settings, run_root: str, methods: List[str], log: Callable,
     os.makedirs(views, exist_ok=True)
     if resumable:
         for m in methods:
-            budget.reconcile(trainers[m], progress.runs[m], log)
+            bookkeeping.reconcile(trainers[m], progress.runs[m], log)
     for r, stop in enumerate(milestones(s.steps, s.eval_every)):
         order = methods[r % len(methods):] + methods[:r % len(methods)]
         for m in order:
