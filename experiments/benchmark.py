@@ -342,8 +342,10 @@ def main(argv):
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
     except KeyboardInterrupt:
+        resumable = (FLAGS.budget or FLAGS.budget_seconds or FLAGS.converge
+                     or FLAGS.hierarchical or FLAGS.run_root)
         again = (" (the runs and their evaluations are kept: the same command resumes)"
-                 if FLAGS.budget or FLAGS.budget_seconds else "")
+                 if resumable else "")
         print(f"interrupted{again}", file=sys.stderr)
         sys.exit(130)
     report["wall_seconds"] = time.perf_counter() - t0
