@@ -120,10 +120,10 @@ def reconcile(trainer, run: Dict, log: Callable) -> None:
     last = max(run["eval_rounds"], default=-1)
     run["done"] = [i for i in run["done"] if i <= last]
     if delta > 0 and rounds:  # the stretch, as a round, so that rounds add up to the time
-        last = rounds[-1]
-        rounds.append({**last, "steps": step - run["step"], "seconds": delta,
-                       "grid_points": last.get("grid_points", 0) * (step - run["step"])
-                       // max(last["steps"], 1), "all_masked_steps": 0, "bad_steps": 0,
+        prev = rounds[-1]
+        rounds.append({**prev, "steps": step - run["step"], "seconds": delta,
+                       "grid_points": prev.get("grid_points", 0) * (step - run["step"])
+                       // max(prev["steps"], 1), "all_masked_steps": 0, "bad_steps": 0,
                        "estimated": True})
     run.update(step=step, train_seconds=run["train_seconds"] + delta,
                seconds_estimated=run["seconds_estimated"] + abs(delta), stop=None)
