@@ -28,7 +28,7 @@ BENCH_ARGS = $(if $(filter command line environment,$(origin SCENE)),--scene=$(S
 
 POSES_ARGS = --images=$(IMAGES) $(if $(OUT),--out=$(OUT)) $(if $(FACTOR),--factor=$(FACTOR)) $(ARGS)
 
-.PHONY: help install train eval render view mesh poses benchmark benchmark-quick benchmark-hierarchical-gpu tensorboard test test-heavy lint clean check-scene
+.PHONY: help install train eval render view mesh poses benchmark benchmark-quick benchmark-hierarchical-gpu tensorboard test test-heavy test-sanitize lint clean check-scene
 
 help:  ## list the targets
 	@echo "make train [SCENE=embedded|lego|drums|fern|...] [METHOD=vanilla|cheaper|cheaper_occ|cheaper_hash] [DATA_DIR=...] [ARGS='--max_steps=2000']"
@@ -41,7 +41,7 @@ help:  ## list the targets
 	@echo "make benchmark HIERARCHICAL=1 [STEPS=1000|BUDGET=45m|CONVERGE=1] [ARGS=--extra=batch_size=256]   NeRF's two passes pooled on neither, one or both (hours; resumable)"
 	@echo "make benchmark-hierarchical-gpu   the same at lego_200 with 1024 rays a step, sized for one GPU"
 	@echo "make tensorboard [HOST=0.0.0.0]  serve runs/ on localhost:6006 (HOST: share it)"
-	@echo "make test | make lint | make install | make clean"
+	@echo "make test | make test-sanitize | make lint | make install | make clean"
 	@echo "scenes: $(SCENES)"
 
 install: $(STAMP) $(NATIVE_STAMP)  ## create .venv, install the package (editable) with dev extras, build the C++ ops
@@ -103,6 +103,14 @@ test: install  ## the test suite but its heavy tier (CI runs both)
 test-heavy: install  ## the heavy tier: whole pipelines and long trainings (CI runs it)
 	$(PY) -m pytest -n 2 -q -m "heavy and not alone" $(ARGS)
 	$(PY) -m pytest -q -m "heavy and alone" $(ARGS)
+
+# the C++ ops built with -fsanitize=address,undefined (their own library) and their tests
+# and fuzzing run against it; the ASan runtime is preloaded, as Python is not built with it
+SAN_CXX := $(or $(CXX),g++)
+SAN_ENV = CHEAPER_NERF_SANITIZE=1 ASAN_OPTIONS=detect_leaks=0:halt_on_error=1 UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1
+test-sanitize: install  ## the C++ ops' tests and fuzzing under AddressSanitizer and UBSan
+	$(SAN_ENV) $(PY) -m cheaper_nerf_tf.native
+	$(SAN_ENV) LD_PRELOAD="$$($(SAN_CXX) -print-file-name=libasan.so) $$($(SAN_CXX) -print-file-name=libubsan.so)" $(PY) -m pytest -q -p no:cacheprovider tests/test_native.py tests/test_native_fuzz.py $(ARGS)
 
 lint: install
 	$(VENV)/bin/ruff check cheaper_nerf_tf experiments tests

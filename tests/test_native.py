@@ -2,7 +2,8 @@
 
 The hash encoding forward and backward, its registered gradient and the hash field on
 either kernel; the marcher, exact without jitter; the fused Adam against Keras's; and
-the fallback where the ops are missing.
+the fallback where the ops are missing (these run everywhere: the others skip one by
+one where the ops are unavailable).
 """
 import os
 import subprocess
@@ -19,8 +20,8 @@ from cheaper_nerf_tf.fields.hash_field import HashField
 from cheaper_nerf_tf.rendering import marching, occupancy
 from cheaper_nerf_tf.rendering.rays import clip_to_box
 
-pytestmark = pytest.mark.skipif(not native.available(),
-                                reason=f"C++ ops unavailable: {native.why_not()}")
+needs_native = pytest.mark.skipif(not native.available(),
+                                  reason=f"C++ ops unavailable: {native.why_not()}")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -62,6 +63,7 @@ def encode_f64(enc, x):
     return np.concatenate(out, -1)
 
 
+@needs_native
 @pytest.mark.parametrize("features,log2_size", [(2, 10), (1, 8), (4, 12), (3, 9)])
 def test_encode_equals_the_tf_lookup_and_float64(features, log2_size):
     enc = encoding(features=features, log2_size=log2_size)
@@ -74,6 +76,7 @@ def test_encode_equals_the_tf_lookup_and_float64(features, log2_size):
     np.testing.assert_allclose(got, encode_f64(enc, x.numpy()), atol=1e-5)
 
 
+@needs_native
 def test_encode_grad_equals_the_tf_gradient_and_the_registered_one():
     enc = encoding()
     x = tf.clip_by_value(points(), 0, 1)
@@ -99,6 +102,7 @@ def test_encode_grad_equals_the_tf_gradient_and_the_registered_one():
                                rtol=1e-4)
 
 
+@needs_native
 @pytest.mark.parametrize("xla", [True, False])
 def test_the_hash_field_is_the_same_on_either_kernel(xla):
     ref = HashField(num_levels=8, log2_table_size=12, max_res=128, kernel="tf", xla=xla)
@@ -135,6 +139,7 @@ def rays(n=700, seed=0):
     return tf.constant(o, tf.float32), tf.constant(d, tf.float32)
 
 
+@needs_native
 def test_march_keeps_the_same_samples_as_the_tf_marcher():
     box = np.array([[-1.5, -1.0, -1.2], [1.5, 1.0, 1.2]], np.float32)
     grid = occupancy.OccupancyGrid(box, 32)
@@ -227,3 +232,44 @@ def test_asking_for_native_where_it_is_missing_is_a_one_line_error(monkeypatch, 
                            train={"run_dir": str(tmp_path)})
     with pytest.raises(ConfigError, match="--kernels=native: .*g\\+\\+.*use --kernels=auto"):
         Run(cfg)
+
+
+FALLBACK_CODE = ("from cheaper_nerf_tf import native; "
+                 "from cheaper_nerf_tf.fields.hash_field import HashField; "
+                 "print(native.available(), native.resolve('auto'), HashField().encoding.kernel);"
+                 " print(native.why_not())")
+
+
+def test_a_failed_build_falls_back_to_tf_and_is_not_tried_again(tmp_path):
+    # a compiler that logs each call and fails, as a broken toolchain would ($CXX honoured)
+    cxx = tmp_path / "cxx"
+    log = tmp_path / "calls"
+    cxx.write_text(f"#!/bin/sh\necho called >> '{log}'\necho 'error: no toolchain' >&2\nexit 1\n")
+    cxx.chmod(0o755)
+    env = {**os.environ, "CXX": f"{cxx} -O2", "CHEAPER_NERF_NATIVE_DIR": str(tmp_path)}
+    env.pop("CHEAPER_NERF_NATIVE", None)
+    outs = [subprocess.run([sys.executable, "-c", FALLBACK_CODE], capture_output=True,
+                           text=True, cwd=ROOT, env=env) for _ in range(2)]
+    for out in outs:
+        assert out.stdout.split()[:3] == ["False", "tf", "tf"], out.stderr[-2000:]
+        assert "error: no toolchain" in out.stdout
+    assert log.read_text().count("called") == 1  # the second process did not compile
+    assert "remembered" in outs[1].stdout and "make install retries" in outs[1].stdout
+    assert len(list(tmp_path.glob("_cpu_ops*.failed"))) == 1
+
+
+def test_a_missing_compiler_falls_back_with_its_name(tmp_path):
+    env = {**os.environ, "CXX": "false-cxx-that-is-not-there",
+           "CHEAPER_NERF_NATIVE_DIR": str(tmp_path)}
+    env.pop("CHEAPER_NERF_NATIVE", None)
+    out = subprocess.run([sys.executable, "-c", FALLBACK_CODE], capture_output=True, text=True,
+                         cwd=ROOT, env=env)
+    assert out.stdout.split()[:3] == ["False", "tf", "tf"], out.stderr[-2000:]
+    assert "no C++ compiler (false-cxx-that-is-not-there) on PATH" in out.stdout
+
+
+def test_the_compiler_is_cxx_with_its_arguments(monkeypatch):
+    monkeypatch.setenv("CXX", "ccache g++ -DX=1")
+    assert native.compile_command("out.so")[:4] == ["ccache", "g++", "-DX=1", "-std=c++17"]
+    monkeypatch.delenv("CXX")
+    assert native.compile_command("out.so")[0] == "g++"

@@ -17,7 +17,8 @@ where they do not; the 8 entries are blended trilinearly. The level features are
 concatenated: [N, 3] -> [N, L F]. Indices and interpolation weights are computed in
 float32 and int64 whatever the layer's policy; only the finished features are cast to
 the compute dtype. Points outside [0, 1]^3 are clamped onto it (the field zeroes their
-density, as the occupancy grid drops them).
+density, as the occupancy grid drops them); a NaN coordinate reads as 0 and an infinite
+one as the face it points to, on either kernel, so no input can index past a level.
 
 Two implementations of the lookup, chosen by `kernel`: "tf" (below, in TensorFlow ops:
 the reference, and what XLA compiles on a GPU) and "native" (the C++ ops of
@@ -111,7 +112,9 @@ class HashEncoding(keras.layers.Layer):
         return tf.stack(rows, 1)
 
     def call(self, x):
-        x = tf.clip_by_value(tf.cast(x, tf.float32), 0.0, 1.0)
+        x = tf.cast(x, tf.float32)
+        # clip_by_value, but NaN (which fails x > 0) to 0, as the C++ lookup clamps
+        x = tf.where(x > 0.0, tf.minimum(x, 1.0), 0.0)
         out = self.lookup(x) if self.kernel == "native" else self.lookup_tf(x)
         return tf.cast(out, self.compute_dtype)
 

@@ -9,11 +9,24 @@ caller keeps its pure-TF path as the reference these ops are tested against
 (tests/test_native.py) and as the fallback. The library is compiled with the flags
 tf.sysconfig gives (`make install` does it; so does the first use, where it is missing
 or stale) into this folder, under a name that holds a digest of the sources, the flags
-and the TensorFlow version, so a changed source or another TensorFlow builds anew. On
-x86-64 it targets x86-64-v3 (AVX2, FMA), which both of the project's CPU kinds have,
-never -march=native: a machine's venv can outlive its CPU. -ffp-contract=off keeps each
-float operation as the TF path rounds it. Where there is no compiler, the build fails,
-a GPU is visible, or CHEAPER_NERF_NATIVE=0 is set, available() is False.
+and the TensorFlow version, so a changed source or another TensorFlow builds anew. The
+compiler is $CXX (a command with its arguments), else g++. On x86-64 it targets
+x86-64-v3 (AVX2, FMA), which every CPU kind the project has met has, never
+-march=native: a machine's venv can outlive its CPU. -ffp-contract=off keeps each float
+operation as the TF path rounds it. Where there is no compiler, the build fails, a GPU
+is visible, or CHEAPER_NERF_NATIVE=0 is set, available() is False.
+
+A failed build is remembered for its digest (a .failed file beside the library, holding
+the compiler's message): later processes fall back at once with that message instead of
+compiling again; `python -m cheaper_nerf_tf.native` (make install) retries. With
+CHEAPER_NERF_SANITIZE=1 the library is built with -fsanitize=address,undefined under
+its own name, for `make test-sanitize` (which preloads the ASan runtime).
+$CHEAPER_NERF_NATIVE_DIR, where set, holds the libraries instead of this folder (a
+read-only install; the tests' forced failures).
+
+Each op checks the rank, shape and dtype of its inputs and the range of its attributes
+before it reads them, with InvalidArgument naming the input (hash_encoding.cc,
+marching.cc; fuzzed by tests/test_native_fuzz.py).
 """
 
 from __future__ import annotations
@@ -22,6 +35,7 @@ import functools
 import hashlib
 import os
 import platform
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -34,7 +48,23 @@ from cheaper_nerf_tf.config import KERNELS
 HERE = os.path.dirname(os.path.abspath(__file__))
 SOURCES = [os.path.join(HERE, name) for name in ("hash_encoding.cc", "marching.cc")]
 PREFIX = "_cpu_ops-"
+SANITIZE_PREFIX = "_cpu_ops_asan-"
+# the null checks are left out: under them GCC 12 rejects constant expressions in the
+# absl headers TensorFlow ships (a null dereference still stops ASan with a SEGV report)
+SANITIZE_FLAGS = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all",
+                  "-fno-sanitize=null,nonnull-attribute,returns-nonnull-attribute",
+                  "-fno-omit-frame-pointer", "-g"]
 _why_not: Optional[str] = None
+
+
+def sanitized() -> bool:
+    """Whether this process builds and loads the sanitizer build (CHEAPER_NERF_SANITIZE=1)."""
+    return os.environ.get("CHEAPER_NERF_SANITIZE", "0") == "1"
+
+
+def compiler() -> list:
+    """The C++ compiler as an argument list: $CXX where set, else g++."""
+    return shlex.split(os.environ.get("CXX", "").strip() or "g++")
 
 
 def _cpu_flags() -> set:
@@ -51,9 +81,14 @@ def compile_command(out: str) -> list:
     arch = []
     if platform.machine() in ("x86_64", "AMD64") and {"avx2", "fma", "bmi2"} <= _cpu_flags():
         arch = ["-march=x86-64-v3"]
-    return (["g++", "-std=c++17", "-shared", "-fPIC", "-O3", "-ffp-contract=off", "-w", *arch,
-             *SOURCES, "-o", out]
+    return ([*compiler(), "-std=c++17", "-shared", "-fPIC", "-O3", "-ffp-contract=off", "-w",
+             *arch, *(SANITIZE_FLAGS if sanitized() else []), *SOURCES, "-o", out]
             + tf.sysconfig.get_compile_flags() + tf.sysconfig.get_link_flags())
+
+
+def build_dir() -> str:
+    """The folder of the libraries and remembered failures."""
+    return os.environ.get("CHEAPER_NERF_NATIVE_DIR") or HERE
 
 
 def library_path() -> str:
@@ -64,33 +99,60 @@ def library_path() -> str:
             digest.update(f.read())
     digest.update(" ".join(compile_command("")).encode())
     digest.update(tf.__version__.encode())
-    return os.path.join(HERE, f"{PREFIX}{digest.hexdigest()[:12]}.so")
+    prefix = SANITIZE_PREFIX if sanitized() else PREFIX
+    return os.path.join(build_dir(), f"{prefix}{digest.hexdigest()[:12]}.so")
 
 
-def build(log=None) -> str:
+def failure_path() -> str:
+    """Where a failed build of library_path() is remembered."""
+    return library_path()[:-len(".so")] + ".failed"
+
+
+def build(log=None, retry: bool = False) -> str:
     """Compile the library unless it is there already; its path. Raises RuntimeError with
-    the compiler's last lines when the build fails."""
-    path = library_path()
+    the compiler's last lines when the build fails, or failed before for these sources,
+    flags and TensorFlow (unless retry), and remembers the failure."""
+    path, failed = library_path(), failure_path()
     if os.path.exists(path):
         return path
-    if shutil.which("g++") is None:
-        raise RuntimeError("no C++ compiler (g++) on PATH")
+    if os.path.exists(failed) and not retry:
+        with open(failed) as f:
+            why = f.read().strip()
+        raise RuntimeError(f"{why} (remembered from an earlier try; make install retries)")
+    try:
+        return _compile(path, log)
+    except RuntimeError as e:
+        try:
+            with open(failed, "w") as f:
+                f.write(str(e))
+        except OSError:  # a read-only install: every process tries again
+            pass
+        raise
+
+
+def _compile(path: str, log) -> str:
+    cxx = compiler()[0]
+    if shutil.which(cxx) is None:
+        raise RuntimeError(f"no C++ compiler ({cxx}) on PATH")
     if log:
         log(f"building the C++ ops into {os.path.relpath(path)} (about 10 s)")
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=HERE)
+    folder = os.path.dirname(path)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
     os.close(fd)
     try:
         done = subprocess.run(compile_command(tmp), capture_output=True, text=True)
         if done.returncode != 0:
-            tail = " | ".join(done.stderr.strip().splitlines()[-3:])
-            raise RuntimeError(f"g++ failed: {tail}")
+            tail = " | ".join(done.stderr.strip().splitlines()[-3:]) or f"exit {done.returncode}"
+            raise RuntimeError(f"{cxx} failed: {tail}")
         os.replace(tmp, path)  # atomic: a concurrent build or load never sees half a file
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
-    for old in os.listdir(HERE):  # libraries of earlier sources
-        if old.startswith(PREFIX) and old.endswith(".so") and os.path.join(HERE, old) != path:
-            os.remove(os.path.join(HERE, old))
+    prefix = os.path.basename(path)[:-len("0123456789ab.so")]
+    for old in os.listdir(folder):  # libraries and failures of earlier sources
+        if (old.startswith(prefix) and old.endswith((".so", ".failed"))
+                and os.path.join(folder, old) != path):
+            os.remove(os.path.join(folder, old))
     return path
 
 

@@ -1,7 +1,7 @@
 // The multiresolution hash encoding (Instant-NGP) on the CPU: forward and backward, as
-// TensorFlow ops. fields/native.py builds this file
-// with tf.sysconfig's flags and loads it; fields/hash_encoding.py holds the pure-TF path
-// these ops are tested against (tests/test_native.py) and fall back to.
+// TensorFlow ops. cheaper_nerf_tf/native/__init__.py builds this file with tf.sysconfig's
+// flags and loads it; fields/hash_encoding.py holds the pure-TF path these ops are tested
+// against (tests/test_native.py, tests/test_native_fuzz.py) and fall back to.
 //
 //   HashEncode(points [N, 3] in [0, 1]^3, table [rows, F]) -> features [N, L F]
 //   HashEncodeGrad(points [N, 3], d_features [N, L F]) -> d_table [rows, F]
@@ -10,7 +10,12 @@
 // is hashed when its (N_l + 1)^3 corners do not fit in sizes[l] (then sizes[l] is a power
 // of 2), as in level_sizes(). Corner weights and indices follow HashEncoding.call
 // exactly (same float32 operations), so the two differ only in the order of the
-// 8-corner sum.
+// 8-corner sum. A coordinate is clamped onto [0, 1] and NaN reads as 0, as
+// HashEncoding.call clamps it: no input value can index outside a level's rows.
+//
+// Every input and attribute is checked before memory is touched (ReadLevels, Compute):
+// levels in order and disjoint (the backward pass writes them from separate threads),
+// hashed sizes powers of 2, the table (or `rows`) holding every level.
 //
 // Why level-major loops: one level's table (2^15 x 2 floats = 256 KiB) stays in the L2
 // cache while a block of points is looked up in it. The backward pass is parallel over
@@ -39,19 +44,47 @@ struct Level {
   bool hashed;
 };
 
-// The levels from the op's attributes (checked by the Python caller, native.py).
+// Bounds that keep every index computation inside int64 (and a level's corner count,
+// (N + 1)^3, representable).
+constexpr int64_t kMaxRes = int64_t{1} << 20;
+constexpr int64_t kMaxRows = int64_t{1} << 40;
+
+// The levels from the op's attributes, checked: InvalidArgument names the attribute.
 void ReadLevels(OpKernelConstruction* ctx, std::vector<Level>* levels) {
+  using tensorflow::errors::InvalidArgument;
   std::vector<int64_t> res, offsets, sizes;
   OP_REQUIRES_OK(ctx, ctx->GetAttr("resolutions", &res));
   OP_REQUIRES_OK(ctx, ctx->GetAttr("offsets", &offsets));
   OP_REQUIRES_OK(ctx, ctx->GetAttr("sizes", &sizes));
   OP_REQUIRES(ctx, !res.empty() && res.size() == offsets.size() && res.size() == sizes.size(),
-              tensorflow::errors::InvalidArgument(
-                  "resolutions, offsets and sizes need one entry per level"));
+              InvalidArgument("resolutions, offsets and sizes need one entry per level "
+                              "(at least one), got ", res.size(), ", ", offsets.size(),
+                              " and ", sizes.size()));
+  int64_t end = 0;  // the first row after the previous level
   for (size_t l = 0; l < res.size(); ++l) {
+    OP_REQUIRES(ctx, res[l] >= 1 && res[l] <= kMaxRes,
+                InvalidArgument("resolutions[", l, "] = ", res[l], " must lie in [1, ",
+                                kMaxRes, "]"));
+    OP_REQUIRES(ctx, sizes[l] >= 1 && sizes[l] <= kMaxRows,
+                InvalidArgument("sizes[", l, "] = ", sizes[l], " must lie in [1, ", kMaxRows,
+                                "]"));
+    OP_REQUIRES(ctx, offsets[l] >= end && offsets[l] <= kMaxRows,
+                InvalidArgument("offsets[", l, "] = ", offsets[l], " must be at least ", end,
+                                " (levels in order, each after the last one's rows) and at "
+                                "most ", kMaxRows));
     const int64_t n = res[l] + 1;
-    levels->push_back({static_cast<float>(res[l]), offsets[l], sizes[l], n, n * n * n > sizes[l]});
+    const bool hashed = n * n * n > sizes[l];  // n <= 2^20 + 1: n^3 fits in int64
+    OP_REQUIRES(ctx, !hashed || (sizes[l] & (sizes[l] - 1)) == 0,
+                InvalidArgument("sizes[", l, "] = ", sizes[l], " must be a power of 2: level ",
+                                l, "'s ", n, "^3 corners do not fit, so it is hashed"));
+    levels->push_back({static_cast<float>(res[l]), offsets[l], sizes[l], n, hashed});
+    end = offsets[l] + sizes[l];
   }
+}
+
+// The first table row after every level.
+inline int64_t RowsUsed(const std::vector<Level>& levels) {
+  return levels.empty() ? 0 : levels.back().offset + levels.back().size;
 }
 
 // The 8 corners of point p's cell at one level: table rows and trilinear weights.
@@ -59,7 +92,8 @@ inline void Corners(const float* p, const Level& lv, int64_t rows[8], float w[8]
   float frac[3];
   uint32_t cell[3];
   for (int a = 0; a < 3; ++a) {
-    const float x = std::min(std::max(p[a], 0.0f), 1.0f);
+    // clamped onto [0, 1]; NaN fails both tests and reads as 0
+    const float x = p[a] > 0.0f ? (p[a] < 1.0f ? p[a] : 1.0f) : 0.0f;
     const float pos = x * lv.res;
     const float c = std::min(std::floor(pos), lv.res - 1.0f);
     frac[a] = pos - c;
@@ -124,15 +158,17 @@ class HashEncodeOp : public OpKernel {
   void Compute(OpKernelContext* ctx) override {
     const Tensor& points = ctx->input(0);
     const Tensor& table = ctx->input(1);
-    OP_REQUIRES(ctx, points.dims() == 2 && points.dim_size(1) == 3,
-                tensorflow::errors::InvalidArgument("points must be [N, 3]"));
-    OP_REQUIRES(ctx, table.dims() == 2,
-                tensorflow::errors::InvalidArgument("table must be [rows, F]"));
+    OP_REQUIRES_OK(ctx, ExpectShape(points, "points", {-1, 3}));
+    OP_REQUIRES_OK(ctx, ExpectShape(table, "table", {-1, -1}));
     const int64_t n = points.dim_size(0), f = table.dim_size(1);
     const int64_t num_levels = static_cast<int64_t>(levels_.size());
-    OP_REQUIRES(ctx, levels_.empty() ||
-                levels_.back().offset + levels_.back().size <= table.dim_size(0),
-                tensorflow::errors::InvalidArgument("the table has fewer rows than the levels"));
+    OP_REQUIRES(ctx, f >= 1,
+                tensorflow::errors::InvalidArgument("table must have at least one feature "
+                                                    "column, got ", table.shape().DebugString()));
+    OP_REQUIRES(ctx, RowsUsed(levels_) <= table.dim_size(0),
+                tensorflow::errors::InvalidArgument(
+                    "table has ", table.dim_size(0), " rows, fewer than the ",
+                    RowsUsed(levels_), " its levels address (offsets + sizes)"));
     Tensor* out = nullptr;
     OP_REQUIRES_OK(ctx, ctx->allocate_output(0, TensorShape({n, num_levels * f}), &out));
     const float* p = points.flat<float>().data();
@@ -170,11 +206,16 @@ class HashEncodeGradOp : public OpKernel {
     const Tensor& points = ctx->input(0);
     const Tensor& grad = ctx->input(1);
     const int64_t num_levels = static_cast<int64_t>(levels_.size());
-    OP_REQUIRES(ctx, points.dims() == 2 && points.dim_size(1) == 3,
-                tensorflow::errors::InvalidArgument("points must be [N, 3]"));
-    OP_REQUIRES(ctx, grad.dims() == 2 && grad.dim_size(0) == points.dim_size(0) &&
-                num_levels > 0 && grad.dim_size(1) % num_levels == 0,
-                tensorflow::errors::InvalidArgument("d_features must be [N, L F]"));
+    OP_REQUIRES_OK(ctx, ExpectShape(points, "points", {-1, 3}));
+    OP_REQUIRES_OK(ctx, ExpectShape(grad, "d_features", {points.dim_size(0), -1}));
+    OP_REQUIRES(ctx, grad.dim_size(1) >= num_levels && grad.dim_size(1) % num_levels == 0,
+                tensorflow::errors::InvalidArgument(
+                    "d_features must be [N, L F] with L = ", num_levels, " levels and F >= 1, "
+                    "got ", grad.shape().DebugString()));
+    const int64_t used = RowsUsed(levels_);
+    OP_REQUIRES(ctx, rows_ >= used,
+                tensorflow::errors::InvalidArgument("rows = ", rows_, " is fewer than the ",
+                                                    used, " rows the levels address"));
     const int64_t n = points.dim_size(0), f = grad.dim_size(1) / num_levels;
     Tensor* out = nullptr;
     OP_REQUIRES_OK(ctx, ctx->allocate_output(0, TensorShape({rows_, f}), &out));
@@ -182,8 +223,13 @@ class HashEncodeGradOp : public OpKernel {
     const float* g = grad.flat<float>().data();
     float* d = out->flat<float>().data();
     const int64_t width = num_levels * f;
-    // rows that belong to no level (none with level_sizes' layout) stay zero
-    const int64_t used = levels_.back().offset + levels_.back().size;
+    // rows that belong to no level (gaps between levels, rows past the last) stay zero;
+    // each level's own rows are zeroed by the thread that accumulates them
+    int64_t gap = 0;
+    for (const Level& lv : levels_) {
+      std::memset(d + gap * f, 0, sizeof(float) * (lv.offset - gap) * f);
+      gap = lv.offset + lv.size;
+    }
     std::memset(d + used * f, 0, sizeof(float) * (rows_ - used) * f);
     auto work = [&](int64_t begin, int64_t end) {
       for (int64_t l = begin; l < end; ++l) {
@@ -222,10 +268,13 @@ REGISTER_OP("HashEncode")
     .SetShapeFn([](shape_inference::InferenceContext* c) {
       std::vector<int64_t> res;
       TF_RETURN_IF_ERROR(c->GetAttr("resolutions", &res));
+      shape_inference::ShapeHandle points, table;
+      TF_RETURN_IF_ERROR(c->WithRank(c->input(0), 2, &points));
+      TF_RETURN_IF_ERROR(c->WithRank(c->input(1), 2, &table));
       shape_inference::DimensionHandle width;
-      TF_RETURN_IF_ERROR(c->Multiply(c->Dim(c->input(1), 1), static_cast<int64_t>(res.size()),
+      TF_RETURN_IF_ERROR(c->Multiply(c->Dim(table, 1), static_cast<int64_t>(res.size()),
                                      &width));
-      c->set_output(0, c->Matrix(c->Dim(c->input(0), 0), width));
+      c->set_output(0, c->Matrix(c->Dim(points, 0), width));
       return absl::OkStatus();
     });
 
@@ -242,8 +291,16 @@ REGISTER_OP("HashEncodeGrad")
       std::vector<int64_t> res;
       TF_RETURN_IF_ERROR(c->GetAttr("rows", &rows));
       TF_RETURN_IF_ERROR(c->GetAttr("resolutions", &res));
+      if (rows < 0 || res.empty()) {
+        return tensorflow::errors::InvalidArgument("rows must be >= 0 and resolutions "
+                                                   "non-empty, got rows = ", rows, " and ",
+                                                   res.size(), " levels");
+      }
+      shape_inference::ShapeHandle points, grad;
+      TF_RETURN_IF_ERROR(c->WithRank(c->input(0), 2, &points));
+      TF_RETURN_IF_ERROR(c->WithRank(c->input(1), 2, &grad));
       shape_inference::DimensionHandle f;
-      TF_RETURN_IF_ERROR(c->Divide(c->Dim(c->input(1), 1), static_cast<int64_t>(res.size()),
+      TF_RETURN_IF_ERROR(c->Divide(c->Dim(grad, 1), static_cast<int64_t>(res.size()),
                                    true, &f));
       c->set_output(0, c->Matrix(rows, f));
       return absl::OkStatus();

@@ -49,22 +49,67 @@ inline float Uniform(uint64_t key, int64_t ray, int64_t i) {
   return static_cast<float>(h >> 40) * (1.0f / 16777216.0f);
 }
 
+// The largest grid (2048^3 cells: 8 GiB of bools) and candidates per ray the op accepts.
+constexpr int kMaxRes = 2048;
+constexpr int32_t kMaxCount = 1 << 24;
+
 class MarchOp : public OpKernel {
  public:
   explicit MarchOp(OpKernelConstruction* ctx) : OpKernel(ctx) {
     OP_REQUIRES_OK(ctx, ctx->GetAttr("resolution", &res_));
     OP_REQUIRES_OK(ctx, ctx->GetAttr("jitter", &jitter_));
+    OP_REQUIRES(ctx, res_ >= 1 && res_ <= kMaxRes,
+                tensorflow::errors::InvalidArgument("resolution = ", res_, " must lie in [1, ",
+                                                    kMaxRes, "]"));
+  }
+
+  // InvalidArgument unless every input has its shape and value range (see the header)
+  absl::Status CheckInputs(OpKernelContext* ctx) const {
+    using tensorflow::errors::InvalidArgument;
+    const Tensor& o_t = ctx->input(0);
+    TF_RETURN_IF_ERROR(ExpectShape(o_t, "origins", {-1, 3}));
+    const int64_t rays = o_t.dim_size(0);
+    if (rays > INT32_MAX) return InvalidArgument("at most 2^31 - 1 rays, got ", rays);
+    TF_RETURN_IF_ERROR(ExpectShape(ctx->input(1), "directions", {rays, 3}));
+    const char* per_ray[] = {"near", "far", "dt", "count"};
+    for (int k = 2; k < 6; ++k) {
+      TF_RETURN_IF_ERROR(ExpectShape(ctx->input(k), per_ray[k - 2], {rays}));
+    }
+    const int64_t cells = static_cast<int64_t>(res_) * res_ * res_;
+    TF_RETURN_IF_ERROR(ExpectShape(ctx->input(6), "occupied (resolution^3 cells)", {cells}));
+    const char* box[] = {"lower", "upper", "cell_size"};
+    for (int k = 7; k < 10; ++k) TF_RETURN_IF_ERROR(ExpectShape(ctx->input(k), box[k - 7], {3}));
+    TF_RETURN_IF_ERROR(ExpectShape(ctx->input(10), "seed", {2}));
+    TF_RETURN_IF_ERROR(ExpectShape(ctx->input(11), "pool", {}));
+    TF_RETURN_IF_ERROR(ExpectShape(ctx->input(12), "budget", {}));
+    const float* lo = ctx->input(7).flat<float>().data();
+    const float* hi = ctx->input(8).flat<float>().data();
+    const float* cell = ctx->input(9).flat<float>().data();
+    for (int a = 0; a < 3; ++a) {
+      if (!(Finite(lo[a]) && Finite(hi[a]) && lo[a] < hi[a]))
+        return InvalidArgument("lower and upper must be finite with lower < upper, got axis ",
+                               a, ": ", lo[a], " and ", hi[a]);
+      if (!(Finite(cell[a]) && cell[a] > 0.0f))
+        return InvalidArgument("cell_size must be finite and > 0, got ", cell[a], " on axis ",
+                               a);
+    }
+    const int32_t pool = ctx->input(11).scalar<int32_t>()();
+    const int32_t budget = ctx->input(12).scalar<int32_t>()();
+    if (pool < 1) return InvalidArgument("pool = ", pool, " must be >= 1");
+    if (budget < 0) return InvalidArgument("budget = ", budget, " must be >= 0 (0: no bound)");
+    const int32_t* count = ctx->input(5).flat<int32_t>().data();
+    for (int64_t r = 0; r < rays; ++r) {
+      if (count[r] > kMaxCount)
+        return InvalidArgument("count[", r, "] = ", count[r], " candidates: at most ",
+                               kMaxCount, " a ray (a larger step, or fewer samples)");
+    }
+    return absl::OkStatus();
   }
 
   void Compute(OpKernelContext* ctx) override {
+    OP_REQUIRES_OK(ctx, CheckInputs(ctx));
     const Tensor& o_t = ctx->input(0);
     const int64_t rays = o_t.dim_size(0);
-    for (int k = 1; k < 6; ++k) {
-      OP_REQUIRES(ctx, ctx->input(k).dim_size(0) == rays,
-                  tensorflow::errors::InvalidArgument("every per-ray input needs R rows"));
-    }
-    OP_REQUIRES(ctx, ctx->input(6).NumElements() == res_ * res_ * res_,
-                tensorflow::errors::InvalidArgument("occupied must hold resolution^3 cells"));
     const float* o = o_t.flat<float>().data();
     const float* d = ctx->input(1).flat<float>().data();
     const float* near = ctx->input(2).flat<float>().data();
@@ -115,6 +160,10 @@ class MarchOp : public OpKernel {
       if (n <= 0) return;
       const float* orr = o + 3 * r;
       const float* drr = d + 3 * r;
+      if (!(Finite(orr[0]) && Finite(orr[1]) && Finite(orr[2]) && Finite(drr[0]) &&
+            Finite(drr[1]) && Finite(drr[2]) && Finite(near[r]) && Finite(far[r]) &&
+            Finite(dt[r]) && dt[r] > 0.0f))
+        return;  // no samples, as the TF path keeps none (march())
       const double step = dt[r], t_first = near[r];
       const double t_end = std::min<double>(far[r], t_first + n * step);
       int ijk[3], dir[3];
@@ -140,10 +189,11 @@ class MarchOp : public OpKernel {
       }
       int32_t next = 0;  // the first candidate not yet tried
       auto try_span = [&](double ta, double tb) {
-        const int32_t i0 = static_cast<int32_t>(
-            std::max<double>(next, std::floor((ta - t_first) / step) - 1.0));
-        const int32_t i1 = static_cast<int32_t>(
-            std::min<double>(n - 1, std::ceil((tb - t_first) / step) + 1.0));
+        // clamped as doubles to [next, n - 1] before the cast: always representable
+        const int32_t i0 = static_cast<int32_t>(std::min<double>(
+            n, std::max<double>(next, std::floor((ta - t_first) / step) - 1.0)));
+        const int32_t i1 = static_cast<int32_t>(std::max<double>(
+            -1.0, std::min<double>(n - 1, std::ceil((tb - t_first) / step) + 1.0)));
         for (int32_t i = i0; i <= i1; ++i) try_candidate(r, i, fn);
         next = std::max(next, i1 + 1);
       };
@@ -180,11 +230,15 @@ class MarchOp : public OpKernel {
                       });
     int64_t samples = 0;
     for (int64_t r = 0; r < rays; ++r) samples += kept[r];
+    OP_REQUIRES(ctx, samples <= INT32_MAX,
+                tensorflow::errors::InvalidArgument(samples, " kept samples: more than 2^31 - 1;"
+                                                    " march fewer rays at a time"));
     // marching.march_pooled's factor: k, or k m with m = ceil(K / (k budget)) >= 1
     const int64_t k = ctx->input(11).scalar<int32_t>()();
     const int64_t budget = ctx->input(12).scalar<int32_t>()();
-    const int64_t factor =
-        budget > 0 ? k * std::max<int64_t>(1, (samples + k * budget - 1) / (k * budget)) : k;
+    const int64_t factor = std::min<int64_t>(
+        INT32_MAX,
+        budget > 0 ? k * std::max<int64_t>(1, (samples + k * budget - 1) / (k * budget)) : k);
 
     struct Buffer {
       std::vector<int32_t> ray, cand;

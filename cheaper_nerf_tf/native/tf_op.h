@@ -2,6 +2,11 @@
 #ifndef CHEAPER_NERF_TF_NATIVE_TF_OP_H_
 #define CHEAPER_NERF_TF_NATIVE_TF_OP_H_
 
+#include <cmath>
+#include <cstdint>
+#include <initializer_list>
+#include <string>
+
 #include "tensorflow/core/framework/op.h"
 #include "tensorflow/core/framework/op_kernel.h"
 #include "tensorflow/core/framework/shape_inference.h"
@@ -20,5 +25,27 @@ namespace shape_inference = tensorflow::shape_inference;
 inline int NumThreads(OpKernelContext* ctx) {
   return ctx->device()->tensorflow_cpu_worker_threads()->num_threads;
 }
+
+// An op is a trust boundary: every input is checked before its memory is read.
+// ExpectShape: OK when `t` has dims.size() dimensions and each dim equals the one given
+// (-1: any size); otherwise InvalidArgument naming the input and what was expected.
+inline absl::Status ExpectShape(const Tensor& t, const char* name,
+                                std::initializer_list<int64_t> dims) {
+  bool ok = t.dims() == static_cast<int>(dims.size());
+  std::string want = "[";
+  int a = 0;
+  for (int64_t d : dims) {
+    want += (a ? ", " : "") + (d < 0 ? std::string("*") : std::to_string(d));
+    if (ok && d >= 0 && t.dim_size(a) != d) ok = false;
+    ++a;
+  }
+  want += "]";
+  if (ok) return absl::OkStatus();
+  return tensorflow::errors::InvalidArgument(name, " must have shape ", want, ", got ",
+                                             t.shape().DebugString());
+}
+
+// A float is usable as a coordinate: finite (NaN and inf give no sample, never an index).
+inline bool Finite(float x) { return std::isfinite(x); }
 
 #endif  // CHEAPER_NERF_TF_NATIVE_TF_OP_H_

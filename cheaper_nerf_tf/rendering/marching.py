@@ -63,7 +63,8 @@ def march(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far: tf.Te
     parameter length dt_r = step / |d_r| (the last one ends at far_r; at most
     max_per_ray pieces, beyond which a ray's tail is dropped). A piece's point sits at
     its middle, or at a uniform random place inside it when seed is given (stratified
-    jitter, for training).
+    jitter, for training). A ray whose origin, direction, near or far is not finite gets
+    no samples.
 
     Args:
       origins, directions: [R, 3]; near, far: [R] (clipped to the grid's box).
@@ -80,7 +81,7 @@ def march(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far: tf.Te
                             seed=seed, kernel=kernel)[0]
     o, d = tf.cast(origins, tf.float32), tf.cast(directions, tf.float32)
     num_rays = tf.shape(o)[0]
-    dt, n = _candidates(d, near, far, step, max_per_ray)
+    dt, n = _candidates(o, d, near, far, step, max_per_ray)
     ray_ids = tf.repeat(tf.range(num_rays, dtype=tf.int32), n)  # [N] candidates
     first = tf.math.cumsum(n, exclusive=True)
     i = tf.range(tf.shape(ray_ids)[0], dtype=tf.int32) - tf.gather(first, ray_ids)
@@ -101,13 +102,17 @@ def march(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far: tf.Te
                   candidate=tf.gather(i, idx), num_rays=num_rays)
 
 
-def _candidates(d: tf.Tensor, near: tf.Tensor, far: tf.Tensor, step: float,
+def _candidates(o: tf.Tensor, d: tf.Tensor, near: tf.Tensor, far: tf.Tensor, step: float,
                 max_per_ray: int):
-    """Each ray's parameter step dt [R] and candidate count n [R] int32 (march())."""
+    """Each ray's parameter step dt [R] and candidate count n [R] int32 (march()): none
+    for a ray with a non-finite origin, direction or bound."""
+    finite = (tf.reduce_all(tf.math.is_finite(o), -1) & tf.reduce_all(tf.math.is_finite(d), -1)
+              & tf.math.is_finite(near) & tf.math.is_finite(far))
     dt = step / tf.maximum(tf.norm(d, axis=-1), 1e-12)
-    length = tf.maximum(far - near, 0.0)
-    n = tf.cast(tf.math.ceil(length / dt), tf.int32)
-    return dt, tf.minimum(tf.where(length > 0, tf.maximum(n, 1), 0), max_per_ray)
+    length = tf.where(finite, tf.maximum(far - near, 0.0), 0.0)
+    # bounded as a float first: a huge length's count may not fit in an int32
+    n = tf.cast(tf.minimum(tf.math.ceil(length / dt), float(max_per_ray)), tf.int32)
+    return dt, tf.where((length > 0) & (dt > 0), tf.maximum(n, 1), 0)
 
 
 def march_pooled(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far: tf.Tensor,
@@ -125,7 +130,7 @@ def march_pooled(origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor, far
     """
     if native.resolve(kernel) == "native":
         o, d = tf.cast(origins, tf.float32), tf.cast(directions, tf.float32)
-        dt, n = _candidates(d, near, far, step, max_per_ray)
+        dt, n = _candidates(o, d, near, far, step, max_per_ray)
         *fields, size, factor = native.march(o, d, near, far, dt, n, grid.occupied,
                                              grid.lower, grid.upper, grid.cell_size,
                                              grid.resolution, seed, k, budget)
