@@ -217,8 +217,7 @@ def update_memory(out_dir: str) -> None:
         run["peak_memory_mb"] = measure_memory(run["method"])
         log(f"{run['method']}: peak {run['peak_memory_mb']:.0f} MB")
     report["memory_command"] = commands.command("experiments.benchmark", sys.argv[1:])
-    with open(path, "w") as f:
-        json.dump(report, f, indent=2)
+    commands.write_json(path, report)
     (report_budget if "budget_seconds" in report else report_steps).write_markdown(
         out_dir, report)
 
@@ -349,8 +348,7 @@ def main(argv):
         print(f"interrupted{again}", file=sys.stderr)
         sys.exit(130)
     report["wall_seconds"] = time.perf_counter() - t0
-    with open(os.path.join(out_dir, "benchmark.json"), "w") as f:
-        json.dump(report, f, indent=2)
+    commands.write_json(os.path.join(out_dir, "benchmark.json"), report)
     names = [r["method"] for r in report["runs"]]
     report_steps.write_samples(out_dir, names, cmp["images"], cmp["target"])
     if s.budget:

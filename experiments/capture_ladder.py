@@ -285,8 +285,7 @@ def main(argv) -> None:
     if a.out:
         os.makedirs(a.out, exist_ok=True)
         cmd = commands.command("experiments.capture_ladder", argv)
-        with open(os.path.join(a.out, "capture.json"), "w") as f:
-            json.dump({"command": cmd, "rows": rows}, f, indent=2)
+        commands.write_json(os.path.join(a.out, "capture.json"), {"command": cmd, "rows": rows})
         with open(os.path.join(a.out, "capture.md"), "w") as f:
             f.write(f"# make poses on harder photo sets\n\nCommand:\n\n    {cmd}\n\n{md}\n")
 

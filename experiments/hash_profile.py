@@ -101,8 +101,8 @@ def main(argv):
     print("\n".join(lines))
     if FLAGS.out:
         os.makedirs(FLAGS.out, exist_ok=True)
-        with open(os.path.join(FLAGS.out, "hash_profile.json"), "w") as fh:
-            json.dump({"command": cmd, "rows": rows}, fh, indent=2)
+        commands.write_json(os.path.join(FLAGS.out, "hash_profile.json"),
+                            {"command": cmd, "rows": rows})
         with open(os.path.join(FLAGS.out, "hash_profile.md"), "w") as fh:
             fh.write("\n".join(lines) + "\n")
 

@@ -294,9 +294,8 @@ def main(argv):
     print("\n".join(lines))
     if FLAGS.out:
         os.makedirs(FLAGS.out, exist_ok=True)
-        with open(os.path.join(FLAGS.out, "roofline.json"), "w") as fh:
-            json.dump({"command": cmd, "cpu": model, "ceilings": c, "results": results},
-                      fh, indent=2)
+        commands.write_json(os.path.join(FLAGS.out, "roofline.json"),
+                            {"command": cmd, "cpu": model, "ceilings": c, "results": results})
         with open(os.path.join(FLAGS.out, "roofline.md"), "w") as fh:
             fh.write("\n".join(lines) + "\n")
 

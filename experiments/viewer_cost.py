@@ -15,7 +15,6 @@ Writes viewer.json and viewer.md into --out.
 
 from __future__ import annotations
 
-import json
 import os
 import threading
 import time
@@ -142,8 +141,7 @@ def main(argv):
               "latency": [latency(r, FLAGS.repeats) for r in FLAGS.runs]}
     if FLAGS.train_run:
         report["throughput"] = throughput(FLAGS.train_run, FLAGS.window)
-    with open(os.path.join(FLAGS.out, "viewer.json"), "w") as f:
-        json.dump(report, f, indent=2)
+    commands.write_json(os.path.join(FLAGS.out, "viewer.json"), report)
     lines = ["# Viewer cost", "", "Command:", "", f"    {report['command']}", ""]
     if report["latency"]:
         lines += ["| method | step | 100x100 frame s | 400x400 frame s |", "|---|---|---|---|"]

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -58,33 +59,53 @@ def test_benchmark_quick_writes_results_with_the_schema(tmp_path):
     assert "cheaper_occ against vanilla NeRF" in md
 
 
-def test_a_recorded_command_names_no_folder_of_the_machine_that_ran_it():
+def test_a_recorded_command_names_no_folder_of_the_machine_that_ran_it(monkeypatch):
     import tempfile
 
-    from experiments.bench.commands import command
+    from experiments.bench.commands import command, portable_path
 
+    # a temporary folder that holds no part of this checkout, wherever it was cloned
+    monkeypatch.setattr(tempfile, "tempdir", "/scratch-tmp")
     parent = os.path.dirname(ROOT)
     line = command("experiments.benchmark", [
         f"--run_root={ROOT}/runs/x", f"--data_dir={parent}/shared/data/lego",
-        f"--out={tempfile.gettempdir()}/probe", f"--runs={parent}/runs/a,{parent}/runs/b",
+        "--out=/scratch-tmp/probe", f"--runs={parent}/runs/a,{parent}/runs/b",
         "--methods=a,b", "--note=two words", "--lib=/usr/lib"])
     assert line == ("python -m experiments.benchmark --run_root=runs/x "
                     "--data_dir=../shared/data/lego --out=$TMPDIR/probe "
                     "--runs=../runs/a,../runs/b --methods=a,b '--note=two words' "
                     "--lib=/usr/lib")
+    # a clone inside the temporary folder: its own folders relative, the rest $TMPDIR
+    clone = "/scratch-tmp/ci/main"
+    assert portable_path(f"{clone}/runs/x", clone) == "runs/x"
+    assert portable_path("/scratch-tmp/ci/shared/data", clone) == "../shared/data"
+    assert portable_path("/scratch-tmp/other/x", clone) == "$TMPDIR/other/x"
 
 
 def test_no_committed_result_names_a_folder_of_the_machine_that_ran_it():
+    """Every string of every results JSON file (commands, run and data folders, notes):
+    no absolute path of a checkout, a home or a temporary folder."""
+    machine = re.compile(r"(^|[\s=,:'\"(])/(work|root|home|tmp|Users|mnt|scratch)/")
     results = os.path.join(ROOT, "experiments", "results")
-    found = []
-    for folder in sorted(os.listdir(results)):
-        for name in (os.listdir(os.path.join(results, folder))
-                     if os.path.isdir(os.path.join(results, folder)) else []):
+    found, strings = [], 0
+
+    def walk(value, where):
+        nonlocal strings
+        if isinstance(value, dict):
+            for k, v in value.items():
+                walk(v, f"{where}.{k}")
+        elif isinstance(value, list):
+            for i, v in enumerate(value):
+                walk(v, f"{where}[{i}]")
+        elif isinstance(value, str):
+            strings += 1
+            if machine.search(value):
+                found.append(f"{where}: {value[:120]}")
+
+    for folder, _, names in os.walk(results):
+        for name in names:
             if name.endswith(".json"):
-                with open(os.path.join(results, folder, name)) as f:
-                    report = json.load(f)
-                for key in ("command", "memory_command"):
-                    if any(arg.split("=", 1)[-1].startswith(("/work", "/root", "/home", "/tmp"))
-                           or ",/" in arg for arg in str(report.get(key, "")).split()):
-                        found.append(f"{folder}/{name}: {key}")
-    assert not found, found
+                with open(os.path.join(folder, name)) as f:
+                    walk(json.load(f), os.path.relpath(os.path.join(folder, name), results))
+    assert strings > 1000  # the walk reached the files' strings
+    assert not found, found[:20]
