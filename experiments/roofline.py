@@ -32,9 +32,11 @@ from absl import app, flags  # noqa: E402
 
 from experiments.bench import commands  # noqa: E402
 
+flags.DEFINE_string("scene", "lego", "The scene's flagfile (experiments/configs/<scene>.flags).")
 flags.DEFINE_string("data_dir", os.path.join(os.path.dirname(__file__), "..", "..", "shared",
                                              "data", "nerf_synthetic", "lego_100"),
-                    "A Blender-layout scene.")
+                    "The scene's folder ('': the scene's default; the embedded scene is "
+                    "generated there).")
 flags.DEFINE_integer("warm", 300, "Steps trained before timing (past the grid's warm-up).")
 flags.DEFINE_integer("repeats", 30, "Timed calls per part (median).")
 flags.DEFINE_integer("batch_size", 1024, "Rays per step.")
@@ -88,8 +90,9 @@ def trained(kernel: str, root: str):
     from cheaper_nerf_tf.cli.flags import config_from_flagfile
     from cheaper_nerf_tf.training.trainer import Trainer
 
-    cfg = config_from_flagfile("experiments/configs/lego.flags", [
-        "--method=cheaper_hash", f"--data_dir={FLAGS.data_dir}",
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cfg = config_from_flagfile(os.path.join(here, "experiments", "configs", f"{FLAGS.scene}.flags"), [
+        "--method=cheaper_hash", *([f"--data_dir={FLAGS.data_dir}"] if FLAGS.data_dir else []),
         f"--batch_size={FLAGS.batch_size}", f"--run_dir={os.path.join(root, kernel)}",
         "--image_every=0", "--ckpt_every=0", f"--precision={FLAGS.precision}",
         "--log_every=100000", f"--kernels={kernel}", f"--max_steps={10 ** 8}",
@@ -205,7 +208,7 @@ def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
                                     "points": sched.fraction * 2 * grid.num_cells}
 
     step_fn = trainer._train_step
-    out["train_step"] = {"seconds": median_time(lambda: step_fn(batch)["loss"].numpy(),
+    out["train_step"] = {"seconds": median_time(lambda: step_fn(batch).loss.numpy(),
                                                 repeats)}
     return out
 

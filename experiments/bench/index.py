@@ -37,6 +37,12 @@ SUPERSEDED = {
     "lego-hierarchical-500": "lego-hierarchical (the same study, to 1000 steps, with its "
                              "25-view finals)",
 }
+# folders kept in the tree that a later folder extends (the same runs, resumed further)
+EXTENDED = {
+    "lego-hierarchical-budget-45m": "lego-hierarchical-budget-47m (the same runs resumed "
+                                    "and extended to 47 minutes, so that the pooled run "
+                                    "passes 5000 steps)",
+}
 
 
 def added_in(folder: str) -> str:
@@ -101,7 +107,8 @@ def rows() -> List[str]:
             report = json.load(f)
         vanilla = next((r for r in report["runs"] if r["method"] == "vanilla"), None)
         speed = "-" if vanilla is None else f"{vanilla['seconds_per_step']:.3f}"
-        note = f" **Superseded**: see {SUPERSEDED[name]}." if name in SUPERSEDED else ""
+        successor = SUPERSEDED.get(name) or EXTENDED.get(name)
+        note = f" **Superseded**: see {successor}." if successor else ""
         out.append(f"| [{name}]({name}/benchmark.md) | {added_in(os.path.join(RESULTS, name))} "
                    f"| `{report['command']}` | {speed} | {headline(report)}.{note} |")
     return out
