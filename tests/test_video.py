@@ -1,5 +1,4 @@
 """make render (cli/video.py): a trained run's camera path as PNG frames and mp4 videos."""
-import os
 import subprocess
 import sys
 
