@@ -146,20 +146,20 @@ class RenderConfig:
                             "its occupancy grid covers the box).", choices=RAY_CLIPS)
     aabb: Tuple[float, ...] = setting((), "Scene box xmin,ymin,zmin,xmax,ymax,zmax (default: "
                                       "the scene's own).")
-    occ_resolution: int = setting(64, "cheaper_occ: grid cells per axis.", range="[1, 512]",
+    occ_resolution: int = setting(64, "Grid methods: grid cells per axis.", range="[1, 512]",
                                   shapes="grid")
-    occ_threshold: float = setting(0.01, "cheaper_occ: opacity (sigma * step) at or below "
+    occ_threshold: float = setting(0.01, "Grid methods: opacity (sigma * step) at or below "
                                    "which a cell is empty.", range="[0, 1e6]")
-    occ_decay: float = setting(0.95, "cheaper_occ: per-visit decay of a cell's estimate.",
+    occ_decay: float = setting(0.95, "Grid methods: per-visit decay of a cell's estimate.",
                                range="(0, 1]")
     occ_warmup: Optional[int] = setting(None, "Grid methods: steps before the first refresh "
                                         "(nothing is pruned before it; default: the "
                                         "method's: 200 for cheaper_occ, 64 for cheaper_hash, "
                                         "whose field learns the coarse shape sooner; "
                                         "docs/hash-field.md).", range="[0, inf)")
-    occ_update_every: int = setting(16, "cheaper_occ: steps between grid refreshes.",
+    occ_update_every: int = setting(16, "Grid methods: steps between grid refreshes.",
                                     range="[1, inf)")
-    occ_update_fraction: float = setting(0.0625, "cheaper_occ: random cells per refresh, as a "
+    occ_update_fraction: float = setting(0.0625, "Grid methods: random cells per refresh, as a "
                                          "fraction of all (and as many occupied ones).",
                                          range="(0, 1]")
     render_step: Optional[float] = setting(None, "Grid methods: world units between "
@@ -169,12 +169,12 @@ class RenderConfig:
                                            "method's: 0 for cheaper_occ, -1 for cheaper_hash, "
                                            "measured better there; docs/hash-field.md).",
                                            range="[-1, 1000]")
-    points_per_ray: int = setting(-1, "cheaper_occ: bound on MLP points per ray in a training "
+    points_per_ray: int = setting(-1, "Grid methods: bound on MLP points per ray in a training "
                                   "batch, kept by pooling more than --pool_factor: marching, "
                                   "at every step; with --n_samples, until the grid's first "
                                   "refresh (-1: 16 when marching, none with --n_samples; "
                                   "0: none).", range="[-1, 100000]")
-    early_stop: float = setting(1e-4, "cheaper_occ: stop rays whose transmittance is below "
+    early_stop: float = setting(1e-4, "Grid methods: stop rays whose transmittance is below "
                                 "this (0: off).", range="[0, 1)")
     kernels: str = setting("auto", "The CPU's hot loops, the hash encoding and the grid "
                            "marcher: native (C++ ops, built by make install), tf "
