@@ -62,7 +62,7 @@ def test_benchmark_quick_writes_results_with_the_schema(tmp_path):
 def test_a_recorded_command_names_no_folder_of_the_machine_that_ran_it(monkeypatch):
     import tempfile
 
-    from experiments.bench.commands import command, portable_path
+    from experiments.bench.commands import command, portable_arg, portable_path
 
     # a temporary folder that holds no part of this checkout, wherever it was cloned
     monkeypatch.setattr(tempfile, "tempdir", "/scratch-tmp")
@@ -80,6 +80,10 @@ def test_a_recorded_command_names_no_folder_of_the_machine_that_ran_it(monkeypat
     assert portable_path(f"{clone}/runs/x", clone) == "runs/x"
     assert portable_path("/scratch-tmp/ci/shared/data", clone) == "../shared/data"
     assert portable_path("/scratch-tmp/other/x", clone) == "$TMPDIR/other/x"
+    # a checkout whose path holds a space
+    spaced = "/scratch-tmp/with space/main"
+    assert portable_path(f"{spaced}/runs/x", spaced) == "runs/x"
+    assert portable_arg(f"--data_dir={spaced}/../shared/d", spaced) == "--data_dir=../shared/d"
 
 
 def test_no_committed_result_names_a_folder_of_the_machine_that_ran_it():

@@ -15,7 +15,7 @@ import tempfile
 from typing import Any, Sequence
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-_ABSOLUTE = re.compile(r"^(--?[\w-]+=)(\S*/\S*)$")
+_ABSOLUTE = re.compile(r"^(--?[\w-]+=)(.*/.*)$")  # a path may hold spaces
 _PLAIN = re.compile(r"^[\w@%+=:,./$-]+$")  # needs no quotes
 
 
