@@ -23,6 +23,8 @@ STAMP := $(VENV)/.installed-$(TF_EXTRA)
 NATIVE_STAMP := $(VENV)/.native-built
 NATIVE_SRC := $(wildcard cheaper_nerf_tf/native/*.cc cheaper_nerf_tf/native/*.h)
 RUN_ARGS = --flagfile=$(FLAGFILE) --method=$(METHOD) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(ARGS)
+# make train BUDGET=15m: that much training time (resumable), the schedule over it
+TRAIN_ARGS = $(RUN_ARGS) $(if $(BUDGET),--budget=$(BUDGET))
 # without SCENE on the command line the benchmark picks lego_100 when ../shared has it
 BENCH_ARGS = $(if $(filter command line environment,$(origin SCENE)),--scene=$(SCENE)) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(if $(STEPS),--steps=$(STEPS)) $(if $(BUDGET),--budget=$(BUDGET)) $(if $(CONVERGE),--converge) $(if $(HIERARCHICAL),--hierarchical) $(if $(RUN_ROOT),--run_root=$(RUN_ROOT)) $(ARGS)
 
@@ -31,7 +33,7 @@ POSES_ARGS = --images=$(IMAGES) $(if $(OUT),--out=$(OUT)) $(if $(FACTOR),--facto
 .PHONY: help install train eval render view mesh poses benchmark benchmark-quick benchmark-hierarchical-gpu tensorboard test test-heavy test-sanitize lint clean check-scene
 
 help:  ## list the targets
-	@echo "make train [SCENE=embedded|lego|drums|fern|...] [METHOD=vanilla|cheaper|cheaper_occ|cheaper_hash] [DATA_DIR=...] [ARGS='--max_steps=2000']"
+	@echo "make train [SCENE=embedded|lego|drums|fern|...] [METHOD=vanilla|cheaper|cheaper_occ|cheaper_hash] [DATA_DIR=...] [BUDGET=15m] [ARGS='--max_steps=2000']"
 	@echo "make eval | make render | make mesh   (same variables: the run's latest checkpoint)"
 	@echo "make view [PORT=8080] [HOST=0.0.0.0]   the run in the browser (train with ARGS=--viewer to watch it live)"
 	@echo "make poses IMAGES=photos/ [OUT=data/nerf_llff_data/<name>]   your photos -> an LLFF scene"
@@ -63,7 +65,7 @@ check-scene:
 	@test -f $(FLAGFILE) || { echo "error: unknown SCENE=$(SCENE): there is no $(FLAGFILE); use one of: $(SCENES)" >&2; exit 2; }
 
 train: install check-scene  ## train SCENE with METHOD (resumes from the last checkpoint)
-	$(PY) -m cheaper_nerf_tf.cli.train $(RUN_ARGS)
+	$(PY) -m cheaper_nerf_tf.cli.train $(TRAIN_ARGS)
 
 eval: install check-scene  ## score the test split with the latest checkpoint -> metrics.json
 	$(PY) -m cheaper_nerf_tf.cli.evaluate $(RUN_ARGS)

@@ -234,6 +234,13 @@ class TrainConfig:
     lrate_decay_steps: int = setting(0, "lr = lrate * 0.1 ** (step / this) (0: 2.5 x "
                                      "max_steps, NeRF's blender ratio, so that a longer run "
                                      "decays over its own length).", range="[0, 1e12]")
+    max_seconds: float = setting(0.0, "A time budget: train until this much training time "
+                                 "(data and train steps, summed over resumes) has passed, "
+                                 "then checkpoint (0: none; make train BUDGET=15m gives "
+                                 "--budget=15m, which sets this and lifts --max_steps). The "
+                                 "learning rate then decays by the elapsed fraction f of the "
+                                 "budget, lr = lrate * 0.1 ** (f / 2.5): at the end 0.4x, as "
+                                 "the step decay ends over --max_steps.", range="[0, 1e9]")
     precrop_iters: int = setting(0, "Steps trained on centre crops.", range="[0, inf)")
     precrop_frac: float = setting(0.5, "Centre-crop fraction.", range="(0, 1]")
     log_every: int = setting(50, "Steps between progress lines and summaries.",
@@ -318,6 +325,11 @@ class Config:
         if r.render_step is not None and r.render_step < 0 and r.render_step != -1:
             raise ConfigError(f"--render_step={r.render_step} must be a step in world units "
                               "(> 0), 0 (n_samples per ray) or -1 (the box diagonal / 1024)")
+        if self.train.max_seconds > 0 and self.train.lrate_decay_steps > 0:
+            raise ConfigError(f"--lrate_decay_steps={self.train.lrate_decay_steps} counts "
+                              f"steps, but --max_seconds={self.train.max_seconds:g} decays the "
+                              "learning rate by the elapsed fraction of the budget: leave "
+                              "--lrate_decay_steps at 0")
         if 0 < m.hash_max_res < m.hash_min_res:
             raise ConfigError(f"--hash_max_res={m.hash_max_res} is below --hash_min_res="
                               f"{m.hash_min_res}: the finest level must be at least as fine")

@@ -8,6 +8,22 @@ import time
 from typing import Callable
 
 
+def parse_budget(text: str, flag: str = "--budget") -> float:
+    """'15m', '900s', '900', '1.5h' -> seconds (> 0); UserError naming flag otherwise."""
+    from cheaper_nerf_tf.errors import UserError
+
+    t = text.strip().lower()
+    scale = {"s": 1.0, "m": 60.0, "h": 3600.0}.get(t[-1:], None)
+    try:
+        value = float(t[:-1] if scale else t) * (scale or 1.0)
+    except ValueError:
+        value = float("nan")
+    if not math.isfinite(value) or value <= 0:
+        raise UserError(f"{flag}={text!r} is not a time: give seconds, minutes or hours, "
+                        f"e.g. {flag}=15m, {flag}=900s or {flag}=1.5h")
+    return value
+
+
 def fmt_seconds(s: float) -> str:
     """12m05s, 1h02m, or ? for an unknown time."""
     if not math.isfinite(s):

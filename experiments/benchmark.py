@@ -63,6 +63,10 @@ flags.DEFINE_integer("eval_every", 250, "Steps between evaluations (steps mode).
 flags.DEFINE_string("budget", "", "Budget mode: training time per method, e.g. 15m, 900s.")
 flags.DEFINE_float("budget_seconds", 0.0, "Budget mode: training seconds per method.")
 flags.DEFINE_integer("budget_evals", 10, "Budget mode: log-spaced evaluations per method.")
+flags.DEFINE_enum("schedule", "constant", ["constant", "budget"], "Budget mode: the "
+                  "learning rate, constant (a larger --budget later extends the runs) or "
+                  "budget: make train BUDGET=...'s decay by the elapsed fraction of the "
+                  "budget, so that a run's figure is the one make train gives.")
 flags.DEFINE_float("converge_db", 0.1, "Budget mode: a run stops once its test PSNR rose less "
                    "than this over the last quarter of its training time (0: never).")
 flags.DEFINE_list("psnr_levels", ["18", "20", "22", "24", "26", "28", "30", "32"],
@@ -133,6 +137,9 @@ def settings() -> Settings:
                else FLAGS.budget_seconds)
     if FLAGS.converge and not seconds:
         seconds = budget_mode.parse_budget(CONVERGE_BUDGET)
+    if FLAGS.schedule == "budget" and (not seconds or FLAGS.converge):
+        raise_user("--schedule=budget decays over a fixed budget: give --budget, without "
+                   "--converge (whose budget may grow)")
     if seconds < 0 or not np.isfinite(seconds):
         raise_user(f"--budget_seconds={seconds} must be a positive number of seconds")
     return Settings(scene=scene, data_dir=data_dir, steps=FLAGS.steps,
@@ -141,6 +148,7 @@ def settings() -> Settings:
                     extra=tuple(FLAGS.extra), budget_seconds=seconds,
                     variants=hierarchical_runs() + tuple(
                         parse_variant(v) for v in FLAGS.variant),
+                    schedule=FLAGS.schedule,
                     eval_ratio=CONVERGE_RATIO if FLAGS.converge else 0.0,
                     eval_stride=FLAGS.eval_stride or (8 if FLAGS.converge else 0),
                     final_stride=0 if FLAGS.converge or FLAGS.quick else FLAGS.final_stride,

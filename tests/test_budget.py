@@ -244,3 +244,17 @@ def test_variants_are_further_runs_with_their_own_flags():
         with pytest.raises(UserError, match="--variant="):
             parse_variant(bad)
 
+
+
+def test_the_budget_schedule_is_make_trains_and_its_budget_cannot_grow():
+    from experiments.bench.configs import Settings, run_overrides
+
+    s = Settings(scene="embedded", data_dir="", budget_seconds=90.0, schedule="budget")
+    assert "--max_seconds=90.0" in run_overrides(s, "/tmp/x", "cheaper_hash")
+    constant = Settings(scene="embedded", data_dir="", budget_seconds=90.0)
+    assert not any(f.startswith("--max_seconds") for f in run_overrides(constant, "/tmp/x",
+                                                                         "cheaper_hash"))
+    old = {"scene": "lego", "budget_seconds": 60.0, "eval_times": [7.5, 60.0],
+           "schedule": "budget"}
+    grown = {**old, "budget_seconds": 90.0, "eval_times": [7.5, 90.0]}
+    assert bookkeeping.extended_schedule(old, grown) is None

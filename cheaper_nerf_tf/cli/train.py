@@ -1,20 +1,38 @@
 """Train NeRF or Cheaper-NeRF: flags -> RunSetup (the resolved config) -> Trainer.train().
 
     python -m cheaper_nerf_tf.cli.train --flagfile=experiments/configs/lego.flags --method=cheaper
+    python -m cheaper_nerf_tf.cli.train --flagfile=experiments/configs/fern.flags --budget=15m
 """
 
 import time
 
+from absl import flags
+
 from cheaper_nerf_tf import cli
 from cheaper_nerf_tf.cli.flags import define_flags, setup_from_flags
-from cheaper_nerf_tf.progress import fmt_seconds
+from cheaper_nerf_tf.progress import fmt_seconds, parse_budget
 
 define_flags()
+flags.DEFINE_string("budget", "", "Train for this much training time, e.g. 15m, 900s, 1.5h "
+                    "(make train BUDGET=15m): sets --max_seconds and lifts --max_steps; the "
+                    "same command resumes with what is left.")
+FLAGS = flags.FLAGS
+# --max_steps under --budget: the time ends the run
+BUDGET_MAX_STEPS = 10 ** 9
+
+
+def apply_budget(values=FLAGS) -> None:
+    """--budget=15m as --max_seconds=900 --max_steps=BUDGET_MAX_STEPS (a UserError for a
+    text that is not a time)."""
+    if values.budget:
+        values.max_seconds = parse_budget(values.budget)
+        values.max_steps = BUDGET_MAX_STEPS
 
 
 def main(argv):
     from cheaper_nerf_tf.training.trainer import Trainer
 
+    apply_budget()
     trainer = Trainer(setup_from_flags(cli.log), log=cli.log)
     t = trainer.cfg.train
     viewer = None
@@ -33,6 +51,9 @@ def main(argv):
     if stats.get("steps_run"):
         cli.log(f"trained {stats['steps_run']} steps in {stats['seconds']:.0f} s; "
                 f"checkpoints and TensorBoard logs in {trainer.run_dir}")
+    if t.max_seconds > 0:
+        cli.log(f"time budget: {trainer.elapsed:.0f} s of {t.max_seconds:.0f} s of training "
+                f"used, at step {trainer.step_value}")
     if not trainer.is_chief:  # evaluation, like checkpoints and logs, is the chief's
         return
     final_views(trainer, stats)

@@ -9,8 +9,41 @@ from cheaper_nerf_tf.config import Config
 
 
 def lr_schedule(lrate: float, cfg: Config) -> keras.optimizers.schedules.LearningRateSchedule:
-    """The reference's decay: lr = lrate * 0.1 ** (step / --lrate_decay_steps)."""
+    """The reference's decay: lr = lrate * 0.1 ** (step / --lrate_decay_steps); with a
+    time budget (--max_seconds), BudgetDecay."""
+    if cfg.train.max_seconds > 0:
+        return BudgetDecay(lrate)
     return keras.optimizers.schedules.ExponentialDecay(lrate, cfg.train.decay_steps, 0.1)
+
+
+class BudgetDecay(keras.optimizers.schedules.LearningRateSchedule):
+    """lr = lrate * 0.1 ** (f / 2.5) for the elapsed fraction f in [0, 1] of a run's time
+    budget: NeRF's decay over --max_steps (0.4x at the end) with time for steps, so that a
+    budget run's schedule does not depend on the machine's pace. The training loop sets
+    f (`fraction`, a variable read inside the compiled step) before each step; it is not
+    part of a checkpoint (the elapsed time is: training/trainer.py)."""
+
+    RATIO = 1 / 2.5  # decades of decay over the budget, as over max_steps by default
+
+    def __init__(self, initial_learning_rate: float):
+        self.initial_learning_rate = float(initial_learning_rate)
+        self.fraction = tf.Variable(0.0, trainable=False, dtype=tf.float32,
+                                    name="budget_fraction")
+
+    def __call__(self, step):
+        f = tf.clip_by_value(self.fraction, 0.0, 1.0)
+        return self.initial_learning_rate * tf.pow(0.1, f * self.RATIO)
+
+    def get_config(self):
+        return {"initial_learning_rate": self.initial_learning_rate}
+
+
+def budget_schedule(optimizer: keras.optimizers.Optimizer):
+    """The BudgetDecay an optimizer (or the one a LossScaleOptimizer wraps) runs on, or
+    None."""
+    inner = getattr(optimizer, "inner_optimizer", optimizer)
+    schedule = getattr(inner, "_learning_rate", None)
+    return schedule if isinstance(schedule, BudgetDecay) else None
 
 
 def loss_scaled(cfg: Config, opt: keras.optimizers.Optimizer) -> keras.optimizers.Optimizer:

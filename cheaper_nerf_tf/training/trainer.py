@@ -4,10 +4,17 @@ It adds the optimizer, the run folder's one-writer lock (runlock.py) and the loo
 compiled step (train_step.py) and, around it, the hooks (hooks.py) for the grid refresh,
 the warm-up's precision switch, progress and summaries, the stage health, held-out
 images and checkpoints. The training rays come from data/batching.py.
+
+A run's training time so far (`elapsed`: data and train steps, over every resume) is
+recorded beside its checkpoints (checkpoints/elapsed.json, step -> seconds) rather than
+in them, so that checkpoints of older runs restore unchanged; a time budget
+(--max_seconds) is spent against it and the budget's learning-rate decay reads it.
 """
 
 from __future__ import annotations
 
+import json
+import os
 import time
 from typing import Callable, Dict, List, Optional, Tuple, Union
 
@@ -15,6 +22,7 @@ import tensorflow as tf
 
 from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.data import Scene, batching
+from cheaper_nerf_tf.methods import optimizers
 from cheaper_nerf_tf.training import checkpoints, devices, hooks, rundir, summaries, train_step
 from cheaper_nerf_tf.training.run import Logger, Run
 from cheaper_nerf_tf.training.runlock import RunLock
@@ -31,6 +39,8 @@ class Trainer(Run):
             self.optimizer = self.method.make_optimizer(self.cfg, self.trainable_variables)
             self.optimizer.build(self.trainable_variables)
         self.checkpoints = self._checkpoint_store()  # now with the optimizer's state
+        self.budget_lr = optimizers.budget_schedule(self.optimizer)
+        self.elapsed = 0.0  # training seconds of the run so far (the module docstring)
         self.lock = RunLock(self.run_dir, log)
         self._train_step = None
         self._step_warm = False  # _train_step was made for the warm-up's policy
@@ -59,13 +69,52 @@ class Trainer(Run):
         step = super().restore()
         if step and self.estimator is not None:
             self.estimator.forget()
+        self.elapsed = self._recorded_elapsed(step)
         return step
 
     def save(self) -> Optional[str]:
         if not all(bool(tf.reduce_all(tf.math.is_finite(v))) for v in self.trainable_variables):
             self.log("not saving a checkpoint: the weights hold NaN/Inf")
             return None
-        return self.checkpoints.save(self.step_value)
+        step = self.step_value
+        self._record_elapsed(step)  # first: a checkpoint never lacks its time
+        return self.checkpoints.save(step)
+
+    @property
+    def _elapsed_path(self) -> str:
+        return os.path.join(self.checkpoints.directory, "elapsed.json")
+
+    def _read_elapsed(self) -> Dict[str, float]:
+        try:
+            with open(self._elapsed_path) as f:
+                return {str(k): float(v) for k, v in json.load(f).items()}
+        except (OSError, ValueError, AttributeError):
+            return {}
+
+    def _record_elapsed(self, step: int) -> None:
+        """elapsed for step, beside the checkpoint about to be written (atomic); entries of
+        checkpoints no longer kept are dropped."""
+        kept = {str(checkpoints.step_of(p)) for p in self.checkpoints.recorded()}
+        record = {k: v for k, v in self._read_elapsed().items() if k in kept}
+        record[str(step)] = self.elapsed
+        os.makedirs(self.checkpoints.directory, exist_ok=True)
+        tmp = self._elapsed_path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(record, f, indent=1, sort_keys=True)
+        os.replace(tmp, self._elapsed_path)
+
+    def _recorded_elapsed(self, step: int) -> float:
+        """The training seconds recorded for step (0 for a fresh run); a run saved before
+        the record existed counts from the restore, and says so where it has a budget."""
+        if not step:
+            return 0.0
+        record = self._read_elapsed()
+        if str(step) in record:
+            return record[str(step)]
+        if self.cfg.train.max_seconds > 0:
+            self.log(f"no training time is recorded for step {step} (a run saved before "
+                     "checkpoints/elapsed.json): its time budget counts from now")
+        return 0.0
 
     def write_config(self) -> None:
         """The resolved config (plus device and scene) as <run_dir>/config.json."""
@@ -133,16 +182,28 @@ class Trainer(Run):
             self.start_fresh()
         self._fresh_done = True
         start = self.restore() if self.step_value == 0 else self.step_value
+        budget = t.max_seconds
+        if budget > 0 and budget - self.elapsed <= 0:
+            self.log(f"the time budget of {budget:.0f} s is spent ({self.elapsed:.0f} s of "
+                     f"training by step {start}): nothing to train (a larger --budget or "
+                     "--max_seconds trains on)")
+            return {"steps_run": 0, "seconds": 0.0, "train_seconds": 0.0}
         t_grid = time.perf_counter()
         if self.estimator is not None:
             # a run stopped between its step and that step's refresh: the refresh counts as
             # training time
             self.estimator.catch_up(start)
         train_seconds = time.perf_counter() - t_grid
+        self.elapsed += train_seconds
         self.write_config()
         if start >= end:
             self.log(f"already at step {start} >= {end}: nothing to train")
             return {"steps_run": 0, "seconds": 0.0, "train_seconds": 0.0}
+        if budget > 0:
+            left = budget - self.elapsed + train_seconds
+            max_seconds = left if max_seconds is None else min(max_seconds, left)
+            self.log(f"time budget {budget:.0f} s of training: {self.elapsed:.0f} s used, "
+                     f"{budget - self.elapsed:.0f} s left (then a checkpoint)")
         if not self._announced:
             self._announced = True
             self.log(f"{self.scene.summary()}; method {self.cfg.render.method}; "
@@ -172,12 +233,15 @@ class Trainer(Run):
                     batch = next(batches)
                 except StopIteration:
                     break
+                if self.budget_lr is not None:  # the decay follows the budget's time
+                    self.budget_lr.fraction.assign(self.elapsed / budget)
                 stats = self._train_step(batch).to_floats()
                 info = hooks.StepInfo(self.step_value, stats, end, finite=stats.finite >= 1)
                 for h in in_step:  # part of the step's cost
                     h.after_step(info)
                 dt = time.perf_counter() - t0
                 train_seconds += dt
+                self.elapsed += dt
                 self.step_times.append(dt)
                 progress.count()
                 if not info.finite:

@@ -81,9 +81,12 @@ def extended_schedule(old: Dict, new: Dict) -> Optional[Dict]:
     """The settings of a fixed-schedule benchmark whose budget grew, or None if new is
     not that: every setting but the budget and its evaluation times equal, a larger budget.
     The old evaluation times are kept and the new budget is appended; the training does
-    not depend on the budget (a budget run's learning rate does not follow it), so the
-    longer runs are the ones a fresh start would train, evaluated at other times."""
+    not depend on the budget (a budget run's constant learning rate does not follow it),
+    so the longer runs are the ones a fresh start would train, evaluated at other times.
+    With --schedule=budget the decay follows the budget, so it cannot grow (None)."""
     same = {k: v for k, v in old.items() if k not in ("budget_seconds", "eval_times")}
+    if old.get("schedule") == "budget":  # its decay ran over the old budget
+        return None
     if ("eval_times" not in old or "eval_times" not in new or same != {
             k: v for k, v in new.items() if k not in ("budget_seconds", "eval_times")}
             or new["budget_seconds"] <= old["budget_seconds"]):

@@ -20,23 +20,15 @@ from typing import Callable, Dict, List, Optional
 
 import numpy as np
 
-from cheaper_nerf_tf.errors import UserError
+from cheaper_nerf_tf.progress import parse_budget as _parse_budget
 from experiments.bench.bookkeeping import Progress, reconcile
 from experiments.bench.configs import Settings, eval_positions, make_config, run_summary
 
 
 def parse_budget(text: str) -> float:
-    """'15m', '900s', '900', '1.5h' -> seconds (> 0)."""
-    t = text.strip().lower()
-    scale = {"s": 1.0, "m": 60.0, "h": 3600.0}.get(t[-1:], None)
-    try:
-        value = float(t[:-1] if scale else t) * (scale or 1.0)
-    except ValueError:
-        value = float("nan")
-    if not np.isfinite(value) or value <= 0:
-        raise UserError(f"--budget={text!r} is not a time: give seconds or minutes, e.g. "
-                        "--budget=15m, --budget=900s or --budget_seconds=900")
-    return value
+    """'15m', '900s', '900', '1.5h' -> seconds (> 0) (progress.parse_budget, which make
+    train's --budget reads too)."""
+    return _parse_budget(text)
 
 
 def eval_times(budget: float, n: int) -> List[float]:
@@ -133,6 +125,8 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
         settings.update(budget_seconds=s.budget_seconds, eval_times=times)
         if s.eval_stride:
             settings["eval_stride"] = s.eval_stride
+    if s.schedule != "constant":  # absent for the constant rate: older run roots resume
+        settings["schedule"] = s.schedule
     if s.final_stride:
         settings["final_stride"] = s.final_stride
     if s.score_at:

@@ -77,6 +77,9 @@ class Settings:
     score_at: Tuple[float, ...] = ()
     # label -> (a method of METHODS, its own --flag=value overrides): --variant
     variants: Tuple[Tuple[str, str, Tuple[str, ...]], ...] = ()
+    # (budget mode) the learning rate: "constant" (the studies so far: a budget can grow),
+    # or "budget", make train's --max_seconds decay over the budget (BudgetDecay)
+    schedule: str = "constant"
 
     def base_method(self, name: str) -> str:
         return next((base for label, base, _ in self.variants if label == name), name)
@@ -120,6 +123,8 @@ def run_overrides(s: Settings, run_root: str, method: str) -> List[str]:
             f"--max_steps={steps}", f"--run_dir={os.path.join(run_root, method)}",
             f"--seed={s.seed}", "--image_every=0", "--ckpt_every=0",
             f"--log_every={log_every}", f"--precision={s.precision}"]
+    if s.budget and s.schedule == "budget":  # make train BUDGET=...'s schedule
+        base.append(f"--max_seconds={s.budget_seconds}")
     if s.data_dir:
         base.append(f"--data_dir={s.data_dir}")
     if s.scene == "embedded":
