@@ -241,6 +241,11 @@ class TrainConfig:
                                  "learning rate then decays by the elapsed fraction f of the "
                                  "budget, lr = lrate * 0.1 ** (f / 2.5): at the end 0.4x, as "
                                  "the step decay ends over --max_steps.", range="[0, 1e9]")
+    distortion: float = setting(0.0, "Weight of mip-NeRF 360's distortion loss on the "
+                                "final pass's weights, added to the photometric loss "
+                                "(rendering/regularizers.py; in the rays' own parameter, "
+                                "so NDC and Blender scenes want different weights; 0: off).",
+                                range="[0, 1e6]")
     precrop_iters: int = setting(0, "Steps trained on centre crops.", range="[0, inf)")
     precrop_frac: float = setting(0.5, "Centre-crop fraction.", range="(0, 1]")
     log_every: int = setting(50, "Steps between progress lines and summaries.",

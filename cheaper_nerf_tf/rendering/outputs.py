@@ -25,6 +25,8 @@ class StageOutput(NamedTuple):
     samples []: samples before pooling (the grid's march: those in occupied cells).
     weights, z_vals [R, S/k]: the pooled samples' weights and depths, which the fine
       pass samples from; None for the grid's packed samples (no fine pass follows).
+    distortion [R]: each ray's distortion loss (rendering/regularizers.py), where the
+      pass was asked for it (--distortion > 0, the final pass in training); else None.
     """
 
     rgb: tf.Tensor
@@ -38,6 +40,7 @@ class StageOutput(NamedTuple):
     samples: tf.Tensor
     weights: Optional[tf.Tensor] = None
     z_vals: Optional[tf.Tensor] = None
+    distortion: Optional[tf.Tensor] = None
 
 
 class RayOutputs(NamedTuple):

@@ -16,7 +16,7 @@ import tensorflow as tf
 
 from cheaper_nerf_tf.config import RenderConfig
 from cheaper_nerf_tf.fields.base import Field
-from cheaper_nerf_tf.rendering import compositing, marching, sampling
+from cheaper_nerf_tf.rendering import compositing, marching, regularizers, sampling
 from cheaper_nerf_tf.rendering.estimators import OccupancyEstimator, query_in_segments
 from cheaper_nerf_tf.rendering.outputs import RayOutputs, StageOutput
 from cheaper_nerf_tf.rendering.rays import clip_to_box
@@ -34,7 +34,8 @@ def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions
                  use_mask: bool, mask_threshold: float = 0.0, noise_std: float = 0.0,
                  noise_seed: Optional[tf.Tensor] = None,
                  estimator: Optional[OccupancyEstimator] = None, early_stop: float = 0.0,
-                 march_segments: int = 1, points_per_ray: int = 0) -> StageOutput:
+                 march_segments: int = 1, points_per_ray: int = 0,
+                 distortion: bool = False) -> StageOutput:
     """Render rays [R] at samples z_vals [R, S] with one field.
 
     Deltas are computed on all S samples before pooling or masking; pooling sums them
@@ -42,7 +43,8 @@ def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions
     With an estimator, the pooled points in empty cells are pruned before the field runs.
 
     Returns a StageOutput with weights and z_vals [R, S/k] (the pooled samples, which
-    the fine stage samples from).
+    the fine stage samples from), and with distortion the rays' distortion loss (each
+    sample's interval starting at its parameter, as compute_deltas measures it).
     """
     k = field.pool_factor
     deltas = compositing.compute_deltas(z_vals, directions, far)
@@ -66,11 +68,16 @@ def render_stage(field: Field, z_vals: tf.Tensor, origins: tf.Tensor, directions
     out = compositing.render_samples(rgb, sigma, z_pooled, deltas_pooled, background,
                                      use_mask=use_mask, threshold=mask_threshold)
     # pruned points have sigma 0 and are not in count, so live <= count
+    dist = None
+    if distortion:
+        widths = deltas_pooled / tf.norm(directions, axis=-1, keepdims=True)
+        dist = regularizers.distortion_dense(out["weights"], tf.cast(z_pooled, tf.float32),
+                                             tf.cast(widths, tf.float32))
     return StageOutput(out["rgb"], out["depth"], out["disp"], out["acc"],
                        composited=out["composited"], mlp_points=count,
                        live_points=tf.math.count_nonzero(sigma > 0, dtype=tf.int32),
                        pool=pool, samples=tf.size(z_vals), weights=out["weights"],
-                       z_vals=z_pooled)
+                       z_vals=z_pooled, distortion=dist)
 
 
 def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
@@ -80,7 +87,7 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
                         jitter_seed: Optional[tf.Tensor] = None, noise_std: float = 0.0,
                         noise_seed: Optional[tf.Tensor] = None, early_stop: float = 0.0,
                         march_segments: int = 1, points_per_ray: int = 0,
-                        kernel: str = "auto") -> StageOutput:
+                        kernel: str = "auto", distortion: bool = False) -> StageOutput:
     """Render rays [R] with samples that follow the grid, pooled by the field's pool
     factor without crossing empty gaps (the estimator's march).
 
@@ -94,7 +101,8 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
     later pieces (its unevaluated points keep sigma = 0, which composites exactly as if
     they were absent). Cheaper-NeRF's density mask then drops sigma <= mask_threshold.
 
-    kernel: marching.march_pooled's ("auto", "native", "tf").
+    kernel: marching.march_pooled's ("auto", "native", "tf"). distortion: also each
+    ray's distortion loss over its composited samples' intervals.
 
     Returns a StageOutput (samples: those in occupied cells, before pooling; no
     weights or z_vals).
@@ -111,20 +119,27 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
         marching.segments_of(pts.order, segments), num_rays, segments=segments,
         early_stop=early_stop, noise_std=noise_std, noise_seed=noise_seed)
     keep = sigma > (mask_threshold if use_mask else -1.0)
+    ray_ids = tf.boolean_mask(pts.ray_ids, keep)
     out = compositing.render_packed(tf.boolean_mask(rgb, keep), tf.boolean_mask(sigma, keep),
-                               tf.boolean_mask(pts.t_points, keep),
-                               tf.boolean_mask(deltas, keep),
-                               tf.boolean_mask(pts.ray_ids, keep), num_rays, background)
+                                    tf.boolean_mask(pts.t_points, keep),
+                                    tf.boolean_mask(deltas, keep), ray_ids, num_rays,
+                                    background)
+    dist = None
+    if distortion:
+        dist = regularizers.distortion_packed(out["weights"], tf.boolean_mask(pts.t_starts, keep),
+                                              tf.boolean_mask(pts.t_ends, keep), ray_ids,
+                                              num_rays)
     return StageOutput(out["rgb"], out["depth"], out["disp"], out["acc"],
                        composited=tf.reduce_sum(tf.cast(keep, tf.int32)), mlp_points=count,
                        live_points=tf.math.count_nonzero(sigma > 0, dtype=tf.int32),
-                       pool=factor, samples=kept)
+                       pool=factor, samples=kept, distortion=dist)
 
 
 def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor],
                 near: tf.Tensor, far: tf.Tensor, background: tf.Tensor, cfg: RenderConfig, *,
                 seed: Optional[tf.Tensor] = None, noise_std: float = 0.0,
-                estimator: Optional[OccupancyEstimator] = None, aabb=None) -> RayOutputs:
+                estimator: Optional[OccupancyEstimator] = None, aabb=None,
+                distortion: bool = False) -> RayOutputs:
     """Coarse (and fine, with n_importance > 0) rendering of a ray batch.
 
     Args:
@@ -136,6 +151,7 @@ def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor]
       estimator: the occupancy grid's estimator, which prunes samples before the fields
         (the grid methods), or None.
       aabb: [2, 3] the scene box; rays are clipped to it when cfg.clips_rays.
+      distortion: the final pass also gives each ray's distortion loss.
     Returns:
       RayOutputs: coarse, and fine (None without a fine stage).
     """
@@ -159,20 +175,23 @@ def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor]
             mask_threshold=cfg.mask_threshold, jitter_seed=jitter,
             noise_std=noise_std if seed is not None else 0.0, noise_seed=seeds[1],
             early_stop=cfg.early_stop, march_segments=cfg.segments(True),
-            points_per_ray=cfg.budget_per_ray(True), kernel=cfg.kernels))
+            points_per_ray=cfg.budget_per_ray(True), kernel=cfg.kernels,
+            distortion=distortion))
     z = sampling.stratified_samples(near, far, cfg.n_samples, lindisp=cfg.lindisp, seed=jitter)
     common = dict(use_mask=cfg.density_mask, mask_threshold=cfg.mask_threshold,
                   noise_std=noise_std if seed is not None else 0.0, estimator=estimator,
                   early_stop=cfg.early_stop, march_segments=cfg.segments(False),
                   points_per_ray=cfg.budget_per_ray(False) if seed is not None else 0)
-    c = render_stage(coarse, z, o, d, v, far, background, noise_seed=seeds[1], **common)
-    if cfg.n_importance <= 0 or fine is None:
+    two_pass = cfg.n_importance > 0 and fine is not None
+    c = render_stage(coarse, z, o, d, v, far, background, noise_seed=seeds[1],
+                     distortion=distortion and not two_pass, **common)
+    if not two_pass:
         return RayOutputs(c)
     extra = sampling.sample_pdf(_midpoint_bins(c.z_vals, near, far), c.weights,
                                 cfg.n_importance, seed=seeds[2] if cfg.perturb else None)
     z_fine = tf.sort(tf.concat([z, extra], -1), axis=-1)
     return RayOutputs(c, render_stage(fine, z_fine, o, d, v, far, background,
-                                      noise_seed=seeds[3], **common))
+                                      noise_seed=seeds[3], distortion=distortion, **common))
 
 
 def _midpoint_bins(z: tf.Tensor, near: tf.Tensor, far: tf.Tensor) -> tf.Tensor:

@@ -69,11 +69,16 @@ def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
         seed = tf.stack([tf.constant(cfg.train.seed, tf.int64),
                          step * replicas + replica + 1])
         with tf.GradientTape() as tape:
-            out = ctx.render(coarse, fine, batch, cfg, seed=seed,
-                             noise_std=cfg.model.raw_noise_std).stages()
+            rendered = ctx.render(coarse, fine, batch, cfg, seed=seed,
+                                  noise_std=cfg.model.raw_noise_std,
+                                  distortion=cfg.train.distortion > 0)
+            out = rendered.stages()
             target = batch["rgb"]
             losses = {s: tf.reduce_mean(tf.square(o.rgb - target)) for s, o in out.items()}
             loss = tf.add_n(list(losses.values()))
+            if cfg.train.distortion > 0:  # mip-NeRF 360's, on the final pass
+                loss += cfg.train.distortion * tf.reduce_mean(
+                    tf.cast(rendered.final.distortion, tf.float32))
             scaled = loss / replicas
             if float16:
                 scaled = optimizer.scale_loss(scaled)

@@ -1,0 +1,58 @@
+"""Losses on a ray's weights, as pure tensor functions (no Keras, no flags, no state).
+
+The distortion loss of mip-NeRF 360 (Barron et al., CVPR 2022, eq. 15) pulls each ray's
+weight into as short a stretch as it can, against floaters and background haze: for the
+intervals [s_i, s_i+1] of one ray with weights w_i, midpoints m_i and widths d_i,
+
+    L = sum_i sum_j w_i w_j |m_i - m_j|  +  1/3 sum_i w_i^2 d_i.
+
+The double sum is O(N^2) as written; with the samples in order (m sorted) it equals
+2 sum_i w_i (m_i W_i - S_i), W_i = sum_{j<i} w_j, S_i = sum_{j<i} w_j m_j (DVGOv2's O(N)
+form), and on packed samples the exclusive sums are a global cumsum minus each ray's
+offset, in float64 as rendering/compositing.py's transmittance is. The parameter is
+the ray's own t (NDC scenes: [0, 1]; Blender scenes: world units along a unit ray, so
+a loss weight tuned on one kind does not carry to the other).
+"""
+
+from __future__ import annotations
+
+import tensorflow as tf
+
+
+def _exclusive_per_ray(x: tf.Tensor, ray_id: tf.Tensor, num_rays) -> tf.Tensor:
+    """sum_{j<i, same ray} x_j for packed [K] float64 x (rays contiguous, sorted)."""
+    incl = tf.math.cumsum(x)
+    offset = tf.math.cumsum(tf.math.unsorted_segment_sum(x, ray_id, num_rays), exclusive=True)
+    return incl - x - tf.gather(offset, ray_id)
+
+
+def distortion_packed(weights: tf.Tensor, t_starts: tf.Tensor, t_ends: tf.Tensor,
+                      ray_ids: tf.Tensor, num_rays) -> tf.Tensor:
+    """The distortion loss of each ray from its packed samples (the module docstring).
+
+    Args:
+      weights, t_starts, t_ends: [K] (each ray's samples contiguous and in order, as
+        compositing.render_packed takes them; intervals need not touch: a gap is
+        empty space); ray_ids: [K] int, sorted; num_rays: R.
+    Returns:
+      [R] in the weights' dtype (float32 or float64); 0 for a ray without samples.
+    """
+    dtype = weights.dtype
+    ray_id = tf.cast(ray_ids, tf.int32)
+    w = tf.cast(weights, tf.float64)
+    t0, t1 = tf.cast(t_starts, tf.float64), tf.cast(t_ends, tf.float64)
+    m = 0.5 * (t0 + t1)
+    cross = 2.0 * w * (m * _exclusive_per_ray(w, ray_id, num_rays)
+                       - _exclusive_per_ray(w * m, ray_id, num_rays))
+    own = w * w * (t1 - t0) / 3.0
+    return tf.cast(tf.math.unsorted_segment_sum(cross + own, ray_id, num_rays), dtype)
+
+
+def distortion_dense(weights: tf.Tensor, z_vals: tf.Tensor, widths: tf.Tensor) -> tf.Tensor:
+    """distortion_packed of a dense sample grid: weights, z_vals (interval starts) and
+    widths [R, S] (in the same parameter) -> [R]."""
+    r, s = tf.shape(weights)[0], tf.shape(weights)[1]
+    ids = tf.repeat(tf.range(r), s)
+    z = tf.reshape(z_vals, [-1])
+    return distortion_packed(tf.reshape(weights, [-1]), z, z + tf.reshape(widths, [-1]),
+                             ids, r)
