@@ -16,6 +16,7 @@ import dataclasses
 import math
 from typing import Any, Dict, Iterator, Optional, Tuple
 
+from cheaper_nerf_tf import config_legacy
 from cheaper_nerf_tf.errors import ConfigError
 
 RAY_CLIPS = ("auto", "aabb", "none")
@@ -361,7 +362,7 @@ class Config:
                     values[key] = tuple(value)
             return sub_cls(**values)
 
-        d = {**d, "render": _one_method_settings(d.get("render") or {})}
+        d = {**d, "render": config_legacy.one_method_settings(d.get("render") or {})}
         return cls(**{name: build(sub, d.get(name)) for name, sub in SECTIONS.items()})
 
     def replace(self, **sections: dict) -> "Config":
@@ -369,25 +370,6 @@ class Config:
         return Config(**{name: dataclasses.replace(getattr(self, name),
                                                    **sections.get(name, {}))
                          for name in SECTIONS})
-
-
-# cheaper_hash's own copies of settings before methods owned their defaults (older runs)
-HASH_TWINS = {"hash_pool_factor": "pool_factor", "hash_occ_warmup": "occ_warmup",
-              "hash_render_step": "render_step"}
-
-
-def _one_method_settings(render: dict) -> dict:
-    """An older run's render settings as it used them (twins folded, vanilla unpooled)."""
-    if "density_mask" in render:
-        return render
-    out = {k: v for k, v in render.items() if k not in HASH_TWINS}
-    method = render.get("method")
-    if method == "cheaper_hash":
-        out.update({HASH_TWINS[k]: v for k, v in render.items() if k in HASH_TWINS})
-        out["march_segments"] = out.get("march_segments") or 1
-    if method == "vanilla":
-        out["pool_factor"] = 1
-    return out
 
 
 def check_fields(section) -> None:

@@ -62,14 +62,14 @@ def test_an_older_runs_config_reads_as_it_trained():
 
 
 def test_no_module_outside_methods_tests_a_methods_name():
-    """The rest of the package asks the method (config.py reads older runs' records)."""
+    """The rest of the package asks the method (config_legacy.py reads older runs' records)."""
     names = set(methods.names())
     found = []
     for folder, _, files in os.walk(PACKAGE):
         if os.path.basename(folder) == "methods":
             continue
         for name in files:
-            if not name.endswith(".py") or (name == "config.py" and folder == PACKAGE):
+            if not name.endswith(".py") or (name == "config_legacy.py" and folder == PACKAGE):
                 continue
             path = os.path.join(folder, name)
             for node in ast.walk(ast.parse(open(path).read())):

@@ -81,9 +81,8 @@ def test_the_dense_form_is_the_packed_one_and_its_gradient_is_finite():
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["cheaper", "cheaper_hash"])  # dense and packed samples
 def test_the_distortion_weight_adds_the_loss_to_the_first_step(tiny_embedded, tmp_path, method):
-    from conftest import tiny_config
-
     from cheaper_nerf_tf.training.trainer import Trainer
+    from conftest import tiny_config
 
     losses = []
     for weight in (0.0, 0.5):
