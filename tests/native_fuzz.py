@@ -55,53 +55,47 @@ def values(draw, shape, lo=-0.2, hi=1.2, special=0.1, dtype=np.float32):
 
 # --- the hash encoding ----------------------------------------------------------------------
 
+def corners(points, n, offset, size):
+    """The definition's 8 corners of float64 points [N, 3] at a level of resolution n
+    (rows from offset, size of them): yields (table rows [N], trilinear weights [N]).
+    Coordinates are clamped onto [0, 1], NaN read as 0."""
+    x = points.astype(np.float64)
+    x = np.where(x > 0, np.minimum(x, 1.0), 0.0)
+    pos = x * n
+    cell = np.minimum(np.floor(pos), n - 1)
+    frac = pos - cell
+    for c in CORNERS:
+        v = cell.astype(np.uint64) + c.astype(np.uint64)
+        if (n + 1) ** 3 > size:  # hashed
+            h = ((v[:, 0] * np.uint64(PRIMES[0])) ^ (v[:, 1] * np.uint64(PRIMES[1]))
+                 ^ (v[:, 2] * np.uint64(PRIMES[2])))
+            i = (h & np.uint64(size - 1)).astype(np.int64)
+        else:
+            i = (v[:, 0] + v[:, 1] * (n + 1) + v[:, 2] * (n + 1) ** 2).astype(np.int64)
+        yield offset + i, np.prod(np.where(c, frac, 1 - frac), -1)
+
+
 def encode_ref(points, table, res, offsets, sizes) -> np.ndarray:
     """The encoding's definition (fields/hash_encoding.py) in float64 for any layout the
     op accepts: [N, 3] -> [N, L F]."""
-    x = points.astype(np.float64)
-    x = np.where(x > 0, np.minimum(x, 1.0), 0.0)  # NaN to 0
     out = []
     for n, offset, size in zip(res, offsets, sizes):
-        pos = x * n
-        cell = np.minimum(np.floor(pos), n - 1)
-        frac = pos - cell
-        feat = np.zeros((len(x), table.shape[1]))
-        for c in CORNERS:
-            v = cell.astype(np.uint64) + c.astype(np.uint64)
-            if (n + 1) ** 3 > size:
-                h = ((v[:, 0] * np.uint64(PRIMES[0])) ^ (v[:, 1] * np.uint64(PRIMES[1]))
-                     ^ (v[:, 2] * np.uint64(PRIMES[2])))
-                i = (h & np.uint64(size - 1)).astype(np.int64)
-            else:
-                i = (v[:, 0] + v[:, 1] * (n + 1) + v[:, 2] * (n + 1) ** 2).astype(np.int64)
-            w = np.prod(np.where(c, frac, 1 - frac), -1)
-            feat += w[:, None] * table[offset + i].astype(np.float64)
+        feat = np.zeros((len(points), table.shape[1]))
+        for rows, w in corners(points, n, offset, size):
+            feat += w[:, None] * table[rows].astype(np.float64)
         out.append(feat)
-    return np.concatenate(out, -1) if out else np.zeros((len(x), 0))
+    return np.concatenate(out, -1) if out else np.zeros((len(points), 0))
 
 
 def grad_ref(points, d_features, res, offsets, sizes, rows) -> np.ndarray:
-    """The table's gradient [rows, F] of sum(encode_ref * d_features), by definition."""
+    """The table's gradient [rows, F] of sum(encode_ref * d_features): the lookup is
+    linear in the table, so each corner scatters its weight times d_features."""
     f = d_features.shape[1] // len(res)
     out = np.zeros((rows, f))
-    eye = np.eye(f)
-    # the lookup is linear in the table: scatter each corner weight with a unit table
-    x = np.where(points > 0, np.minimum(points.astype(np.float64), 1.0), 0.0)
     for level, (n, offset, size) in enumerate(zip(res, offsets, sizes)):
-        pos = x * n
-        cell = np.minimum(np.floor(pos), n - 1)
-        frac = pos - cell
         g = d_features[:, level * f:(level + 1) * f].astype(np.float64)
-        for c in CORNERS:
-            v = cell.astype(np.uint64) + c.astype(np.uint64)
-            if (n + 1) ** 3 > size:
-                h = ((v[:, 0] * np.uint64(PRIMES[0])) ^ (v[:, 1] * np.uint64(PRIMES[1]))
-                     ^ (v[:, 2] * np.uint64(PRIMES[2])))
-                i = (h & np.uint64(size - 1)).astype(np.int64)
-            else:
-                i = (v[:, 0] + v[:, 1] * (n + 1) + v[:, 2] * (n + 1) ** 2).astype(np.int64)
-            w = np.prod(np.where(c, frac, 1 - frac), -1)
-            np.add.at(out, offset + i, w[:, None] * g @ eye)
+        for table_rows, w in corners(points, n, offset, size):
+            np.add.at(out, table_rows, w[:, None] * g)
     return out
 
 
