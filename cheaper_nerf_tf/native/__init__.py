@@ -99,20 +99,24 @@ def library_path() -> str:
             digest.update(f.read())
     digest.update(" ".join(compile_command("")).encode())
     digest.update(tf.__version__.encode())
-    prefix = SANITIZE_PREFIX if sanitized() else PREFIX
-    return os.path.join(build_dir(), f"{prefix}{digest.hexdigest()[:12]}.so")
+    return os.path.join(build_dir(), f"{_prefix()}{digest.hexdigest()[:12]}.so")
 
 
-def failure_path() -> str:
-    """Where a failed build of library_path() is remembered."""
-    return library_path()[:-len(".so")] + ".failed"
+def _prefix() -> str:
+    return SANITIZE_PREFIX if sanitized() else PREFIX
+
+
+def failure_of(path: str) -> str:
+    """Where a failed build of the library at path is remembered."""
+    return path[:-len(".so")] + ".failed"
 
 
 def build(log=None, retry: bool = False) -> str:
     """Compile the library unless it is there already; its path. Raises RuntimeError with
     the compiler's last lines when the build fails, or failed before for these sources,
     flags and TensorFlow (unless retry), and remembers the failure."""
-    path, failed = library_path(), failure_path()
+    path = library_path()
+    failed = failure_of(path)
     if os.path.exists(path):
         return path
     if os.path.exists(failed) and not retry:
@@ -148,7 +152,7 @@ def _compile(path: str, log) -> str:
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
-    prefix = os.path.basename(path)[:-len("0123456789ab.so")]
+    prefix = _prefix()
     for old in os.listdir(folder):  # libraries and failures of earlier sources
         if (old.startswith(prefix) and old.endswith((".so", ".failed"))
                 and os.path.join(folder, old) != path):

@@ -116,6 +116,14 @@ def render_dense(rgb: tf.Tensor, sigma: tf.Tensor, z_vals: tf.Tensor, deltas: tf
     return out
 
 
+def exclusive_per_ray(x: tf.Tensor, ray_ids: tf.Tensor, num_rays) -> tf.Tensor:
+    """sum_{j<i, same ray} x_j of packed x [K] (each ray's samples contiguous, ray_ids
+    [K] sorted): a global cumsum minus each ray's offset. Pass float64: the global sum
+    grows with K, and a float32 difference of two large sums loses later rays' terms."""
+    offset = tf.math.cumsum(tf.math.unsorted_segment_sum(x, ray_ids, num_rays), exclusive=True)
+    return tf.math.cumsum(x) - x - tf.gather(offset, ray_ids)
+
+
 def render_packed(rgb: tf.Tensor, sigma: tf.Tensor, t: tf.Tensor, deltas: tf.Tensor,
                   ray_ids: tf.Tensor, num_rays, background: tf.Tensor) -> Dict[str, tf.Tensor]:
     """Compositing of packed samples: flat [K] arrays, each ray's samples contiguous and
@@ -137,10 +145,7 @@ def render_packed(rgb: tf.Tensor, sigma: tf.Tensor, t: tf.Tensor, deltas: tf.Ten
     dtype = sigma.dtype
     ray_id = tf.cast(ray_ids, tf.int32)
     tau = tf.cast(optical_depth(sigma, tf.cast(deltas, dtype)), tf.float64)
-    incl = tf.math.cumsum(tau)
-    ray_total = tf.math.unsorted_segment_sum(tau, ray_id, num_rays)
-    offset = tf.math.cumsum(ray_total, exclusive=True)
-    excl = incl - tau - tf.gather(offset, ray_id)
+    excl = exclusive_per_ray(tau, ray_id, num_rays)
     # round-off can leave a tiny negative: transmittance never exceeds 1
     trans = tf.cast(tf.exp(-tf.maximum(excl, 0.0)), dtype)
     w = trans * tf.cast(-tf.math.expm1(-tau), dtype)

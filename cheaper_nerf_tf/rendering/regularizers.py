@@ -9,7 +9,7 @@ intervals [s_i, s_i+1] of one ray with weights w_i, midpoints m_i and widths d_i
 The double sum is O(N^2) as written; with the samples in order (m sorted) it equals
 2 sum_i w_i (m_i W_i - S_i), W_i = sum_{j<i} w_j, S_i = sum_{j<i} w_j m_j (DVGOv2's O(N)
 form), and on packed samples the exclusive sums are a global cumsum minus each ray's
-offset, in float64 as rendering/compositing.py's transmittance is. The parameter is
+offset (compositing.exclusive_per_ray), in float64 as the transmittance is. The parameter is
 the ray's own t (NDC scenes: [0, 1]; Blender scenes: world units along a unit ray, so
 a loss weight tuned on one kind does not carry to the other).
 """
@@ -18,12 +18,7 @@ from __future__ import annotations
 
 import tensorflow as tf
 
-
-def _exclusive_per_ray(x: tf.Tensor, ray_id: tf.Tensor, num_rays) -> tf.Tensor:
-    """sum_{j<i, same ray} x_j for packed [K] float64 x (rays contiguous, sorted)."""
-    incl = tf.math.cumsum(x)
-    offset = tf.math.cumsum(tf.math.unsorted_segment_sum(x, ray_id, num_rays), exclusive=True)
-    return incl - x - tf.gather(offset, ray_id)
+from cheaper_nerf_tf.rendering import compositing
 
 
 def distortion_packed(weights: tf.Tensor, t_starts: tf.Tensor, t_ends: tf.Tensor,
@@ -42,8 +37,8 @@ def distortion_packed(weights: tf.Tensor, t_starts: tf.Tensor, t_ends: tf.Tensor
     w = tf.cast(weights, tf.float64)
     t0, t1 = tf.cast(t_starts, tf.float64), tf.cast(t_ends, tf.float64)
     m = 0.5 * (t0 + t1)
-    cross = 2.0 * w * (m * _exclusive_per_ray(w, ray_id, num_rays)
-                       - _exclusive_per_ray(w * m, ray_id, num_rays))
+    cross = 2.0 * w * (m * compositing.exclusive_per_ray(w, ray_id, num_rays)
+                       - compositing.exclusive_per_ray(w * m, ray_id, num_rays))
     own = w * w * (t1 - t0) / 3.0
     return tf.cast(tf.math.unsorted_segment_sum(cross + own, ray_id, num_rays), dtype)
 

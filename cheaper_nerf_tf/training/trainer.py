@@ -194,13 +194,14 @@ class Trainer(Run):
             # training time
             self.estimator.catch_up(start)
         train_seconds = time.perf_counter() - t_grid
+        spent_before = self.elapsed  # this call's budget counts from here (catch-up included)
         self.elapsed += train_seconds
         self.write_config()
         if start >= end:
             self.log(f"already at step {start} >= {end}: nothing to train")
             return {"steps_run": 0, "seconds": 0.0, "train_seconds": 0.0}
         if budget > 0:
-            left = budget - self.elapsed + train_seconds
+            left = budget - spent_before
             max_seconds = left if max_seconds is None else min(max_seconds, left)
             self.log(f"time budget {budget:.0f} s of training: {self.elapsed:.0f} s used, "
                      f"{budget - self.elapsed:.0f} s left (then a checkpoint)")
