@@ -36,6 +36,7 @@ from experiments.bench import (  # noqa: E402
     bookkeeping,
     commands,
     curves,
+    parallel,
     report_budget,
     report_steps,
     steps,
@@ -114,6 +115,9 @@ flags.DEFINE_list("extra", [], "Extra --flag=value overrides for every run.")
 flags.DEFINE_multi_string("variant", [], "A further run: label:method[:flag=value...], e.g. "
                           "occ_march:cheaper_occ:render_step=-1 (added to the default "
                           "--methods; name it there when giving them).")
+flags.DEFINE_bool("parallel", False, "Budget mode: train the runs side by side, each in its own "
+                  "process on its own core (experiments/bench/parallel.py).")
+flags.DEFINE_string("shard", "", "Internal (--parallel): train this run alone and exit.")
 flags.DEFINE_integer("memory_probe_steps", 20, "Steps of the per-method memory probe (0: off).")
 flags.DEFINE_string("probe", "", "Internal: run the memory probe of this method and exit.")
 flags.DEFINE_bool("update_memory", False, "Re-measure only the peak memory of the runs in an "
@@ -284,8 +288,12 @@ def run_budget(s: Settings, methods, out_dir: str, command: str) -> dict:
     run_root = FLAGS.run_root or bookkeeping.run_root_default(ROOT, out_dir)
     if FLAGS.fresh:
         bookkeeping.move_aside(run_root, log)
+    if FLAGS.parallel and not FLAGS.shard:
+        parallel.run_shards(methods, sys.argv[1:], ROOT, log)
     cmp = budget_mode.compare_budget(s, run_root, methods, FLAGS.budget_evals,
-                                     FLAGS.converge_db, log)
+                                     FLAGS.converge_db, log, shard=FLAGS.shard)
+    if cmp is None:  # a --parallel child: the parent writes the report
+        return None, None
     for run in cmp["runs"]:
         run["peak_memory_mb"] = measure_memory(run["method"])
     report = report_head(s, cmp, command)
@@ -322,6 +330,11 @@ def main(argv):
         default = () if FLAGS.hierarchical else CONVERGE_METHODS if FLAGS.converge else (
             BUDGET_METHODS if s.budget else STEP_METHODS)
         methods = list(FLAGS.methods) or list(default) + labels
+        if (FLAGS.parallel or FLAGS.shard) and not s.budget:
+            raise_user("--parallel runs the budget mode's runs side by side: give --budget "
+                       "or --converge")
+        if FLAGS.shard and FLAGS.shard not in methods:
+            raise_user(f"--shard={FLAGS.shard} is none of this benchmark's runs {methods}")
         unknown = set(methods) - set(METHODS) - set(labels)
         if unknown:
             raise_user(f"unknown --methods {sorted(unknown)}: use {', '.join(METHODS)} or a "
@@ -345,6 +358,8 @@ def main(argv):
         t0 = time.perf_counter()
         report, cmp = (run_budget if s.budget else run_steps)(s, methods, out_dir,
                                                               command.strip())
+        if report is None:
+            return
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

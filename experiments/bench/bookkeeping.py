@@ -9,6 +9,7 @@ seconds and work of each), stop (None, "budget" or "converged").
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import time
@@ -28,9 +29,13 @@ def new_run(method: str) -> Dict:
 class Progress:
     """run_root/progress.json: the settings it belongs to and each run's state."""
 
-    def __init__(self, run_root: str, settings: Dict, methods: List[str], log: Callable):
+    def __init__(self, run_root: str, settings: Dict, methods: List[str], log: Callable,
+                 owned: Optional[List[str]] = None):
+        """owned: the runs this process trains, where others train the rest at the same
+        time (--parallel): save() then rewrites only those, under a lock."""
         self.path = os.path.join(run_root, PROGRESS)
         self.settings = settings
+        self.owned = owned
         self.runs: Dict[str, Dict] = {}
         if os.path.isfile(self.path):
             try:
@@ -66,15 +71,23 @@ class Progress:
         """Progress that is never written (a run root that does not outlive the process)."""
         p = cls.__new__(cls)
         p.path, p.settings, p.runs = None, settings, {m: new_run(m) for m in methods}
+        p.owned = None
         return p
 
     def save(self) -> None:
         if self.path is None:
             return
-        tmp = self.path + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump({"settings": self.settings, "runs": self.runs}, f, indent=1)
-        os.replace(tmp, self.path)
+        with open(self.path + ".lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+            runs = self.runs
+            if self.owned is not None and os.path.isfile(self.path):
+                with open(self.path) as f:  # the other processes' runs as they left them
+                    runs = {**json.load(f)["runs"],
+                            **{m: r for m, r in self.runs.items() if m in self.owned}}
+            tmp = self.path + f".tmp{os.getpid()}"
+            with open(tmp, "w") as f:
+                json.dump({"settings": self.settings, "runs": runs}, f, indent=1)
+            os.replace(tmp, self.path)
 
 
 def extended_schedule(old: Dict, new: Dict) -> Optional[Dict]:

@@ -108,8 +108,11 @@ def train_round(trainer, run: Dict, i: int, t_end: float, log: Callable) -> bool
 
 
 def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
-                   converge_db: float, log: Callable) -> Dict:
-    """Train every method for s.budget_seconds; returns the runs, images and configs."""
+                   converge_db: float, log: Callable, shard: str = "") -> Optional[Dict]:
+    """Train every method for s.budget_seconds; returns the runs, images and configs.
+
+    shard: train that run of methods alone and return None (--parallel starts one process
+    per run; the report is the parent's, from the progress file they leave)."""
     from cheaper_nerf_tf.training.trainer import Trainer
 
     os.makedirs(run_root, exist_ok=True)
@@ -133,17 +136,18 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
         settings["score_at"] = list(s.score_at)
     if s.variants:
         settings["variants"] = [[label, base, list(f)] for label, base, f in s.variants]
-    progress = Progress(run_root, settings, methods, log)
+    progress = Progress(run_root, settings, methods, log, owned=[shard] if shard else None)
+    trained = [shard] if shard else methods
     times = progress.settings.get("eval_times", times)  # a grown budget keeps the old ones
     if s.score_at:
         times = sorted(set(times) | {t for t in s.score_at if t <= s.budget_seconds})
-    trainers = {m: Trainer(make_config(s, run_root, m), log=log) for m in methods}
-    first = trainers[methods[0]].scene
+    trainers = {m: Trainer(make_config(s, run_root, m), log=log) for m in trained}
+    first = trainers[trained[0]].scene
     n_test = len(first.splits["test"])
     eval_pos = eval_positions(n_test, s.eval_images, s.eval_stride)
     log(f"budget {s.budget_seconds:.0f} s of training per method; evaluations at "
         + ", ".join(f"{t:.0f}" for t in times) + f" s on test images {eval_pos}")
-    for m in methods:
+    for m in trained:
         reconcile(trainers[m], progress.runs[m], log)
         run = progress.runs[m]
         if run["stop"] == "converged" and not has_converged(run["curve"], converge_db):
@@ -153,7 +157,7 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
                 "by today's, so it trains on")
             run["stop"] = None
     for i, t_end in enumerate(times):
-        order = methods[i % len(methods):] + methods[:i % len(methods)]
+        order = trained[i % len(trained):] + trained[:i % len(trained)]
         for m in order:
             run, trainer = progress.runs[m], trainers[m]
             if run["stop"] == "converged":
@@ -191,11 +195,13 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
                 log(f"[{m}] converged: under {converge_db} dB gained over the last "
                     "quarter of its training time")
             progress.save()
-    for run in progress.runs.values():
-        run["stop"] = run["stop"] or "budget"
+    for m in trained:
+        progress.runs[m]["stop"] = progress.runs[m]["stop"] or "budget"
     progress.save()
     if s.final_stride:
         score_final(trainers, progress, eval_positions(n_test, 0, s.final_stride), log)
+    if shard:
+        return None
     images = {m: np.load(os.path.join(trainers[m].run_dir, "last_view.npy")) for m in methods}
     return {"runs": [summarize(progress.runs[m], trainers[m]) for m in methods],
             "empty_psnr": empty_psnr(first, eval_pos), "eval_indices": eval_pos,
