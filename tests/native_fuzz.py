@@ -10,14 +10,13 @@ arbitrary layouts the op accepts. Each case is printed before it runs, so that t
 line of a crashed run names it. Exit 0: every case held. $FUZZ_EXAMPLES: cases per
 hypothesis search (default 100).
 
-    OP: encode | encode_grad | march | threads (writes one fixed case's outputs of every
+    OP: encode | encode_grad | march | composite | threads (writes one fixed case's outputs of every
     op to the .npz given after it, with the intra-op thread count after that, for the
     one-thread against all-thread comparison)
 """
 
 from __future__ import annotations
 
-import os
 import sys
 
 import numpy as np
@@ -26,6 +25,12 @@ import tensorflow as tf
 if sys.argv[1:2] == ["threads"]:  # before anything creates TensorFlow's thread pools
     tf.config.threading.set_intra_op_parallelism_threads(int(sys.argv[3]))
 
+from fuzz_common import EXAMPLES, REFUSED, SPECIAL, say  # noqa: E402
+from fuzz_compositing import (  # noqa: E402
+    broken_composite_inputs_are_refused,
+    composite_run,
+    fuzz_composite,
+)
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
@@ -33,14 +38,6 @@ from cheaper_nerf_tf import native  # noqa: E402
 from cheaper_nerf_tf.fields.hash_encoding import CORNERS, PRIMES, HashEncoding  # noqa: E402
 from cheaper_nerf_tf.rendering import marching, occupancy  # noqa: E402
 from cheaper_nerf_tf.rendering.rays import clip_to_box  # noqa: E402
-
-EXAMPLES = int(os.environ.get("FUZZ_EXAMPLES", "100"))
-REFUSED = (tf.errors.InvalidArgumentError, TypeError, ValueError)
-SPECIAL = [0.0, -0.0, 1.0, np.nan, np.inf, -np.inf, 1e30, -1e30, 1e-40, 0.5, 1.0 - 1e-7]
-
-
-def say(*parts) -> None:
-    print("case:", *parts, flush=True)
 
 
 def values(draw, shape, lo=-0.2, hi=1.2, special=0.1, dtype=np.float32):
@@ -320,7 +317,14 @@ def thread_case(path: str) -> None:
              rng.random(16 ** 3) < 0.3, rng.normal(0, 3, (3000, 3)).astype(np.float32),
              rng.normal(0, 1, (3000, 3)).astype(np.float32), 2, 0, True)
     got = march_both(*scene)[0][0]
+    counts = rng.integers(0, 40, 3000)
+    ids = np.repeat(np.arange(3000), counts).astype(np.int32)
+    k = len(ids)
+    comp, d_comp = composite_run(
+        rng.random((k, 3)), 10.0 ** rng.uniform(-3, 3, k), rng.random(k),
+        rng.uniform(0, 0.1, k), ids, 3000, "native")
     np.savez(path, features=enc(x).numpy(), d_table=enc.lookup_grad(x, g).numpy(),
+             **{f"composite_{i}": a for i, a in enumerate(comp + d_comp)},
              **{name: getattr(got, name).numpy() for name in
                 ("ray_ids", "t_starts", "t_ends", "t_points", "points", "candidate")})
 
@@ -341,6 +345,9 @@ def main(argv) -> int:
     elif op == "march":
         broken_march_inputs_are_refused()
         fuzz_march()
+    elif op == "composite":
+        broken_composite_inputs_are_refused()
+        fuzz_composite()
     else:
         raise SystemExit(f"unknown op {op!r}")
     print("all cases held", flush=True)

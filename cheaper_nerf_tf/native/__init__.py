@@ -3,8 +3,11 @@
     encode(points [N, 3] in [0, 1]^3, table [rows, F], levels) -> features [N, L F]
     encode_grad(points [N, 3], d_features [N, L F], levels, rows) -> d_table [rows, F]
     march(rays, bounds, dt, count, grid, seed, pool, budget) -> pooled packed samples
+    composite(rgb [K, 3], sigma, t, deltas [K], ray_ids [K], num_rays) -> per-ray sums
+        color [R, 3], depth [R], acc [R] and weights [K] (differentiable in all four)
 
-hash_encoding.cc serves fields/hash_encoding.py, marching.cc rendering/marching.py; each
+hash_encoding.cc serves fields/hash_encoding.py, marching.cc rendering/marching.py,
+compositing.cc rendering/compositing.py's render_packed; each
 caller keeps its pure-TF path as the reference these ops are tested against
 (tests/test_native.py) and as the fallback. The library is compiled with the flags
 tf.sysconfig gives (`make install` does it; so does the first use, where it is missing
@@ -46,7 +49,8 @@ import tensorflow as tf
 from cheaper_nerf_tf.config import KERNELS
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-SOURCES = [os.path.join(HERE, name) for name in ("hash_encoding.cc", "marching.cc")]
+SOURCES = [os.path.join(HERE, name) for name in ("hash_encoding.cc", "marching.cc",
+                                                 "compositing.cc")]
 PREFIX = "_cpu_ops-"
 SANITIZE_PREFIX = "_cpu_ops_asan-"
 # the null checks are left out: under them GCC 12 rejects constant expressions in the
@@ -240,3 +244,27 @@ def march(origins, directions, near, far, dt, count, occupied, lower, upper, cel
     return _ops().march(origins, directions, near, far, dt, count, occupied, lower, upper,
                         cell_size, seed, tf.cast(pool, tf.int32), tf.cast(budget, tf.int32),
                         resolution=int(resolution), jitter=jitter)
+
+
+# --- compositing ----------------------------------------------------------------------------
+
+def composite(rgb, sigma, t, deltas, ray_ids, num_rays):
+    """render_packed's per-ray sums of packed float32 samples (each ray's contiguous,
+    ray_ids sorted): color [R, 3] = sum w c, depth [R] = sum w t, acc [R] = sum w, and
+    weights [K]; differentiable in rgb, sigma, t and deltas (the registered gradient)."""
+    floats = dict(rgb=rgb, sigma=sigma, t=t, deltas=deltas)
+    for name, x in floats.items():
+        x = floats[name] = tf.convert_to_tensor(x)
+        if x.dtype != tf.float32:
+            raise TypeError(f"composite: {name} must be float32, got {x.dtype.name} (the "
+                            "TF path, compositing.render_packed, takes float64)")
+    return _ops().composite_packed(*floats.values(), tf.cast(ray_ids, tf.int32),
+                                   tf.cast(num_rays, tf.int32))
+
+
+@tf.RegisterGradient("CompositePacked")
+def _composite_packed_grad(op, *d_outputs):
+    d_outputs = [tf.zeros_like(out) if d is None else d  # an output nothing used
+                 for out, d in zip(op.outputs, d_outputs)]
+    grads = _ops().composite_packed_grad(*op.inputs, *d_outputs)
+    return list(grads) + [None, None]

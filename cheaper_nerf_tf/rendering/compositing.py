@@ -20,6 +20,8 @@ from typing import Dict, Tuple
 
 import tensorflow as tf
 
+from cheaper_nerf_tf import native
+
 # exp(-TAU_MAX) underflows to 0 in float32 (the smallest subnormal is about exp(-103.3)),
 # so capping tau there changes no float32 result; it only keeps sums and products finite.
 TAU_MAX = 1e4
@@ -125,7 +127,8 @@ def exclusive_per_ray(x: tf.Tensor, ray_ids: tf.Tensor, num_rays) -> tf.Tensor:
 
 
 def render_packed(rgb: tf.Tensor, sigma: tf.Tensor, t: tf.Tensor, deltas: tf.Tensor,
-                  ray_ids: tf.Tensor, num_rays, background: tf.Tensor) -> Dict[str, tf.Tensor]:
+                  ray_ids: tf.Tensor, num_rays, background: tf.Tensor,
+                  kernel: str = "tf") -> Dict[str, tf.Tensor]:
     """Compositing of packed samples: flat [K] arrays, each ray's samples contiguous and
     in order (ray_ids sorted), as nerfacc keeps them.
 
@@ -138,11 +141,21 @@ def render_packed(rgb: tf.Tensor, sigma: tf.Tensor, t: tf.Tensor, deltas: tf.Ten
     Args:
       rgb: [K, 3]; sigma, t, deltas: [K] (t: where each sample sits, for depth);
       ray_ids: [K] int; num_rays: R; background: [3].
+      kernel: "tf" (these ops), "native" (native.composite: the per-ray sums in one C++
+        op and its gradient in one more, float32 only) or "auto" (native where the ops
+        are available and the samples are not float64).
     Returns:
       rgb [R, 3], depth [R], disp [R], acc [R], weights [K].
     """
     sigma = _at_least_float32(sigma)
     dtype = sigma.dtype
+    if dtype == tf.float32 and kernel != "tf" and native.resolve(kernel) == "native":
+        color, depth, acc, w = native.composite(
+            tf.cast(rgb, dtype), sigma, tf.cast(t, dtype), tf.cast(deltas, dtype), ray_ids,
+            num_rays)
+        out = _finish(color, depth, acc, tf.cast(background, dtype))
+        out["weights"] = w
+        return out
     ray_id = tf.cast(ray_ids, tf.int32)
     tau = tf.cast(optical_depth(sigma, tf.cast(deltas, dtype)), tf.float64)
     excl = exclusive_per_ray(tau, ray_id, num_rays)

@@ -101,7 +101,8 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
     later pieces (its unevaluated points keep sigma = 0, which composites exactly as if
     they were absent). Cheaper-NeRF's density mask then drops sigma <= mask_threshold.
 
-    kernel: marching.march_pooled's ("auto", "native", "tf"). distortion: also each
+    kernel: marching.march_pooled's and compositing.render_packed's ("auto", "native",
+    "tf"). distortion: also each
     ray's distortion loss over its composited samples' intervals.
 
     Returns a StageOutput (samples: those in occupied cells, before pooling; no
@@ -123,7 +124,7 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
     out = compositing.render_packed(tf.boolean_mask(rgb, keep), tf.boolean_mask(sigma, keep),
                                     tf.boolean_mask(pts.t_points, keep),
                                     tf.boolean_mask(deltas, keep), ray_ids, num_rays,
-                                    background)
+                                    background, kernel=kernel)
     dist = None
     if distortion:
         dist = regularizers.distortion_packed(out["weights"], tf.boolean_mask(pts.t_starts, keep),
