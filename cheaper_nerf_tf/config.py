@@ -16,7 +16,13 @@ import dataclasses
 import math
 from typing import Any, Dict, Iterator, Optional, Tuple
 
-from cheaper_nerf_tf import config_legacy
+from cheaper_nerf_tf.config_fields import (  # noqa: F401  (the declarations' helpers)
+    SHAPE_GROUPS,
+    SHAPE_RULES,
+    check_fields,
+    check_range,
+    setting,
+)
 from cheaper_nerf_tf.errors import ConfigError
 
 RAY_CLIPS = ("auto", "aabb", "none")
@@ -25,26 +31,6 @@ DENSITY_ACTIVATIONS = ("relu", "softplus")
 DATASET_TYPES = ("auto", "blender", "llff", "procedural")
 STRATEGIES = ("default", "mirrored", "multi_worker")
 KERNELS = ("auto", "native", "tf")
-# how a setting decides a checkpoint's variables (the `shapes` of setting()):
-#   always     its value fixes variables or shapes
-#   presence   only whether it is > 0 does (n_importance: a fine network or none)
-#   grid       as always, where either run's method has the occupancy grid
-#   hash       as always, where either run's method has the hash field
-#   loss_scale as always, where either run is mixed_float16 (its loss scale is a variable)
-#   fine       as always, where both runs have a fine network (0 means the coarse size)
-SHAPE_RULES = ("always", "presence", "grid", "hash", "loss_scale", "fine")
-
-
-def setting(default, help: str, *, range: str = "", choices: Tuple[str, ...] = (),
-            shapes: str = "") -> Any:
-    """A config field with everything said about it: default, help text, the accepted
-    range as an interval ('[' and ']' include the end, '(' and ')' exclude it; inf: no
-    upper bound) or the allowed choices, and a SHAPE_RULES entry when it decides which
-    variables a checkpoint holds."""
-    if shapes and shapes not in SHAPE_RULES:
-        raise ValueError(f"shapes={shapes!r} is not one of {SHAPE_RULES}")
-    return dataclasses.field(default=default, metadata={
-        "help": help, "range": range, "choices": tuple(choices), "shapes": shapes})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,25 +76,6 @@ class ModelConfig:
                                       choices=DENSITY_ACTIVATIONS)
     raw_noise_std: float = setting(0.0, "Noise on density logits in training.",
                                    range="[0, 1000]")
-    # cheaper_hash's field (fields/hash_field.py): Instant-NGP's encoding and tiny MLPs
-    hash_levels: int = setting(16, "cheaper_hash: hash-grid levels.", range="[1, 32]",
-                               shapes="hash")
-    hash_features: int = setting(2, "cheaper_hash: features per level.", range="[1, 8]",
-                                 shapes="hash")
-    hash_log2_size: int = setting(15, "cheaper_hash: log2 of the table entries per level "
-                                  "(Adam updates the whole table every step: keep it small on "
-                                  "a CPU).", range="[4, 24]", shapes="hash")
-    hash_min_res: int = setting(16, "cheaper_hash: the coarsest level's resolution.",
-                                range="[2, 4096]", shapes="hash")
-    hash_max_res: int = setting(0, "cheaper_hash: the finest level's resolution (0: from "
-                                "the scene, twice the pixels the box spans in the training "
-                                "views, a power of 2, at least 512).",
-                                range="[0, 65536]", shapes="hash")
-    hash_hidden: int = setting(64, "cheaper_hash: units of the tiny MLPs' hidden layers.",
-                               range="[8, 1024]", shapes="hash")
-    hash_xla: bool = setting(True, "cheaper_hash: compile the field's query with XLA (padded "
-                             "to a few fixed sizes).")
-
     @property
     def fine_depth(self) -> int:
         return self.netdepth_fine or self.netdepth
@@ -116,6 +83,29 @@ class ModelConfig:
     @property
     def fine_width(self) -> int:
         return self.netwidth_fine or self.netwidth
+
+
+@dataclasses.dataclass(frozen=True)
+class HashConfig:
+    """The hash-grid field (fields/hash_field.py: Instant-NGP's encoding and tiny MLPs):
+    its settings decide variables where either run's method builds it (shape group
+    'hash')."""
+    hash_levels: int = setting(16, "Hash field: levels.", range="[1, 32]", shapes="hash")
+    hash_features: int = setting(2, "Hash field: features per level.", range="[1, 8]",
+                                 shapes="hash")
+    hash_log2_size: int = setting(15, "Hash field: log2 of the table entries per level "
+                                  "(Adam updates the whole table every step: keep it small on "
+                                  "a CPU).", range="[4, 24]", shapes="hash")
+    hash_min_res: int = setting(16, "Hash field: the coarsest level's resolution.",
+                                range="[2, 4096]", shapes="hash")
+    hash_max_res: int = setting(0, "Hash field: the finest level's resolution (0: from "
+                                "the scene, twice the pixels the box spans in the training "
+                                "views, a power of 2, at least 512).",
+                                range="[0, 65536]", shapes="hash")
+    hash_hidden: int = setting(64, "Hash field: units of the tiny MLPs' hidden layers.",
+                               range="[8, 1024]", shapes="hash")
+    hash_xla: bool = setting(True, "Hash field: compile its query with XLA (padded to a few "
+                             "fixed sizes).")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,8 +167,8 @@ class RenderConfig:
                                   "0: none).", range="[-1, 100000]")
     early_stop: float = setting(1e-4, "Grid methods: stop rays whose transmittance is below "
                                 "this (0: off).", range="[0, 1)")
-    kernels: str = setting("auto", "The CPU's hot loops, the hash encoding and the grid "
-                           "marcher: native (C++ ops, built by make install), tf "
+    kernels: str = setting("auto", "The CPU's hot loops, the hash encoding, the grid "
+                           "marcher and its compositing: native (C++ ops, built by make install), tf "
                            "(TensorFlow's ops: the reference), auto (native where they "
                            "build and no GPU is visible; cheaper_nerf_tf/native).",
                            choices=KERNELS)
@@ -227,11 +217,13 @@ class TrainConfig:
     seed: int = setting(0, "Seed of every random choice.", range="[0, 2147483647]")
     batch_size: int = setting(1024, "Rays per step (N_rand).", range="[1, 16777216]")
     max_steps: int = setting(1000, "Train until this step.", range="[0, 1e9]")
-    lrate: float = setting(5e-4, "Adam learning rate of the NeRF MLP methods.", range="(0, 1]")
-    hash_lrate: float = setting(1e-2, "cheaper_hash: Adam learning rate (betas 0.9, 0.99, "
-                                "eps 1e-15, as Instant-NGP).", range="(0, 1]")
-    hash_weight_decay: float = setting(1e-6, "cheaper_hash: weight decay of the MLP weights "
-                                       "(not the table, not the biases).", range="[0, 1]")
+    lrate: Optional[float] = setting(None, "Adam learning rate (default: the method's: 5e-4, "
+                                     "NeRF's, for the NeRF MLP methods; 1e-2, Instant-NGP's, "
+                                     "for cheaper_hash).", range="(0, 1]")
+    weight_decay: Optional[float] = setting(None, "Weight decay of the MLP kernels (not the "
+                                            "biases, not a hash table; default: the "
+                                            "method's: 0, and 1e-6 for cheaper_hash).",
+                                            range="[0, 1]")
     lrate_decay_steps: int = setting(0, "lr = lrate * 0.1 ** (step / this) (0: 2.5 x "
                                      "max_steps, NeRF's blender ratio, so that a longer run "
                                      "decays over its own length).", range="[0, 1e12]")
@@ -288,8 +280,8 @@ class TrainConfig:
         return self.lrate_decay_steps or max(round(2.5 * self.max_steps), 1)
 
 
-SECTIONS = {"data": DataConfig, "model": ModelConfig, "render": RenderConfig,
-            "train": TrainConfig}
+SECTIONS = {"data": DataConfig, "model": ModelConfig, "hash": HashConfig,
+            "render": RenderConfig, "train": TrainConfig}
 
 
 def settings() -> Iterator[Tuple[str, dataclasses.Field]]:
@@ -308,6 +300,7 @@ RANGES: Dict[str, str] = {f.name: f.metadata["range"] for _, f in settings()
 class Config:
     data: DataConfig = dataclasses.field(default_factory=DataConfig)
     model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    hash: HashConfig = dataclasses.field(default_factory=HashConfig)
     render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
 
@@ -336,9 +329,10 @@ class Config:
                               f"steps, but --max_seconds={self.train.max_seconds:g} decays the "
                               "learning rate by the elapsed fraction of the budget: leave "
                               "--lrate_decay_steps at 0")
-        if 0 < m.hash_max_res < m.hash_min_res:
-            raise ConfigError(f"--hash_max_res={m.hash_max_res} is below --hash_min_res="
-                              f"{m.hash_min_res}: the finest level must be at least as fine")
+        h = self.hash
+        if 0 < h.hash_max_res < h.hash_min_res:
+            raise ConfigError(f"--hash_max_res={h.hash_max_res} is below --hash_min_res="
+                              f"{h.hash_min_res}: the finest level must be at least as fine")
         if r.aabb and (len(r.aabb) != 6 or not all(math.isfinite(x) for x in r.aabb)
                        or any(lo >= hi for lo, hi in zip(r.aabb[:3], r.aabb[3:]))):
             raise ConfigError(f"--aabb={','.join(str(a) for a in r.aabb)} must be 6 finite "
@@ -362,7 +356,6 @@ class Config:
                     values[key] = tuple(value)
             return sub_cls(**values)
 
-        d = {**d, "render": config_legacy.one_method_settings(d.get("render") or {})}
         return cls(**{name: build(sub, d.get(name)) for name, sub in SECTIONS.items()})
 
     def replace(self, **sections: dict) -> "Config":
@@ -370,30 +363,3 @@ class Config:
         return Config(**{name: dataclasses.replace(getattr(self, name),
                                                    **sections.get(name, {}))
                          for name in SECTIONS})
-
-
-def check_fields(section) -> None:
-    """Raise ConfigError where a field lies outside its range or choices (None: open)."""
-    for f in dataclasses.fields(section):
-        value = getattr(section, f.name)
-        if value is not None and f.metadata.get("choices"):
-            _choice(f.name, value, f.metadata["choices"])
-        elif value is not None and f.metadata.get("range"):
-            check_range(f.name, value, f.metadata["range"])
-
-
-def check_range(name: str, value, spec: str = "") -> None:
-    """Raise ConfigError unless value lies in spec, default RANGES[name] (NaN never does);
-    entry points check their own flags with it too."""
-    spec = spec or RANGES[name]
-    lo_s, hi_s = (x.strip() for x in spec[1:-1].split(","))
-    lo, hi = float(lo_s), float(hi_s)
-    ok = ((value >= lo if spec[0] == "[" else value > lo) and
-          (value <= hi if spec[-1] == "]" else value < hi))
-    if not ok:  # also for NaN, which fails every comparison
-        raise ConfigError(f"--{name}={value} is out of range: it must lie in {spec}")
-
-
-def _choice(name: str, value: str, allowed: Tuple[str, ...]) -> None:
-    if value not in allowed:
-        raise ConfigError(f"--{name}={value!r} is not one of {', '.join(allowed)}")

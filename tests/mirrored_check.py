@@ -17,7 +17,14 @@ tf.config.set_logical_device_configuration(cpu, [tf.config.LogicalDeviceConfigur
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from cheaper_nerf_tf.config import Config, DataConfig, ModelConfig, RenderConfig, TrainConfig  # noqa: E402
+from cheaper_nerf_tf.config import (  # noqa: E402
+    Config,
+    DataConfig,
+    HashConfig,
+    ModelConfig,
+    RenderConfig,
+    TrainConfig,
+)
 from cheaper_nerf_tf.data import procedural  # noqa: E402
 from cheaper_nerf_tf.training.trainer import Trainer  # noqa: E402
 
@@ -32,8 +39,8 @@ def main(method: str) -> None:
         cfg = Config(
             data=DataConfig(scene="embedded", data_dir=data, procedural_size=16),
             model=ModelConfig(netdepth=2, netwidth=16, netdepth_fine=2, netwidth_fine=16,
-                              skips=(), multires=4, multires_views=2, hash_levels=4,
-                              hash_log2_size=10, hash_max_res=64, hash_hidden=16),
+                              skips=(), multires=4, multires_views=2),
+            hash=HashConfig(hash_levels=4, hash_log2_size=10, hash_max_res=64, hash_hidden=16),
             # deterministic sampling: each replica draws its own jitter, a single device
             # another, so only without jitter can the two steps agree exactly
             render=RenderConfig(method=method, n_samples=16, perturb=False,

@@ -170,7 +170,7 @@ def test_a_run_builds_from_a_setup_resolved_once_before_it(tiny_embedded, tmp_pa
     assert s.cfg.train.precision in ("float32", "mixed_bfloat16")
     assert s.cfg.render.kernels in ("native", "tf")
     assert s.cfg.render.pool_factor == 1 and s.cfg.render.occ_warmup == 64  # the method's
-    assert s.cfg.model.hash_max_res == 512  # for_scene: the embedded scene's box
+    assert s.cfg.hash.hash_max_res == 512  # for_scene: the embedded scene's box
     assert s.aabb is not None and s.scene.height == 16
     assert sum(line.startswith("--precision=auto") for line in lines) == 1
     monkeypatch.setattr(run_module, "resolve", lambda *a, **k: 1 / 0)

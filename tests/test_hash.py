@@ -212,15 +212,15 @@ def test_the_density_gradient_is_truncated_and_finite_for_huge_logits():
 @pytest.mark.parametrize("kernels", ["tf", pytest.param("native", marks=pytest.mark.skipif(
     not native.available(), reason="the C++ ops are unavailable"))])
 def test_cheaper_hash_trains_resumes_and_renders(tiny_embedded, tmp_path, kernels):
-    from cheaper_nerf_tf.config import Config, DataConfig, ModelConfig, RenderConfig, TrainConfig
+    from cheaper_nerf_tf.config import Config, DataConfig, HashConfig, RenderConfig, TrainConfig
     from cheaper_nerf_tf.training.run import load_run
     from cheaper_nerf_tf.training.trainer import Trainer
 
     def cfg(steps):
         return Config(data=DataConfig(scene="embedded", data_dir=tiny_embedded,
                                       procedural_size=16),
-                      model=ModelConfig(hash_levels=4, hash_log2_size=10, hash_max_res=64,
-                                        hash_hidden=16),
+                      hash=HashConfig(hash_levels=4, hash_log2_size=10, hash_max_res=64,
+                                      hash_hidden=16),
                       render=RenderConfig(method="cheaper_hash", n_samples=16, chunk=128,
                                           occ_resolution=8, occ_warmup=3, occ_update_every=2,
                                           kernels=kernels),

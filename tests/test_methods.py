@@ -11,7 +11,7 @@ import pytest
 
 from cheaper_nerf_tf import methods
 from cheaper_nerf_tf.cli.flags import config_from_flagfile
-from cheaper_nerf_tf.config import Config
+from cheaper_nerf_tf.config import Config, RenderConfig, TrainConfig
 from cheaper_nerf_tf.errors import ConfigError
 from cheaper_nerf_tf.methods.hooks import Hook
 from cheaper_nerf_tf.training.trainer import Trainer
@@ -50,26 +50,51 @@ def test_a_flag_beats_the_method_and_an_unknown_method_is_one_line():
 
 def test_an_older_runs_config_reads_as_it_trained():
     """Before methods owned their defaults, cheaper_hash had its own copies of four
-    settings and vanilla ignored --pool_factor: Config.from_dict reads such a record as
-    the run used it."""
+    settings and vanilla ignored --pool_factor; before they owned the learning rate it
+    read hash_lrate and hash_weight_decay; before the hash field had its own section its
+    settings sat in the model's: config_of_record reads each record as the run used it."""
     old = {"render": {"method": "cheaper_hash", "pool_factor": 4, "hash_pool_factor": 1,
                       "occ_warmup": 200, "hash_occ_warmup": 64, "render_step": 0.0,
-                      "hash_render_step": -1.0, "march_segments": 0}}
-    r = Config.from_dict(old).render
+                      "hash_render_step": -1.0, "march_segments": 0},
+           "model": {"netwidth": 128, "hash_levels": 8, "hash_log2_size": 17},
+           "train": {"lrate": 1e-3, "hash_lrate": 2e-2, "hash_weight_decay": 1e-5}}
+    cfg = methods.config_of_record(old)
+    r = cfg.render
     assert (r.pool_factor, r.occ_warmup, r.render_step, r.march_segments) == (1, 64, -1, 1)
-    vanilla = Config.from_dict({"render": {"method": "vanilla", "pool_factor": 4}})
+    assert (cfg.train.lrate, cfg.train.weight_decay) == (2e-2, 1e-5)
+    assert (cfg.hash.hash_levels, cfg.hash.hash_log2_size, cfg.model.netwidth) == (8, 17, 128)
+    assert methods.fold_record(methods.fold_record(old)) == methods.fold_record(old)
+    # a NeRF method's record: its own lrate, no weight decay
+    nerf = methods.config_of_record({"render": {"method": "cheaper_occ", "pool_factor": 4},
+                                     "train": {"lrate": 1e-3, "hash_lrate": 1e-2,
+                                               "hash_weight_decay": 1e-6}}).train
+    assert (nerf.lrate, nerf.weight_decay) == (1e-3, 0.0)
+    vanilla = methods.config_of_record({"render": {"method": "vanilla", "pool_factor": 4}})
     assert methods.resolve(vanilla).render.stage_pool_factor("coarse") == 1
+    # today's layout has no twins left to read
+    with pytest.raises(ConfigError, match="unknown TrainConfig keys"):
+        Config.from_dict({"train": {"hash_lrate": 1e-2}})
+
+
+def test_the_learning_rate_and_weight_decay_are_the_methods():
+    for name, (lrate, decay) in {"vanilla": (5e-4, 0.0), "cheaper": (5e-4, 0.0),
+                                 "cheaper_occ": (5e-4, 0.0), "cheaper_hash": (1e-2, 1e-6)}.items():
+        t = methods.resolve(Config(render=RenderConfig(method=name))).train
+        assert (t.lrate, t.weight_decay) == (lrate, decay), name
+        given = methods.resolve(Config(render=RenderConfig(method=name),
+                                       train=TrainConfig(lrate=3e-3, weight_decay=0.0))).train
+        assert (given.lrate, given.weight_decay) == (3e-3, 0.0)
 
 
 def test_no_module_outside_methods_tests_a_methods_name():
-    """The rest of the package asks the method (config_legacy.py reads older runs' records)."""
+    """The rest of the package asks the method (methods/legacy.py reads older records)."""
     names = set(methods.names())
     found = []
     for folder, _, files in os.walk(PACKAGE):
         if os.path.basename(folder) == "methods":
             continue
         for name in files:
-            if not name.endswith(".py") or (name == "config_legacy.py" and folder == PACKAGE):
+            if not name.endswith(".py"):
                 continue
             path = os.path.join(folder, name)
             for node in ast.walk(ast.parse(open(path).read())):

@@ -89,9 +89,8 @@ def test_the_distortion_weight_adds_the_loss_to_the_first_step(tiny_embedded, tm
         cfg = tiny_config(tiny_embedded, str(tmp_path / f"w{weight}"), method=method,
                           max_steps=1, image_every=0, distortion=weight)
         if method == "cheaper_hash":
-            cfg = cfg.replace(render={"n_importance": 0}, model={"hash_levels": 4,
-                                                                 "hash_log2_size": 10,
-                                                                 "hash_xla": False})
+            cfg = cfg.replace(render={"n_importance": 0}, hash={
+                "hash_levels": 4, "hash_log2_size": 10, "hash_xla": False})
         stats = Trainer(cfg, log=lambda s: None).train()
         losses.append(stats["loss"])
     assert np.isfinite(losses).all()

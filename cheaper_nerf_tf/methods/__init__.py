@@ -4,6 +4,8 @@
     names()                    every registered name
     register(method)           add one (a module that subclasses Method, imported here)
     resolve(cfg) -> Config     cfg with its method's defaults filled and checked
+    config_of_record(d)        Config of a run's recorded config.json, in any version's
+                               layout (legacy.py folds older records)
 
 Built in: vanilla.py (NeRF), cheaper.py (Cheaper-NeRF: pooling and the density mask),
 cheaper_occ.py (+ an occupancy grid), cheaper_hash.py (+ the hash-grid field). Each
@@ -22,3 +24,4 @@ from cheaper_nerf_tf.methods.base import (  # noqa: F401
     shape_groups,
     unregister,
 )
+from cheaper_nerf_tf.methods.legacy import config_of_record, fold_record  # noqa: F401

@@ -54,7 +54,7 @@ class Method:
     name = ""
     defaults: Mapping[str, Any] = {"pool_factor": 1, "density_mask": False,
                                    "ray_clip": "none", "occ_warmup": 0, "render_step": 0.0,
-                                   "march_segments": 0}
+                                   "march_segments": 0, "lrate": 5e-4, "weight_decay": 0.0}
     grid = False
     shape_groups: frozenset = frozenset()
     fine_stage = True
@@ -109,9 +109,13 @@ class Method:
         return None
 
     def make_optimizer(self, cfg: Config, variables: Sequence = ()) -> keras.optimizers.Optimizer:
-        """Adam on NeRF's decay of --lrate (loss-scaled under mixed_float16)."""
-        return optimizers.loss_scaled(cfg, keras.optimizers.Adam(
-            learning_rate=optimizers.lr_schedule(cfg.train.lrate, cfg)))
+        """Adam on NeRF's decay of --lrate, --weight_decay on the MLP kernels only
+        (variables: the fields' trainable ones, to exclude the rest), loss-scaled under
+        mixed_float16."""
+        decay = cfg.train.weight_decay
+        opt = keras.optimizers.Adam(learning_rate=optimizers.lr_schedule(cfg.train.lrate, cfg),
+                                    weight_decay=decay or None)
+        return optimizers.loss_scaled(cfg, optimizers.kernels_only(opt, decay, variables))
 
     def fixed_precision(self, cfg: Config) -> Optional[Tuple[str, str]]:
         """(policy, why) where this method decides --precision=auto alone; None: the

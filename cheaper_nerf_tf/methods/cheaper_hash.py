@@ -49,22 +49,23 @@ class CheaperHash(CheaperOcc):
     core of the Xeon, for 10% more points)."""
 
     name = "cheaper_hash"
-    defaults = {"pool_factor": 1, "occ_warmup": 64, "render_step": -1.0, "march_segments": 1}
+    defaults = {"pool_factor": 1, "occ_warmup": 64, "render_step": -1.0, "march_segments": 1,
+                "lrate": 1e-2, "weight_decay": 1e-6}
     shape_groups = frozenset({"grid", "hash"})
     fine_stage = False
     bf16_warmup = False
 
     def for_scene(self, cfg: Config, scene, box, log: Logger) -> Config:
         """--hash_max_res=0: the finest level from the scene (scene_hash_max_res)."""
-        if cfg.model.hash_max_res or box is None:
+        if cfg.hash.hash_max_res or box is None:
             return cfg
         res = scene_hash_max_res(scene, box)
         log(f"--hash_max_res=auto: {res} (the box spans {pixels_across(scene, box):.0f} "
             "pixels of a training view)")
-        return cfg.replace(model={"hash_max_res": res})
+        return cfg.replace(hash={"hash_max_res": res})
 
     def build_field(self, cfg: Config, stage: str, policy: str, box=None) -> HashField:
-        m = cfg.model
+        m = cfg.hash
         return HashField(np.asarray(box).reshape(-1), m.hash_levels, m.hash_features,
                          m.hash_log2_size, m.hash_min_res, m.hash_max_res, m.hash_hidden,
                          pool_factor=cfg.render.stage_pool_factor(stage), xla=m.hash_xla,
@@ -72,17 +73,14 @@ class CheaperHash(CheaperOcc):
                          name=stage).build_for(cfg.render.n_samples)
 
     def make_optimizer(self, cfg: Config, variables: Sequence = ()) -> keras.optimizers.Optimizer:
-        """Instant-NGP's Adam (--hash_lrate on NeRF's decay, betas 0.9 and 0.99, eps
-        1e-15) with --hash_weight_decay on the MLP kernels only (variables: the fields'
-        trainable ones, to exclude the rest)."""
+        """Instant-NGP's Adam (--lrate on NeRF's decay, betas 0.9 and 0.99, eps 1e-15)
+        with --weight_decay on the MLP kernels only."""
         t = cfg.train
         opt = optimizers.FusedAdam(
-            learning_rate=optimizers.lr_schedule(t.hash_lrate, cfg), beta_1=0.9,
-            beta_2=0.99, epsilon=1e-15, weight_decay=t.hash_weight_decay or None)
-        if t.hash_weight_decay:
-            opt.exclude_from_weight_decay(
-                var_list=[v for v in variables if "kernel" not in v.path])
-        return optimizers.loss_scaled(cfg, opt)
+            learning_rate=optimizers.lr_schedule(t.lrate, cfg), beta_1=0.9,
+            beta_2=0.99, epsilon=1e-15, weight_decay=t.weight_decay or None)
+        return optimizers.loss_scaled(cfg, optimizers.kernels_only(opt, t.weight_decay,
+                                                                   variables))
 
     def fixed_precision(self, cfg: Config) -> Optional[Tuple[str, str]]:
         return "float32", ("the hash field: its 64-wide MLPs and table lookups are not "

@@ -81,15 +81,14 @@ def settings_mismatch(saved: Dict, current: Dict) -> List[str]:
     def fine_size(d, name):  # 0: the coarse network's size
         return get(d, "model", name) or get(d, "model", name[:-len("_fine")])
 
-    both = (saved, current)
+    both = (methods.fold_record(saved), current)  # a record in an older layout too
     has_fine = all((get(d, "render", "n_importance") or 0) > 0 for d in both)
     groups = set().union(*(methods.shape_groups(get(d, "render", "method")) for d in both))
-    has_grid, has_hash = "grid" in groups, "hash" in groups
     out = []
     for section, f in config.settings():
         rule, name = f.metadata["shapes"], f.name
-        if not rule or (rule == "fine" and not has_fine) or (rule == "grid" and not has_grid) \
-                or (rule == "hash" and not has_hash):
+        if not rule or (rule == "fine" and not has_fine) or (
+                rule in config.SHAPE_GROUPS and rule not in groups):
             continue
         a, b = (fine_size(d, name) if rule == "fine" else get(d, section, name) for d in both)
         if rule == "presence":  # what matters is whether the stage exists

@@ -129,7 +129,7 @@ def run_overrides(s: Settings, run_root: str, method: str) -> List[str]:
         base.append(f"--data_dir={s.data_dir}")
     if s.scene == "embedded":
         # the paper's scale on the embedded scene: 100x100 images, NeRF's full-width MLP
-        base += ["--procedural_size=100", "--netwidth=256", "--lrate=5e-4"]
+        base += ["--procedural_size=100", "--netwidth=256"]
     if s.quick:
         base += ["--procedural_size=32", "--netdepth=2", "--netwidth=32", "--n_samples=16",
                  "--batch_size=128", "--multires=4", "--multires_views=2", "--chunk=1024",
@@ -184,9 +184,10 @@ def run_summary(trainer) -> dict:
 
 def config_of_run(run_dir: str):
     """The Config a trained run folder was trained with (its config.json), run_dir set."""
-    from cheaper_nerf_tf.config import Config
+    from cheaper_nerf_tf.methods import config_of_record
 
     with open(os.path.join(run_dir, "config.json")) as f:
         saved = json.load(f)
-    cfg = Config.from_dict({k: saved[k] for k in ("data", "model", "render", "train")})
+    cfg = config_of_record({k: saved[k] for k in ("data", "model", "hash", "render", "train")
+                            if k in saved})
     return cfg.replace(train={"run_dir": run_dir})
