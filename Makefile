@@ -26,7 +26,7 @@ RUN_ARGS = --flagfile=$(FLAGFILE) --method=$(METHOD) $(if $(DATA_DIR),--data_dir
 # make train BUDGET=15m: that much training time (resumable), the schedule over it
 TRAIN_ARGS = $(RUN_ARGS) $(if $(BUDGET),--budget=$(BUDGET))
 # without SCENE on the command line the benchmark picks lego_100 when ../shared has it
-BENCH_ARGS = $(if $(filter command line environment,$(origin SCENE)),--scene=$(SCENE)) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(if $(STEPS),--steps=$(STEPS)) $(if $(BUDGET),--budget=$(BUDGET)) $(if $(CONVERGE),--converge) $(if $(HIERARCHICAL),--hierarchical) $(if $(RUN_ROOT),--run_root=$(RUN_ROOT)) $(ARGS)
+BENCH_ARGS = $(if $(filter command line environment,$(origin SCENE)),--scene=$(SCENE)) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(if $(STEPS),--steps=$(STEPS)) $(if $(BUDGET),--budget=$(BUDGET)) $(if $(CONVERGE),--converge) $(if $(HIERARCHICAL),--hierarchical) $(if $(RUN_ROOT),--run_root=$(RUN_ROOT)) $(if $(PARALLEL),--parallel) $(ARGS)
 
 POSES_ARGS = --images=$(IMAGES) $(if $(OUT),--out=$(OUT)) $(if $(FACTOR),--factor=$(FACTOR)) $(ARGS)
 
@@ -39,7 +39,7 @@ help:  ## list the targets
 	@echo "make poses IMAGES=photos/ [OUT=data/nerf_llff_data/<name>]   your photos -> an LLFF scene"
 	@echo "make benchmark [SCENE=...] [STEPS=1000]   vanilla vs Cheaper-NeRF, error against time"
 	@echo "make benchmark-quick      the benchmark's pipeline at a toy size, in under 2 minutes"
-	@echo "make benchmark SCENE=lego CONVERGE=1 [BUDGET=90m] [RUN_ROOT=...]   pool 1 vs 4 trained to convergence (hours; resumable)"
+	@echo "make benchmark SCENE=lego CONVERGE=1 [BUDGET=90m] [RUN_ROOT=...] [PARALLEL=1]   pool 1 vs 4 trained to convergence (hours; resumable; PARALLEL=1: each run on its own core)"
 	@echo "make benchmark HIERARCHICAL=1 [STEPS=1000|BUDGET=45m|CONVERGE=1] [ARGS=--extra=batch_size=256]   NeRF's two passes pooled on neither, one or both (hours; resumable)"
 	@echo "make benchmark-hierarchical-gpu   the same at lego_200 with 1024 rays a step, sized for one GPU"
 	@echo "make tensorboard [HOST=0.0.0.0]  serve runs/ on localhost:6006 (HOST: share it)"

@@ -188,7 +188,8 @@ def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
         with tf.GradientTape() as tape:
             tape.watch([rgb, sigma])
             res = compositing.render_packed(rgb, sigma, samples.t_points, deltas,
-                                            samples.ray_ids, r, ctx.background)
+                                            samples.ray_ids, r, ctx.background,
+                                            kernel=cfg.render.kernels)
             total = tf.reduce_sum(res["rgb"])
         return tape.gradient(total, [rgb, sigma])
     out["composite_fwd_bwd"] = {"seconds": median_time(lambda: composite()[0].numpy(),

@@ -3,6 +3,7 @@ time with a checkpoint, the same command resumes with what is left, and the lear
 rate decays by the elapsed fraction of the budget."""
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -66,11 +67,14 @@ def test_a_budget_run_stops_on_time_checkpointed_and_resumes_with_what_is_left(
     assert any("time budget of 3 s is spent" in line for line in lines)
 
     lines.clear()  # a larger budget trains what is left, from the recorded time
-    more = budget_trainer(tiny_embedded, run_dir, 5.0, lines.append)
+    # (2 s past what the first run used: on a loaded machine its first step, the
+    # tracing, can outlast a fixed larger budget)
+    larger = float(np.ceil(first.elapsed)) + 2.0
+    more = budget_trainer(tiny_embedded, run_dir, larger, lines.append)
     assert more.train()["steps_run"] > 0 and more.step_value > step
     assert any(f"{first.elapsed:.0f} s used" in line for line in lines)
-    assert more.elapsed >= 5.0 > more.elapsed - max(more.step_times)
-    assert float(more.budget_lr.fraction) >= first.elapsed / 5.0  # counted from the record
+    assert more.elapsed >= larger > more.elapsed - max(more.step_times)
+    assert float(more.budget_lr.fraction) >= first.elapsed / larger  # counted from the record
 
 
 @pytest.mark.slow
@@ -84,7 +88,9 @@ def test_make_train_budget_is_the_entry_points_budget(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     out = done.stdout + done.stderr
     assert "time budget 4 s of training: 0 s used, 4 s left" in out
-    assert "time budget: 4 s of 4 s of training used" in out
+    # 4 s, or more where the step that crossed the budget (the first: the tracing) was slow
+    used = re.search(r"time budget: (\d+) s of 4 s of training used", out)
+    assert used and int(used.group(1)) >= 4, out[-2000:]
     assert "/1000000000" not in out  # progress shows the time left, not a step count
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["train"]["max_seconds"] == 4.0
