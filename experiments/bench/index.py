@@ -36,6 +36,8 @@ SUPERSEDED = {
     "lego-hash-profile": "roofline (the same step's parts, before and after the C++ ops)",
     "lego-hierarchical-500": "lego-hierarchical (the same study, to 1000 steps, with its "
                              "25-view finals)",
+    "lego-hierarchical-converge-interim": "lego-auto-hierarchical-converge (the same study, "
+                                          "to the end of its schedule at 6096 s)",
 }
 # folders kept in the tree that a later folder extends (the same runs, resumed further)
 EXTENDED = {
