@@ -22,7 +22,9 @@ STAMP := $(VENV)/.installed-$(TF_EXTRA)
 # be built, runs use TensorFlow's own ops
 NATIVE_STAMP := $(VENV)/.native-built
 NATIVE_SRC := $(wildcard cheaper_nerf_tf/native/*.cc cheaper_nerf_tf/native/*.h)
-RUN_ARGS = --flagfile=$(FLAGFILE) --method=$(METHOD) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(ARGS)
+# a scene's settings for one method alone, where there are any (read after the scene's)
+METHOD_FLAGFILE := $(wildcard experiments/configs/$(SCENE)/$(METHOD).flags)
+RUN_ARGS = --flagfile=$(FLAGFILE) $(if $(METHOD_FLAGFILE),--flagfile=$(METHOD_FLAGFILE)) --method=$(METHOD) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(ARGS)
 # make train BUDGET=15m: that much training time (resumable), the schedule over it
 TRAIN_ARGS = $(RUN_ARGS) $(if $(BUDGET),--budget=$(BUDGET))
 # without SCENE on the command line the benchmark picks lego_100 when ../shared has it

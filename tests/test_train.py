@@ -152,6 +152,34 @@ def test_all_flagfiles_parse_into_valid_configs():
             assert cfg.data.scene == os.path.basename(path)[:-len(".flags")]
 
 
+def test_a_scenes_method_flagfile_sets_that_method_alone():
+    """experiments/configs/<scene>/<method>.flags: read after the scene's by make's run
+    commands for that method only; the method's own defaults hold elsewhere."""
+    import subprocess
+
+    from cheaper_nerf_tf import methods
+    from cheaper_nerf_tf.cli.flags import config_from_flagfile
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    configs = os.path.join(root, "experiments", "configs")
+    found = sorted(glob.glob(os.path.join(configs, "*", "*.flags")))
+    assert found
+    for path in found:
+        scene, method = os.path.basename(os.path.dirname(path)), os.path.basename(path)[:-6]
+        assert method in methods.names() and os.path.isfile(os.path.join(configs, f"{scene}.flags"))
+    scene_file = os.path.join(configs, "embedded.flags")
+    with_file = config_from_flagfile(scene_file, [
+        f"--flagfile={os.path.join(configs, 'embedded', 'vanilla.flags')}", "--method=vanilla"])
+    assert with_file.train.lrate == 1e-3
+    assert config_from_flagfile(scene_file, ["--method=vanilla"]).train.lrate == 5e-4
+    assert config_from_flagfile(scene_file, ["--method=cheaper_hash"]).train.lrate == 1e-2
+    plans = {m: subprocess.run(["make", "-n", "train", "SCENE=embedded", f"METHOD={m}"],
+                               cwd=root, capture_output=True, text=True).stdout
+             for m in ("vanilla", "cheaper_hash")}
+    assert "--flagfile=experiments/configs/embedded/vanilla.flags" in plans["vanilla"]
+    assert "configs/embedded/" not in plans["cheaper_hash"]
+
+
 @pytest.mark.slow
 def test_train_entry_point_trains_resumes_and_reports(tmp_path):
     """`make train` in miniature: the absl entry point with the embedded flagfile."""
