@@ -35,6 +35,13 @@ namespace {
 constexpr float kTauMax = 1e4f;      // compositing.TAU_MAX
 constexpr float kSigmaMax = 1e30f;   // compositing.SIGMA_MAX
 
+// The packed samples both ops read (inputs 0-5), checked.
+struct Packed {
+  int64_t k = 0, rays = 0;
+  std::vector<int64_t> starts;  // [rays + 1]: each ray's first sample
+  const float *rgb = nullptr, *sigma = nullptr, *t = nullptr, *deltas = nullptr;
+};
+
 // InvalidArgument unless the six inputs agree: shapes, num_rays >= 0, ray ids sorted in
 // [0, num_rays). Fills starts [R + 1] with each ray's first sample.
 absl::Status CheckPacked(OpKernelContext* ctx, std::vector<int64_t>* starts) {
@@ -70,6 +77,26 @@ absl::Status CheckPacked(OpKernelContext* ctx, std::vector<int64_t>* starts) {
   return absl::OkStatus();
 }
 
+// Packed's fields from the inputs, once CheckPacked accepts them.
+absl::Status ReadPacked(OpKernelContext* ctx, Packed* p) {
+  TF_RETURN_IF_ERROR(CheckPacked(ctx, &p->starts));
+  p->k = ctx->input(0).dim_size(0);
+  p->rays = static_cast<int64_t>(p->starts.size()) - 1;
+  p->rgb = ctx->input(0).flat<float>().data();
+  p->sigma = ctx->input(1).flat<float>().data();
+  p->t = ctx->input(2).flat<float>().data();
+  p->deltas = ctx->input(3).flat<float>().data();
+  return absl::OkStatus();
+}
+
+// A float32 output of the given shape; its data.
+absl::Status Output(OpKernelContext* ctx, int index, TensorShape shape, float** data) {
+  Tensor* out = nullptr;
+  TF_RETURN_IF_ERROR(ctx->allocate_output(index, shape, &out));
+  *data = out->flat<float>().data();
+  return absl::OkStatus();
+}
+
 // The capped optical depth of one sample, and where the caps pass the gradient, as
 // tf.minimum (to its first argument where it is <= the second: never for a NaN) and
 // tf.where do: pass_tau from tau to the product, pass_cap from the capped density to
@@ -98,23 +125,16 @@ class CompositePackedOp : public OpKernel {
   explicit CompositePackedOp(OpKernelConstruction* ctx) : OpKernel(ctx) {}
 
   void Compute(OpKernelContext* ctx) override {
-    std::vector<int64_t> starts;
-    OP_REQUIRES_OK(ctx, CheckPacked(ctx, &starts));
-    const int64_t k = ctx->input(0).dim_size(0);
-    const int64_t rays = static_cast<int64_t>(starts.size()) - 1;
-    Tensor *color_t, *depth_t, *acc_t, *w_t;
-    OP_REQUIRES_OK(ctx, ctx->allocate_output(0, TensorShape({rays, 3}), &color_t));
-    OP_REQUIRES_OK(ctx, ctx->allocate_output(1, TensorShape({rays}), &depth_t));
-    OP_REQUIRES_OK(ctx, ctx->allocate_output(2, TensorShape({rays}), &acc_t));
-    OP_REQUIRES_OK(ctx, ctx->allocate_output(3, TensorShape({k}), &w_t));
-    const float* rgb = ctx->input(0).flat<float>().data();
-    const float* sigma = ctx->input(1).flat<float>().data();
-    const float* t = ctx->input(2).flat<float>().data();
-    const float* deltas = ctx->input(3).flat<float>().data();
-    float* color = color_t->flat<float>().data();
-    float* depth = depth_t->flat<float>().data();
-    float* acc = acc_t->flat<float>().data();
-    float* w = w_t->flat<float>().data();
+    Packed p;
+    OP_REQUIRES_OK(ctx, ReadPacked(ctx, &p));
+    const int64_t rays = p.rays;
+    const std::vector<int64_t>& starts = p.starts;
+    const float *rgb = p.rgb, *sigma = p.sigma, *t = p.t, *deltas = p.deltas;
+    float *color, *depth, *acc, *w;
+    OP_REQUIRES_OK(ctx, Output(ctx, 0, TensorShape({rays, 3}), &color));
+    OP_REQUIRES_OK(ctx, Output(ctx, 1, TensorShape({rays}), &depth));
+    OP_REQUIRES_OK(ctx, Output(ctx, 2, TensorShape({rays}), &acc));
+    OP_REQUIRES_OK(ctx, Output(ctx, 3, TensorShape({p.k}), &w));
     auto* workers = ctx->device()->tensorflow_cpu_worker_threads();
     tensorflow::Shard(NumThreads(ctx), workers->workers, rays, 200,
                       [&](int64_t begin, int64_t end) {
@@ -148,31 +168,24 @@ class CompositePackedGradOp : public OpKernel {
   explicit CompositePackedGradOp(OpKernelConstruction* ctx) : OpKernel(ctx) {}
 
   void Compute(OpKernelContext* ctx) override {
-    std::vector<int64_t> starts;
-    OP_REQUIRES_OK(ctx, CheckPacked(ctx, &starts));
-    const int64_t k = ctx->input(0).dim_size(0);
-    const int64_t rays = static_cast<int64_t>(starts.size()) - 1;
+    Packed p;
+    OP_REQUIRES_OK(ctx, ReadPacked(ctx, &p));
+    const int64_t k = p.k, rays = p.rays;
+    const std::vector<int64_t>& starts = p.starts;
+    const float *rgb = p.rgb, *sigma = p.sigma, *t = p.t, *deltas = p.deltas;
     OP_REQUIRES_OK(ctx, ExpectShape(ctx->input(6), "d_color", {rays, 3}));
     OP_REQUIRES_OK(ctx, ExpectShape(ctx->input(7), "d_depth", {rays}));
     OP_REQUIRES_OK(ctx, ExpectShape(ctx->input(8), "d_acc", {rays}));
     OP_REQUIRES_OK(ctx, ExpectShape(ctx->input(9), "d_weights", {k}));
-    Tensor *d_rgb_t, *d_sigma_t, *d_t_t, *d_delta_t;
-    OP_REQUIRES_OK(ctx, ctx->allocate_output(0, TensorShape({k, 3}), &d_rgb_t));
-    OP_REQUIRES_OK(ctx, ctx->allocate_output(1, TensorShape({k}), &d_sigma_t));
-    OP_REQUIRES_OK(ctx, ctx->allocate_output(2, TensorShape({k}), &d_t_t));
-    OP_REQUIRES_OK(ctx, ctx->allocate_output(3, TensorShape({k}), &d_delta_t));
-    const float* rgb = ctx->input(0).flat<float>().data();
-    const float* sigma = ctx->input(1).flat<float>().data();
-    const float* t = ctx->input(2).flat<float>().data();
-    const float* deltas = ctx->input(3).flat<float>().data();
+    float *d_rgb, *d_sigma, *d_t, *d_delta;
+    OP_REQUIRES_OK(ctx, Output(ctx, 0, TensorShape({k, 3}), &d_rgb));
+    OP_REQUIRES_OK(ctx, Output(ctx, 1, TensorShape({k}), &d_sigma));
+    OP_REQUIRES_OK(ctx, Output(ctx, 2, TensorShape({k}), &d_t));
+    OP_REQUIRES_OK(ctx, Output(ctx, 3, TensorShape({k}), &d_delta));
     const float* g_color = ctx->input(6).flat<float>().data();
     const float* g_depth = ctx->input(7).flat<float>().data();
     const float* g_acc = ctx->input(8).flat<float>().data();
     const float* g_w = ctx->input(9).flat<float>().data();
-    float* d_rgb = d_rgb_t->flat<float>().data();
-    float* d_sigma = d_sigma_t->flat<float>().data();
-    float* d_t = d_t_t->flat<float>().data();
-    float* d_delta = d_delta_t->flat<float>().data();
     auto* workers = ctx->device()->tensorflow_cpu_worker_threads();
     tensorflow::Shard(NumThreads(ctx), workers->workers, rays, 400,
                       [&](int64_t begin, int64_t end) {
