@@ -22,7 +22,7 @@ def test_cores_are_assigned_in_order_and_shared_round_robin():
 
 
 def test_a_child_runs_the_same_benchmark_for_its_run_alone():
-    argv = ["--converge", "--parallel", "--extra=batch_size=256", "--shard=x"]
+    argv = ["--converge", "--parallel", "--extra=batch_size=256", "--shard=x", "--fresh"]
     assert parallel.child_argv(argv, "h_vanilla_occ") == [
         "--converge", "--extra=batch_size=256", "--shard=h_vanilla_occ"]
 

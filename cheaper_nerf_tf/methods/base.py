@@ -112,10 +112,9 @@ class Method:
         """Adam on NeRF's decay of --lrate, --weight_decay on the MLP kernels only
         (variables: the fields' trainable ones, to exclude the rest), loss-scaled under
         mixed_float16."""
-        decay = cfg.train.weight_decay
         opt = keras.optimizers.Adam(learning_rate=optimizers.lr_schedule(cfg.train.lrate, cfg),
-                                    weight_decay=decay or None)
-        return optimizers.loss_scaled(cfg, optimizers.kernels_only(opt, decay, variables))
+                                    weight_decay=cfg.train.weight_decay or None)
+        return optimizers.loss_scaled(cfg, optimizers.kernels_only(opt, variables))
 
     def fixed_precision(self, cfg: Config) -> Optional[Tuple[str, str]]:
         """(policy, why) where this method decides --precision=auto alone; None: the

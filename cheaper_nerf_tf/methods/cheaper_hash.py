@@ -79,8 +79,7 @@ class CheaperHash(CheaperOcc):
         opt = optimizers.FusedAdam(
             learning_rate=optimizers.lr_schedule(t.lrate, cfg), beta_1=0.9,
             beta_2=0.99, epsilon=1e-15, weight_decay=t.weight_decay or None)
-        return optimizers.loss_scaled(cfg, optimizers.kernels_only(opt, t.weight_decay,
-                                                                   variables))
+        return optimizers.loss_scaled(cfg, optimizers.kernels_only(opt, variables))
 
     def fixed_precision(self, cfg: Config) -> Optional[Tuple[str, str]]:
         return "float32", ("the hash field: its 64-wide MLPs and table lookups are not "

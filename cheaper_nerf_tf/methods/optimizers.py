@@ -46,11 +46,10 @@ def budget_schedule(optimizer: keras.optimizers.Optimizer):
     return schedule if isinstance(schedule, BudgetDecay) else None
 
 
-def kernels_only(opt: keras.optimizers.Optimizer, decay: float,
-                 variables) -> keras.optimizers.Optimizer:
-    """opt with its weight decay (when > 0) on the MLP kernels of variables alone: not
-    the biases, not a hash table."""
-    if decay:
+def kernels_only(opt: keras.optimizers.Optimizer, variables) -> keras.optimizers.Optimizer:
+    """opt with its weight decay (where it has one) on the MLP kernels of variables
+    alone: not the biases, not a hash table."""
+    if opt.weight_decay:
         opt.exclude_from_weight_decay(var_list=[v for v in variables if "kernel" not in v.path])
     return opt
 

@@ -32,10 +32,13 @@ def assign_cores(runs: List[str], cores: List[int]) -> Dict[str, int]:
     return {r: cores[i % len(cores)] for i, r in enumerate(runs)}
 
 
+# the parent's own: a child given --fresh would move aside the run root its sibling trains in
+PARENT_ONLY = ("--parallel", "--noparallel", "--shard", "--fresh", "--nofresh")
+
+
 def child_argv(argv: List[str], run: str) -> List[str]:
     """The benchmark's own arguments for the child training `run` alone."""
-    kept = [a for a in argv if a.split("=")[0] not in ("--parallel", "--noparallel",
-                                                       "--shard")]
+    kept = [a for a in argv if a.split("=")[0] not in PARENT_ONLY]
     return kept + [f"--shard={run}"]
 
 
@@ -50,13 +53,12 @@ def run_shards(runs: List[str], argv: List[str], cwd: str, log: Callable) -> Non
     children = {}
     for run, core in cores.items():
         cmd = [sys.executable, "-m", "experiments.benchmark"] + child_argv(argv, run)
-        log(f"--parallel: {run} on core {core} (pid follows)")
         # a session of its own: a Ctrl-C reaches the parent alone, which passes on one
         # SIGTERM (a second signal could cut a child's checkpoint short)
         children[run] = subprocess.Popen(
             cmd, cwd=cwd, start_new_session=True,
             preexec_fn=lambda c=core: os.sched_setaffinity(0, {c}))
-        log(f"--parallel: {run} is pid {children[run].pid}")
+        log(f"--parallel: {run} on core {core} is pid {children[run].pid}")
     try:
         codes = {run: p.wait() for run, p in children.items()}
     except KeyboardInterrupt:
