@@ -109,6 +109,32 @@ class HashConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class ProposalConfig:
+    """The proposal estimator (rendering/proposal.py; cheaper_prop): small density fields
+    that sample each ray in rounds; shape group 'proposal'."""
+    prop_samples: Tuple[int, ...] = setting((64,), "Proposal rounds: samples per ray of "
+                                            "each round's network, first to last (the "
+                                            "field then takes --n_samples).",
+                                            shapes="proposal")
+    prop_levels: int = setting(5, "Proposal networks: hash levels.", range="[1, 32]",
+                               shapes="proposal")
+    prop_log2_size: int = setting(15, "Proposal networks: log2 of the table entries per "
+                                  "level.", range="[4, 24]", shapes="proposal")
+    prop_max_res: int = setting(128, "Proposal networks: the first one's finest level; "
+                                "each later one's doubles it.", range="[2, 65536]",
+                                shapes="proposal")
+    prop_hidden: int = setting(16, "Proposal networks: units of the hidden layer.",
+                               range="[1, 1024]", shapes="proposal")
+    interlevel: float = setting(1.0, "Weight of the interlevel loss that trains the "
+                                "proposal networks.", range="[0, 1e6]")
+    prop_padding: float = setting(0.1, "Share of each round's samples spread evenly over "
+                                  "the ray, whatever the histogram.", range="[0, 1]")
+    prop_anneal_steps: int = setting(1000, "Steps over which the proposal histograms go "
+                                     "from flat to their own (nerfacto's annealing).",
+                                     range="[0, inf)")
+
+
+@dataclasses.dataclass(frozen=True)
 class RenderConfig:
     method: str = setting("vanilla", "vanilla NeRF, Cheaper-NeRF (cheaper), Cheaper-NeRF with "
                           "an occupancy grid (cheaper_occ), or that with the hash-grid field "
@@ -281,7 +307,7 @@ class TrainConfig:
 
 
 SECTIONS = {"data": DataConfig, "model": ModelConfig, "hash": HashConfig,
-            "render": RenderConfig, "train": TrainConfig}
+            "proposal": ProposalConfig, "render": RenderConfig, "train": TrainConfig}
 
 
 def settings() -> Iterator[Tuple[str, dataclasses.Field]]:
@@ -301,6 +327,7 @@ class Config:
     data: DataConfig = dataclasses.field(default_factory=DataConfig)
     model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
     hash: HashConfig = dataclasses.field(default_factory=HashConfig)
+    proposal: ProposalConfig = dataclasses.field(default_factory=ProposalConfig)
     render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
 
@@ -329,6 +356,10 @@ class Config:
                               f"steps, but --max_seconds={self.train.max_seconds:g} decays the "
                               "learning rate by the elapsed fraction of the budget: leave "
                               "--lrate_decay_steps at 0")
+        if any(not 1 <= n <= 8192 for n in self.proposal.prop_samples) or not \
+                self.proposal.prop_samples:
+            raise ConfigError(f"--prop_samples={','.join(map(str, self.proposal.prop_samples))}"
+                              ": give one or more samples-per-ray counts, each in [1, 8192]")
         h = self.hash
         if 0 < h.hash_max_res < h.hash_min_res:
             raise ConfigError(f"--hash_max_res={h.hash_max_res} is below --hash_min_res="

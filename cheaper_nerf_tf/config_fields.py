@@ -15,8 +15,9 @@ from cheaper_nerf_tf.errors import ConfigError
 #   loss_scale as always, where either run is mixed_float16 (its loss scale is a variable)
 #   fine       as always, where both runs have a fine network (0 means the coarse size)
 #   a group    as always, where either run's method has that part (its shape_groups):
-#              'grid' the occupancy grid, 'hash' the hash-grid field
-SHAPE_GROUPS = ("grid", "hash")
+#              'grid' the occupancy grid, 'hash' the hash-grid field, 'proposal' the
+#              proposal estimator's networks
+SHAPE_GROUPS = ("grid", "hash", "proposal")
 SHAPE_RULES = ("always", "presence", "loss_scale", "fine") + SHAPE_GROUPS
 
 

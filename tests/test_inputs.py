@@ -267,15 +267,19 @@ def test_the_resume_check_covers_exactly_the_settings_that_shape_variables():
     base = methods.resolve(config_lib.Config().replace(
         render={"method": "cheaper_occ", "n_importance": 8},
         model={"netdepth_fine": 4, "netwidth_fine": 64}, train={"precision": "mixed_float16"}))
-    hash_base = base.replace(render={"method": "cheaper_hash", "n_importance": 0})
+    # a group's settings shape only the runs of a method that has the part
+    group_base = {"hash": base.replace(render={"method": "cheaper_hash", "n_importance": 0}),
+                  "proposal": base.replace(render={"method": "cheaper_prop",
+                                                   "n_importance": 0})}
     for section, f in config_lib.settings():
         rule = f.metadata["shapes"]
-        if rule == "hash":  # the hash field's settings shape only a cheaper_hash run's
+        if rule in group_base:  # cheaper_occ has neither part
+            old = getattr(getattr(base, section), f.name)
             unshaped = dataclasses.replace(getattr(base, section), **{
-                f.name: getattr(getattr(base, section), f.name) + 1})
+                f.name: old + ((1,) if isinstance(old, tuple) else 1)})
             assert not settings_mismatch(base.to_dict(),
                                          base.replace(**{section: vars(unshaped)}).to_dict())
-        checked = hash_base if rule == "hash" else base
+        checked = group_base.get(rule, base)
         value = getattr(getattr(checked, section), f.name)
         if isinstance(value, bool):
             other = not value

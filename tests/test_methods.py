@@ -30,8 +30,10 @@ def test_each_method_fills_the_settings_it_owns():
     got = {m: render_of(m) for m in methods.names()}
     assert {m: (r.pool_factor, r.density_mask, r.ray_clip) for m, r in got.items()} == {
         "vanilla": (1, False, "none"), "cheaper": (4, True, "none"),
-        "cheaper_occ": (4, True, "aabb"), "cheaper_hash": (1, True, "aabb")}
+        "cheaper_occ": (4, True, "aabb"), "cheaper_hash": (1, True, "aabb"),
+        "cheaper_prop": (1, True, "aabb")}
     assert (got["cheaper_occ"].occ_warmup, got["cheaper_occ"].render_step) == (200, 0)
+    assert got["cheaper_prop"].render_step == 0  # the proposal places n_samples
     assert (got["cheaper_hash"].occ_warmup, got["cheaper_hash"].render_step,
             got["cheaper_hash"].march_segments) == (64, -1, 1)
     assert [m for m in methods.names() if methods.get(m).grid] == ["cheaper_occ",
@@ -78,7 +80,8 @@ def test_an_older_runs_config_reads_as_it_trained():
 
 def test_the_learning_rate_and_weight_decay_are_the_methods():
     for name, (lrate, decay) in {"vanilla": (5e-4, 0.0), "cheaper": (5e-4, 0.0),
-                                 "cheaper_occ": (5e-4, 0.0), "cheaper_hash": (1e-2, 1e-6)}.items():
+                                 "cheaper_occ": (5e-4, 0.0), "cheaper_hash": (1e-2, 1e-6),
+                                 "cheaper_prop": (1e-2, 1e-6)}.items():
         t = methods.resolve(Config(render=RenderConfig(method=name))).train
         assert (t.lrate, t.weight_decay) == (lrate, decay), name
         given = methods.resolve(Config(render=RenderConfig(method=name),

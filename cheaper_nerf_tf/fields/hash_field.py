@@ -68,6 +68,11 @@ def trunc_exp(x):
     return y, grad
 
 
+def inside_unit_cube(u):
+    """[N] whether each point u [N, 3] (box-normalised) lies in [0, 1]^3."""
+    return tf.reduce_all((u >= 0.0) & (u <= 1.0), -1)
+
+
 @keras.saving.register_keras_serializable(package="cheaper_nerf_tf")
 class HashField(keras.Model):
     """Hash encoding + tiny MLPs over a scene box, in the field contract.
@@ -235,9 +240,8 @@ class HashField(keras.Model):
         return rgb[:n], raw[:n]
 
     def _activate(self, raw, points):
-        u = self._unit(points)
-        inside = tf.reduce_all((u >= 0.0) & (u <= 1.0), -1)
-        return tf.where(inside, trunc_exp(raw), tf.zeros_like(raw))
+        return tf.where(inside_unit_cube(self._unit(points)), trunc_exp(raw),
+                        tf.zeros_like(raw))
 
     def get_config(self):
         return {**super().get_config(), **self._arch}

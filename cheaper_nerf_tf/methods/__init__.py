@@ -8,12 +8,19 @@
                                layout (legacy.py folds older records)
 
 Built in: vanilla.py (NeRF), cheaper.py (Cheaper-NeRF: pooling and the density mask),
-cheaper_occ.py (+ an occupancy grid), cheaper_hash.py (+ the hash-grid field). Each
+cheaper_occ.py (+ an occupancy grid), cheaper_hash.py (+ the hash-grid field),
+cheaper_prop.py (that field sampled by proposal networks instead of the grid). Each
 extends the one before and lists only what it changes. hooks.py holds the training
 loop's hook contract and the hooks methods bring; optimizers.py their optimizers.
 """
 
-from cheaper_nerf_tf.methods import cheaper, cheaper_hash, cheaper_occ, vanilla  # noqa: F401
+from cheaper_nerf_tf.methods import (  # noqa: F401
+    cheaper,
+    cheaper_hash,
+    cheaper_occ,
+    cheaper_prop,
+    vanilla,
+)
 from cheaper_nerf_tf.methods.base import (  # noqa: F401
     Method,
     get,

@@ -9,6 +9,7 @@ of the package asks it instead of testing its name (nerfstudio's models are the 
     method.for_scene(cfg, scene, box, log) -> cfg   what it derives from the scene
     method.build_field(cfg, stage, policy, box)     the field of a stage
     method.build_grid(cfg, scene, box)              its occupancy grid, or None
+    method.build_proposal(cfg, box, step)           its proposal sampler, or None
     method.make_optimizer(cfg, variables)
     method.fixed_precision(cfg)      (policy, why) where --precision=auto has no choice
     method.hooks(trainer)            the loop hooks it brings (methods/hooks.py)
@@ -106,6 +107,11 @@ class Method:
 
     def build_grid(self, cfg: Config, scene, box):
         """The run's occupancy grid over box [2, 3], or None (no grid)."""
+        return None
+
+    def build_proposal(self, cfg: Config, box, step):
+        """The run's proposal sampler (rendering/proposal.py) over box [2, 3], reading the
+        step variable `step` for its annealing; or None (no proposal networks)."""
         return None
 
     def make_optimizer(self, cfg: Config, variables: Sequence = ()) -> keras.optimizers.Optimizer:

@@ -86,10 +86,13 @@ class CheaperHash(CheaperOcc):
                            "measured to gain from bfloat16")
 
     def hooks(self, trainer) -> List[hooks.Hook]:
-        out = super().hooks(trainer)
+        return super().hooks(trainer) + self.field_hooks(trainer)
+
+    def field_hooks(self, trainer) -> List[hooks.Hook]:
+        """The hash field's own: its XLA shapes logged, where its query runs under XLA."""
         if getattr(trainer.coarse, "uses_xla", False):
-            out.append(hooks.XlaShapes(bucket_of, trainer.log, trainer.xla_shapes))
-        return out
+            return [hooks.XlaShapes(bucket_of, trainer.log, trainer.xla_shapes)]
+        return []
 
 
 register(CheaperHash())

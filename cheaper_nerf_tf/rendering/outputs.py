@@ -27,6 +27,9 @@ class StageOutput(NamedTuple):
       pass samples from; None for the grid's packed samples (no fine pass follows).
     distortion [R]: each ray's distortion loss (rendering/regularizers.py), where the
       pass was asked for it (--distortion > 0, the final pass in training); else None.
+    interlevel [R]: each ray's interlevel loss (rendering/proposal.py), in training with
+      the proposal estimator; else None.
+    proposal_points []: the proposal networks' evaluations (0 without them).
     """
 
     rgb: tf.Tensor
@@ -41,6 +44,8 @@ class StageOutput(NamedTuple):
     weights: Optional[tf.Tensor] = None
     z_vals: Optional[tf.Tensor] = None
     distortion: Optional[tf.Tensor] = None
+    interlevel: Optional[tf.Tensor] = None
+    proposal_points: Optional[tf.Tensor] = None
 
 
 class RayOutputs(NamedTuple):

@@ -16,9 +16,10 @@ import tensorflow as tf
 
 from cheaper_nerf_tf.config import RenderConfig
 from cheaper_nerf_tf.fields.base import Field
-from cheaper_nerf_tf.rendering import compositing, marching, regularizers, sampling
+from cheaper_nerf_tf.rendering import compositing, marching, proposal, regularizers, sampling
 from cheaper_nerf_tf.rendering.estimators import OccupancyEstimator, query_in_segments
 from cheaper_nerf_tf.rendering.outputs import RayOutputs, StageOutput
+from cheaper_nerf_tf.rendering.proposal import ProposalSampler
 from cheaper_nerf_tf.rendering.rays import clip_to_box
 
 
@@ -136,11 +137,56 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
                        pool=factor, samples=kept, distortion=dist)
 
 
+def render_stage_proposal(field: Field, sampler: ProposalSampler, origins: tf.Tensor,
+                          directions: tf.Tensor, viewdirs: tf.Tensor, near: tf.Tensor,
+                          far: tf.Tensor, background: tf.Tensor, *, n_samples: int,
+                          use_mask: bool, mask_threshold: float = 0.0,
+                          seed: Optional[tf.Tensor] = None, noise_std: float = 0.0,
+                          distortion: bool = False) -> StageOutput:
+    """Render rays [R] on the n_samples intervals the proposal rounds place
+    (proposal.py), the field at their midpoints pooled by its pool factor (k intervals
+    a point, their deltas summed: the paper's pooling on the proposal's samples).
+
+    seed: training (jittered rounds, annealed histograms, density noise, and each ray's
+    interlevel loss in the output) or None (evaluation).
+    Returns a StageOutput with weights and z_vals [R, n_samples / k] (the pooled
+    intervals' weights and mean midpoints) and, in training, interlevel [R].
+    """
+    k = field.pool_factor
+    seeds = [None, None] if seed is None else tf.unstack(
+        tf.random.experimental.stateless_split(seed, 2))
+    props = sampler.sample(origins, directions, near, far, n_samples, seed=seeds[0])
+    edges = props.edges
+    z = 0.5 * (edges[:, 1:] + edges[:, :-1])
+    deltas = (edges[:, 1:] - edges[:, :-1]) * tf.norm(directions, axis=-1, keepdims=True)
+    z_pooled, deltas_pooled = sampling.pool_samples(z, deltas, k)
+    points = origins[:, None, :] + directions[:, None, :] * z[..., None]
+    noise = ({"noise_std": noise_std, "noise_seed": seeds[1]}
+             if noise_std > 0 and seed is not None else {})
+    rgb, sigma = field(points, viewdirs, **noise)
+    out = compositing.render_samples(rgb, sigma, z_pooled, deltas_pooled, background,
+                                     use_mask=use_mask, threshold=mask_threshold)
+    pooled_edges = edges[:, ::k]  # [R, n / k + 1]
+    interlevel = dist = None
+    if seed is not None:
+        interlevel = proposal.interlevel_loss(pooled_edges, out["weights"], props.rounds)
+    if distortion:
+        dist = regularizers.distortion_dense(
+            out["weights"], pooled_edges[:, :-1], pooled_edges[:, 1:] - pooled_edges[:, :-1])
+    return StageOutput(out["rgb"], out["depth"], out["disp"], out["acc"],
+                       composited=out["composited"], mlp_points=tf.size(sigma),
+                       live_points=tf.math.count_nonzero(sigma > 0, dtype=tf.int32),
+                       pool=tf.constant(k, tf.int32), samples=tf.size(z),
+                       weights=out["weights"], z_vals=z_pooled, distortion=dist,
+                       interlevel=interlevel, proposal_points=props.evaluated)
+
+
 def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor],
                 near: tf.Tensor, far: tf.Tensor, background: tf.Tensor, cfg: RenderConfig, *,
                 seed: Optional[tf.Tensor] = None, noise_std: float = 0.0,
                 estimator: Optional[OccupancyEstimator] = None, aabb=None,
-                distortion: bool = False) -> RayOutputs:
+                distortion: bool = False,
+                proposal_sampler: Optional[ProposalSampler] = None) -> RayOutputs:
     """Coarse (and fine, with n_importance > 0) rendering of a ray batch.
 
     Args:
@@ -153,6 +199,8 @@ def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor]
         (the grid methods), or None.
       aabb: [2, 3] the scene box; rays are clipped to it when cfg.clips_rays.
       distortion: the final pass also gives each ray's distortion loss.
+      proposal_sampler: the proposal estimator (cheaper_prop), which places the
+        field's n_samples per ray; or None.
     Returns:
       RayOutputs: coarse, and fine (None without a fine stage).
     """
@@ -168,6 +216,12 @@ def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor]
     seeds = [None] * 4 if seed is None else tf.unstack(
         tf.random.experimental.stateless_split(seed, 4))
     jitter = seeds[0] if cfg.perturb else None
+    if proposal_sampler is not None:
+        return RayOutputs(render_stage_proposal(
+            coarse, proposal_sampler, o, d, v, near, far, background,
+            n_samples=cfg.n_samples, use_mask=cfg.density_mask,
+            mask_threshold=cfg.mask_threshold, seed=seed,
+            noise_std=noise_std if seed is not None else 0.0, distortion=distortion))
     if estimator is not None and cfg.marches(aabb):
         step = marching.step_for(cfg, aabb)
         return RayOutputs(render_stage_packed(

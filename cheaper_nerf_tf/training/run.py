@@ -40,14 +40,17 @@ def default_run_dir(cfg: Config) -> str:
 
 
 class FieldWeights(tf.Module):
-    """Every variable of a run's fields, keyed '<stage>:<variable path>': the checkpoint
-    entry the fields are saved and restored through."""
+    """Every variable of a run's fields (and proposal networks), keyed '<stage>:<variable
+    path>' (stages coarse, fine, proposal_<round>): the checkpoint entry they are saved
+    and restored through."""
 
     def __init__(self, run: "Run"):
         super().__init__(name=checkpoints.WEIGHTS)
-        self.variables_by_path = {f"{stage}:{v.path}": v
-                                  for stage, field in (("coarse", run.coarse), ("fine", run.fine))
-                                  if field is not None for v in field.weights}
+        nets = [("coarse", run.coarse), ("fine", run.fine)]
+        if run.proposal is not None:
+            nets += [(f"proposal_{i}", net) for i, net in enumerate(run.proposal.nets)]
+        self.variables_by_path = {f"{stage}:{v.path}": v for stage, net in nets
+                                  if net is not None for v in net.weights}
 
 
 class Run:
@@ -77,6 +80,7 @@ class Run:
                          if self.cfg.render.n_importance > 0 else None)
             self.step = tf.Variable(0, dtype=tf.int64, trainable=False, name="step")
             self.grid = self.method.build_grid(self.cfg, self.scene, self.aabb)
+            self.proposal = self.method.build_proposal(self.cfg, self.aabb, self.step)
         # the grid's sampling and, in training, its refresh schedule
         self.estimator = None if self.grid is None else OccupancyEstimator(
             self.grid, self.grid_density, warmup=r.occ_warmup, every=r.occ_update_every,
@@ -132,12 +136,14 @@ class Run:
 
     @property
     def trainable_variables(self):
-        return [v for f in self.fields for v in f.trainable_variables]
+        """The fields' and then the proposal networks' (the train step's order)."""
+        return [v for f in self.fields for v in f.trainable_variables] + \
+            self.context.trainable_variables
 
     @property
     def context(self) -> train_step.RenderContext:
         return train_step.RenderContext(self.near, self.far, self.background, self.aabb,
-                                        self.estimator)
+                                        self.estimator, self.proposal)
 
     def restore(self) -> int:
         """Restore the newest readable checkpoint if there is one; returns the step."""

@@ -2,8 +2,8 @@
 
 tf.function is applied here only, so every other module runs eagerly in tests. Both
 take what they use explicitly: the config, the fields, a RenderContext (the scene's
-bounds and background, its box and the occupancy grid), and for training the
-optimizer, the step counter and the distribution strategy.
+bounds and background, its box, the occupancy grid or the proposal networks), and for
+training the optimizer, the step counter and the distribution strategy.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from cheaper_nerf_tf.methods.hooks import StepStats
 from cheaper_nerf_tf.rendering import pipeline
 from cheaper_nerf_tf.rendering.estimators import OccupancyEstimator
 from cheaper_nerf_tf.rendering.outputs import ChunkOutput, RayOutputs
+from cheaper_nerf_tf.rendering.proposal import ProposalSampler
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,7 +29,7 @@ class RenderContext:
 
     near, far: the scene's ray bounds; background: [3] float32; aabb: [2, 3] the scene box
     (None when the scene has none); estimator: the occupancy grid's (the grid methods)
-    or None.
+    or None; proposal: the proposal estimator's sampler (cheaper_prop) or None.
     """
 
     near: float
@@ -36,12 +37,18 @@ class RenderContext:
     background: tf.Tensor
     aabb: Optional[np.ndarray] = None
     estimator: Optional[OccupancyEstimator] = None
+    proposal: Optional[ProposalSampler] = None
+
+    @property
+    def trainable_variables(self) -> list:
+        """What the context itself trains (the proposal networks), beside the fields."""
+        return [] if self.proposal is None else self.proposal.trainable_variables
 
     def render(self, coarse, fine, rays, cfg: Config, **kwargs) -> RayOutputs:
         """pipeline.render_rays of a ray batch with this context."""
         return pipeline.render_rays(coarse, fine, rays, self.near, self.far, self.background,
                                     cfg.render, estimator=self.estimator, aabb=self.aabb,
-                                    **kwargs)
+                                    proposal_sampler=self.proposal, **kwargs)
 
 
 def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
@@ -62,6 +69,7 @@ def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
     replicas = strategy.num_replicas_in_sync
     float16 = cfg.train.precision == "mixed_float16"
     variables = [v for f in (coarse, fine) if f is not None for v in f.trainable_variables]
+    variables += ctx.trainable_variables
 
     def replica_step(batch):
         replica_ctx = tf.distribute.get_replica_context()
@@ -79,6 +87,8 @@ def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
             if cfg.train.distortion > 0:  # mip-NeRF 360's, on the final pass
                 loss += cfg.train.distortion * tf.reduce_mean(
                     tf.cast(rendered.final.distortion, tf.float32))
+            if rendered.final.interlevel is not None and cfg.proposal.interlevel > 0:
+                loss += cfg.proposal.interlevel * tf.reduce_mean(rendered.final.interlevel)
             scaled = loss / replicas
             if float16:
                 scaled = optimizer.scale_loss(scaled)

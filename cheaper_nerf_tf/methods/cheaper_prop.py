@@ -1,0 +1,47 @@
+"""cheaper_prop: cheaper_hash's field sampled by the proposal estimator of mip-NeRF 360
+and nerfacto (rendering/proposal.py) instead of an occupancy grid.
+
+On a forward-facing capture the grid keeps a third of the NDC box, so samples along the
+grid fall mostly in occupied but transparent space; the proposal networks learn where
+each ray's weight is and place the field's --n_samples there. Pooling (--pool_factor)
+applies to those samples as to any: k consecutive intervals make one MLP point.
+"""
+
+from __future__ import annotations
+
+from typing import List
+
+from cheaper_nerf_tf.config import Config
+from cheaper_nerf_tf.fields.proposal_field import ProposalDensity
+from cheaper_nerf_tf.methods import hooks
+from cheaper_nerf_tf.methods.base import register
+from cheaper_nerf_tf.methods.cheaper_hash import CheaperHash
+from cheaper_nerf_tf.rendering.proposal import ProposalSampler
+
+
+class CheaperProp(CheaperHash):
+    """The hash field on --n_samples intervals per ray from --prop_samples proposal
+    rounds, one small density network each (fields/proposal_field.py), trained by the
+    interlevel loss; rays clipped to the scene box; no grid, no refresh."""
+
+    name = "cheaper_prop"
+    defaults = {"render_step": 0.0, "occ_warmup": 0, "march_segments": 1}
+    grid = False
+    shape_groups = frozenset({"hash", "proposal"})
+
+    def build_grid(self, cfg: Config, scene, box):
+        return None
+
+    def build_proposal(self, cfg: Config, box, step) -> ProposalSampler:
+        p = cfg.proposal
+        nets = [ProposalDensity(box, p.prop_levels, p.prop_log2_size,
+                                max_res=p.prop_max_res * 2 ** i, hidden=p.prop_hidden,
+                                kernel=cfg.render.kernels, name=f"proposal_{i}").build_for()
+                for i in range(len(p.prop_samples))]
+        return ProposalSampler(nets, p.prop_samples, padding=p.prop_padding,
+                               anneal_steps=p.prop_anneal_steps, step=step)
+
+    def hooks(self, trainer) -> List[hooks.Hook]:
+        return self.field_hooks(trainer)  # no grid to refresh
+
+register(CheaperProp())

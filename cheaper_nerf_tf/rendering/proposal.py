@@ -1,0 +1,190 @@
+"""The proposal estimator of mip-NeRF 360 (Barron et al., CVPR 2022) and nerfacto: small
+density fields sample each ray in rounds, so that the field's own samples fall where
+its weight is instead of where an occupancy grid is merely occupied.
+
+    edges_0     = even(near, far, n_0)                 [R, n_0 + 1] interval edges
+    w_k         = weights of proposal k's density over edges_k's intervals
+    edges_k+1   = resample(edges_k, w_k ** a, n_k+1)   inverse CDF of the histogram
+    the field runs on the last round's intervals (n_samples of them)
+
+A proposal network learns from the interlevel loss alone (mip-NeRF 360, eq. 13): its
+histogram must bound the field's from above,
+
+    L = sum_i max(0, w_i - W_i)^2 / (w_i + eps),  W_i = the proposal weight of every
+        proposal interval that overlaps the field's interval i (outer_weights)
+
+with the field's intervals and weights held constant (stop_gradient): the field is
+trained by the photometric loss only. Early in a run the proposal histograms are
+flattened by an exponent a that grows from 0 to 1 over anneal_steps (nerfacto's
+schedule, slope 10), and each resampling spreads a `padding` share of its samples
+evenly over the ray, so no stretch of a ray goes unsampled for good.
+
+All of it is dense [R, n] tensors (every ray has the same counts), pure functions but
+for ProposalSampler, which holds the networks and their rounds.
+"""
+
+from __future__ import annotations
+
+from typing import List, NamedTuple, Optional, Sequence, Tuple
+
+import numpy as np
+import tensorflow as tf
+
+from cheaper_nerf_tf.rendering import compositing
+
+ANNEAL_SLOPE = 10.0  # nerfacto's
+EPS = float(np.finfo(np.float32).eps)
+
+
+def even_edges(near: tf.Tensor, far: tf.Tensor, n: int,
+               seed: Optional[tf.Tensor] = None) -> tf.Tensor:
+    """n intervals across [near, far] [R]: edges [R, n + 1], from near to far; with a
+    seed every inner edge is jittered within half an interval (still sorted)."""
+    t = tf.range(n + 1, dtype=tf.float32) / n
+    r = tf.shape(near)[0]
+    t = tf.broadcast_to(t[None], [r, n + 1])
+    if seed is not None and n > 1:
+        u = tf.random.stateless_uniform([r, n - 1], seed=seed) - 0.5
+        t = tf.concat([t[:, :1], t[:, 1:-1] + u / n, t[:, -1:]], -1)
+    return near[:, None] + (far - near)[:, None] * t
+
+
+def resample_edges(edges: tf.Tensor, weights: tf.Tensor, n: int, *, padding: float,
+                   seed: Optional[tf.Tensor] = None) -> tf.Tensor:
+    """n new intervals from the histogram weights [R, B] over edges [R, B + 1].
+
+    The density sampled is (1 - padding) w / sum(w) + padding / B per bin (uniform
+    where w sums to 0 or is not finite); its inverse CDF is read at n + 1 quantiles
+    (i + 1/2) / (n + 1), or (i + U_i) / (n + 1) with a seed, so the edges are sorted and
+    lie inside [edges[:, 0], edges[:, -1]]. Gradients are stopped.
+    Returns [R, n + 1].
+    """
+    edges = tf.stop_gradient(tf.cast(edges, tf.float32))
+    w = tf.stop_gradient(tf.cast(weights, tf.float32))
+    w = tf.where(tf.math.is_finite(w), tf.maximum(w, 0.0), 0.0)
+    b = tf.shape(w)[-1]
+    total = tf.reduce_sum(w, -1, keepdims=True)
+    uniform = tf.ones_like(w) / tf.cast(b, tf.float32)
+    pdf = tf.where(total > 0, w / tf.where(total > 0, total, 1.0), uniform)
+    pdf = (1.0 - padding) * pdf + padding * uniform
+    cdf = tf.math.cumsum(pdf, -1)
+    cdf = tf.concat([tf.zeros_like(cdf[:, :1]), cdf[:, :-1], tf.ones_like(cdf[:, :1])], -1)
+    r = tf.shape(edges)[0]
+    offset = (tf.fill([r, n + 1], 0.5) if seed is None
+              else tf.random.stateless_uniform([r, n + 1], seed=seed))
+    u = (tf.range(n + 1, dtype=tf.float32)[None] + offset) / (n + 1)
+    idx = tf.searchsorted(cdf, u, side="right")  # cdf[idx - 1] <= u < cdf[idx]
+    lo, hi = tf.clip_by_value(idx - 1, 0, b), tf.clip_by_value(idx, 0, b)
+    c_lo, c_hi = tf.gather(cdf, lo, batch_dims=1), tf.gather(cdf, hi, batch_dims=1)
+    e_lo, e_hi = tf.gather(edges, lo, batch_dims=1), tf.gather(edges, hi, batch_dims=1)
+    frac = tf.clip_by_value(tf.math.divide_no_nan(u - c_lo, c_hi - c_lo), 0.0, 1.0)
+    # the quantiles rise, so the edges do; the running max only irons out round-off
+    return tf.stop_gradient(_cummax(e_lo + frac * (e_hi - e_lo)))
+
+
+def _cummax(x: tf.Tensor) -> tf.Tensor:
+    """The running maximum along the last axis of [R, n] (log2 n doubling steps)."""
+    n, shift = x.shape[-1], 1
+    while n is not None and shift < n:
+        x = tf.maximum(x, tf.pad(x[:, :-shift], [[0, 0], [shift, 0]],
+                                 constant_values=float("-inf")))
+        shift *= 2
+    return x
+
+
+def outer_weights(t: tf.Tensor, t_env: tf.Tensor, w_env: tf.Tensor) -> tf.Tensor:
+    """The envelope's weight over each interval of t: for interval [t_i, t_i+1] the sum of
+    w_env over the envelope intervals [t_env_j, t_env_j+1] with t_env_j+1 > t_i and
+    t_env_j <= t_i+1 (mip-NeRF 360's inner_outer, the outer measure).
+
+    Args: t [R, N + 1] and t_env [R, M + 1] sorted edges; w_env [R, M].
+    Returns: [R, N], differentiable in w_env.
+    """
+    m = tf.shape(w_env)[-1]
+    cw = tf.concat([tf.zeros_like(w_env[:, :1]), tf.math.cumsum(w_env, -1)], -1)
+    t, t_env = tf.cast(t, t_env.dtype), tf.stop_gradient(t_env)
+    after = tf.searchsorted(t_env, t, side="right")  # edges of t_env at or below each t
+    hi = tf.minimum(after[:, 1:], m)
+    lo = tf.maximum(after[:, :-1] - 1, 0)
+    return tf.gather(cw, hi, batch_dims=1) - tf.gather(cw, lo, batch_dims=1)
+
+
+def interlevel_loss(t: tf.Tensor, w: tf.Tensor,
+                    rounds: Sequence[Tuple[tf.Tensor, tf.Tensor]]) -> tf.Tensor:
+    """Each ray's interlevel loss (the module docstring), summed over the rounds.
+
+    Args: t [R, N + 1], w [R, N]: the field's intervals and weights (held constant);
+      rounds: (edges [R, M + 1], weights [R, M]) of each proposal round.
+    Returns: [R] float32.
+    """
+    t, w = tf.stop_gradient(tf.cast(t, tf.float32)), tf.stop_gradient(tf.cast(w, tf.float32))
+    total = tf.zeros_like(w[:, 0])
+    for t_env, w_env in rounds:
+        outer = outer_weights(t, tf.cast(t_env, tf.float32), tf.cast(w_env, tf.float32))
+        total += tf.reduce_sum(tf.square(tf.maximum(w - outer, 0.0)) / (w + EPS), -1)
+    return total
+
+
+def anneal(step, steps: int) -> tf.Tensor:
+    """The histograms' exponent at a step: nerfacto's bias(f, 10) = 10 f / (9 f + 1) of
+    f = min(step / steps, 1) (1 from the start where steps is 0)."""
+    if steps <= 0:
+        return tf.constant(1.0)
+    f = tf.clip_by_value(tf.cast(step, tf.float32) / steps, 0.0, 1.0)
+    return ANNEAL_SLOPE * f / ((ANNEAL_SLOPE - 1.0) * f + 1.0)
+
+
+class Proposals(NamedTuple):
+    """edges [R, n + 1]: the intervals the field runs on; rounds: (edges, weights) of
+    each proposal round, for the interlevel loss; evaluated []: proposal queries."""
+
+    edges: tf.Tensor
+    rounds: Tuple[Tuple[tf.Tensor, tf.Tensor], ...]
+    evaluated: tf.Tensor
+
+
+class ProposalSampler:
+    """A run's proposal networks and their rounds.
+
+    Args:
+      nets: one density network (fields/proposal_field.py) per round.
+      samples: each round's samples per ray (len(nets) of them).
+      padding: resample_edges's share of even samples.
+      anneal_steps: the annealing's length (0: none); step: the run's step variable,
+        which the training rounds read it from.
+    """
+
+    def __init__(self, nets: Sequence, samples: Sequence[int], *, padding: float,
+                 anneal_steps: int, step: Optional[tf.Variable] = None):
+        if len(nets) != len(samples):
+            raise ValueError(f"{len(nets)} proposal networks for {len(samples)} rounds")
+        self.nets, self.samples = list(nets), [int(n) for n in samples]
+        self.padding, self.anneal_steps, self.step = float(padding), int(anneal_steps), step
+
+    @property
+    def trainable_variables(self) -> List[tf.Variable]:
+        return [v for net in self.nets for v in net.trainable_variables]
+
+    def sample(self, origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor,
+               far: tf.Tensor, n: int, seed: Optional[tf.Tensor] = None) -> Proposals:
+        """The field's n intervals for rays [R] in [near, far] [R]: every round's
+        network at its intervals' midpoints, each histogram resampled into the next.
+        seed: training (jitter and annealing) or None (evaluation: deterministic)."""
+        seeds = ([None] * (len(self.nets) + 1) if seed is None else tf.unstack(
+            tf.random.experimental.stateless_split(seed, len(self.nets) + 1)))
+        power = (tf.constant(1.0) if seed is None or self.step is None
+                 else anneal(self.step, self.anneal_steps))
+        edges = even_edges(near, far, self.samples[0], seeds[0])
+        rounds, evaluated = [], 0
+        norm = tf.norm(directions, axis=-1, keepdims=True)
+        for i, net in enumerate(self.nets):
+            mids = 0.5 * (edges[:, 1:] + edges[:, :-1])
+            points = origins[:, None, :] + directions[:, None, :] * mids[..., None]
+            sigma = tf.reshape(net(tf.reshape(points, [-1, 3])), tf.shape(mids))
+            weights = compositing.compute_weights(sigma, (edges[:, 1:] - edges[:, :-1]) * norm)[0]
+            rounds.append((edges, weights))
+            evaluated += tf.size(mids)
+            count = self.samples[i + 1] if i + 1 < len(self.nets) else n
+            edges = resample_edges(edges, tf.pow(tf.stop_gradient(weights), power), count,
+                                   padding=self.padding, seed=seeds[i + 1])
+        return Proposals(edges, tuple(rounds), evaluated)
