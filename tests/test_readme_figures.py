@@ -65,11 +65,11 @@ for _scene, _folder in (("lego_100", "lego-converge"), ("embedded", "embedded-co
          converged(_folder, "vanilla_occ", "ssim"), converged(_folder, "cheaper_occ", "ssim"),
          lambda f=_folder: report(f)["converge"]["paper"]["psnr_lost_db"],
          lambda f=_folder: 100 * report(f)["converge"]["paper"]["time_saved_99"]]))
-_TWO = "lego-auto-hierarchical-converge"
+_TWO = "lego-hierarchical-converge-3h"
 QUOTED += [
     (r"\| \[lego_100, NeRF's two passes\]\(experiments/results/" + _TWO + r"/benchmark.md\) \| "
      r"(\d+) \| (\d+) / (\d+) \| ([\d.]+) / ([\d.]+) \| ([\d.]+) / ([\d.]+) \| (-?[\d.]+) dB "
-     r"\(a gain\) \| (\d+)% \|",
+     r"\| (\d+)% \|",
      [lambda: report(_TWO)["config"]["eval_times"][-1],
       lambda: report(_TWO)["converge"]["runs"]["h_vanilla_occ"]["steps"],
       lambda: report(_TWO)["converge"]["runs"]["h_cheaper_occ"]["steps"],
@@ -77,9 +77,11 @@ QUOTED += [
       converged(_TWO, "h_vanilla_occ", "ssim"), converged(_TWO, "h_cheaper_occ", "ssim"),
       lambda: report(_TWO)["converge"]["paper"]["psnr_lost_db"],
       lambda: 100 * report(_TWO)["converge"]["paper"]["time_saved_99"]]),
-    (r"pooled on both passes ends\s+([\d.]+) dB above pool 1 \(([\d.]+) against ([\d.]+)\)",
-     [lambda: -report(_TWO)["converge"]["paper"]["psnr_lost_db"],
-      converged(_TWO, "h_cheaper_occ", "psnr"), converged(_TWO, "h_vanilla_occ", "psnr")]),
+    (r"pooled on both passes ends\s+([\d.]+) dB below pool 1 \(([\d.]+) against ([\d.]+)\)\s+"
+     r"for (\d+)% less\s+time",
+     [lambda: report(_TWO)["converge"]["paper"]["psnr_lost_db"],
+      converged(_TWO, "h_cheaper_occ", "psnr"), converged(_TWO, "h_vanilla_occ", "psnr"),
+      lambda: 100 * report(_TWO)["converge"]["paper"]["time_saved_99"]]),
 ]
 
 
