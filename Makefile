@@ -35,7 +35,7 @@ POSES_ARGS = --images=$(IMAGES) $(if $(OUT),--out=$(OUT)) $(if $(FACTOR),--facto
 .PHONY: help install train eval render view mesh poses benchmark benchmark-quick benchmark-hierarchical-gpu tensorboard test test-heavy test-sanitize lint clean check-scene
 
 help:  ## list the targets
-	@echo "make train [SCENE=embedded|lego|drums|fern|...] [METHOD=vanilla|cheaper|cheaper_occ|cheaper_hash] [DATA_DIR=...] [BUDGET=15m] [ARGS='--max_steps=2000']"
+	@echo "make train [SCENE=embedded|lego|drums|fern|...] [METHOD=vanilla|cheaper|cheaper_occ|cheaper_hash|cheaper_prop] [DATA_DIR=...] [BUDGET=15m] [ARGS='--max_steps=2000']"
 	@echo "make eval | make render | make mesh   (same variables: the run's latest checkpoint)"
 	@echo "make view [PORT=8080] [HOST=0.0.0.0]   the run in the browser (train with ARGS=--viewer to watch it live)"
 	@echo "make poses IMAGES=photos/ [OUT=data/nerf_llff_data/<name>]   your photos -> an LLFF scene"

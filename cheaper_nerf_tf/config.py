@@ -137,8 +137,9 @@ class ProposalConfig:
 @dataclasses.dataclass(frozen=True)
 class RenderConfig:
     method: str = setting("vanilla", "vanilla NeRF, Cheaper-NeRF (cheaper), Cheaper-NeRF with "
-                          "an occupancy grid (cheaper_occ), or that with the hash-grid field "
-                          "(cheaper_hash); methods.names() lists every registered one.",
+                          "an occupancy grid (cheaper_occ), that with the hash-grid field "
+                          "(cheaper_hash), or the hash field sampled by proposal networks "
+                          "(cheaper_prop); methods.names() lists every registered one.",
                           shapes="always")
     n_samples: int = setting(64, "Coarse samples per ray.", range="[1, 8192]")
     n_importance: int = setting(0, "Extra fine samples (0: no fine MLP).", range="[0, 8192]",

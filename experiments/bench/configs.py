@@ -10,7 +10,7 @@ from typing import List, Tuple
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SHARED_LEGO = os.path.join(ROOT, "..", "shared", "data", "nerf_synthetic", "lego_100")
 METHODS = ("vanilla", "cheaper", "vanilla_equal_cost", "cheaper_occ", "vanilla_occ",
-           "cheaper_hash")
+           "cheaper_hash", "cheaper_prop")
 # the runs of the steps mode unless --methods says otherwise (the paper's table)
 STEP_METHODS = ("vanilla", "cheaper", "vanilla_equal_cost", "cheaper_occ")
 # the runs of the budget mode unless --methods says otherwise: the paper's two methods, the
@@ -20,7 +20,7 @@ BUDGET_METHODS = ("vanilla", "cheaper", "cheaper_occ", "cheaper_hash")
 # the --method each benchmark run trains with
 TRAIN_METHOD = {"vanilla": "vanilla", "vanilla_equal_cost": "vanilla", "cheaper": "cheaper",
                 "cheaper_occ": "cheaper_occ", "vanilla_occ": "cheaper_occ",
-                "cheaper_hash": "cheaper_hash"}
+                "cheaper_hash": "cheaper_hash", "cheaper_prop": "cheaper_prop"}
 # vanilla_occ: NeRF (pool 1) with cheaper_occ's grid; the density mask it keeps drops only
 # sigma == 0 samples, which composites exactly as dense NeRF does (render.render_masked)
 METHOD_FLAGS = {"vanilla_occ": ("--pool_factor=1",)}
