@@ -3,7 +3,11 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 SCENE ?= embedded
-METHOD ?= cheaper_hash
+FLAGFILE := experiments/configs/$(SCENE).flags
+# a scene kind's own default method, where its flagfile names one (the LLFF scenes'
+# --method=cheaper_prop, measured on fern: docs/full-size.md); else cheaper_hash
+SCENE_METHOD := $(shell sed -n 's/^--method=//p' $(FLAGFILE) 2>/dev/null | tail -n 1)
+METHOD ?= $(or $(SCENE_METHOD),cheaper_hash)
 DATA_DIR ?=
 ARGS ?=
 STEPS ?=
@@ -13,7 +17,6 @@ TB_HOST := $(if $(filter command line,$(origin HOST)),$(HOST),localhost)
 TB_PORT ?= 6006
 VIEW_HOST := $(if $(filter command line,$(origin HOST)),$(HOST),localhost)
 VIEW_PORT := $(if $(PORT),$(PORT),8080)
-FLAGFILE := experiments/configs/$(SCENE).flags
 SCENES := $(sort $(basename $(notdir $(wildcard experiments/configs/*.flags))))
 # The GPU build of TensorFlow where an NVIDIA driver answers, the CPU build elsewhere.
 TF_EXTRA := $(shell nvidia-smi >/dev/null 2>&1 && echo gpu || echo cpu)

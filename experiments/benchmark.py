@@ -275,8 +275,8 @@ def run_steps(s: Settings, methods, out_dir: str, command: str) -> dict:
     report = report_head(s, cmp, command)
     report.update(runs=cmp["runs"], ratios=steps.ratios(cmp["runs"]),
                   ratios_by_method=by_method_ratios(cmp["runs"], methods))
-    if FLAGS.hierarchical:
-        report_steps.write_progression(out_dir, cmp, ("h_vanilla", "h_cheaper"))
+    if FLAGS.hierarchical:  # the first two runs: h_vanilla and h_cheaper by default
+        report_steps.write_progression(out_dir, cmp, list(methods)[:2])
     if FLAGS.render_study and not FLAGS.hierarchical:
         from experiments.bench.render_study import render_study
 

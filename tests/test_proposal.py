@@ -200,6 +200,7 @@ def prop_config(data_dir, run_dir, steps, **render):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy  # 120 steps and two renders: about 30 s on one core
 def test_cheaper_prop_learns_resumes_and_renders(tiny_embedded, tmp_path):
     """On the embedded scene: the proposal networks are checkpointed and restored, the
     interlevel loss falls as they learn, PSNR rises, a restored run renders as the

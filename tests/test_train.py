@@ -178,6 +178,19 @@ def test_a_scenes_method_flagfile_sets_that_method_alone():
              for m in ("vanilla", "cheaper_hash")}
     assert "--flagfile=experiments/configs/embedded/vanilla.flags" in plans["vanilla"]
     assert "configs/embedded/" not in plans["cheaper_hash"]
+    # a scene kind's method: the LLFF flagfiles name cheaper_prop, the rest keep
+    # cheaper_hash, and METHOD= beats both
+    plan = {args: subprocess.run(["make", "-n", "train", *args], cwd=root,
+                                 capture_output=True, text=True).stdout
+            for args in [("SCENE=fern",), ("SCENE=lego",), ("SCENE=fern", "METHOD=vanilla")]}
+    assert "--flagfile=experiments/configs/fern/cheaper_prop.flags --method=cheaper_prop" in \
+        plan[("SCENE=fern",)]
+    assert "--method=cheaper_hash" in plan[("SCENE=lego",)]
+    assert "--method=vanilla" in plan[("SCENE=fern", "METHOD=vanilla")]
+    assert "cheaper_prop" not in plan[("SCENE=fern", "METHOD=vanilla")]
+    fern = config_from_flagfile(os.path.join(configs, "fern.flags"), [
+        f"--flagfile={os.path.join(configs, 'fern', 'cheaper_prop.flags')}"])
+    assert (fern.render.method, fern.render.n_samples) == ("cheaper_prop", 48)
 
 
 @pytest.mark.slow
