@@ -30,7 +30,7 @@ from typing import List, NamedTuple, Optional, Sequence, Tuple
 import numpy as np
 import tensorflow as tf
 
-from cheaper_nerf_tf.rendering import compositing
+from cheaper_nerf_tf.rendering import compositing, sampling
 
 ANNEAL_SLOPE = 10.0  # nerfacto's
 EPS = float(np.finfo(np.float32).eps)
@@ -60,26 +60,14 @@ def resample_edges(edges: tf.Tensor, weights: tf.Tensor, n: int, *, padding: flo
     Returns [R, n + 1].
     """
     edges = tf.stop_gradient(tf.cast(edges, tf.float32))
-    w = tf.stop_gradient(tf.cast(weights, tf.float32))
-    w = tf.where(tf.math.is_finite(w), tf.maximum(w, 0.0), 0.0)
-    b = tf.shape(w)[-1]
-    total = tf.reduce_sum(w, -1, keepdims=True)
-    uniform = tf.ones_like(w) / tf.cast(b, tf.float32)
-    pdf = tf.where(total > 0, w / tf.where(total > 0, total, 1.0), uniform)
+    pdf, uniform = sampling.normalised(weights)
     pdf = (1.0 - padding) * pdf + padding * uniform
-    cdf = tf.math.cumsum(pdf, -1)
-    cdf = tf.concat([tf.zeros_like(cdf[:, :1]), cdf[:, :-1], tf.ones_like(cdf[:, :1])], -1)
     r = tf.shape(edges)[0]
     offset = (tf.fill([r, n + 1], 0.5) if seed is None
               else tf.random.stateless_uniform([r, n + 1], seed=seed))
     u = (tf.range(n + 1, dtype=tf.float32)[None] + offset) / (n + 1)
-    idx = tf.searchsorted(cdf, u, side="right")  # cdf[idx - 1] <= u < cdf[idx]
-    lo, hi = tf.clip_by_value(idx - 1, 0, b), tf.clip_by_value(idx, 0, b)
-    c_lo, c_hi = tf.gather(cdf, lo, batch_dims=1), tf.gather(cdf, hi, batch_dims=1)
-    e_lo, e_hi = tf.gather(edges, lo, batch_dims=1), tf.gather(edges, hi, batch_dims=1)
-    frac = tf.clip_by_value(tf.math.divide_no_nan(u - c_lo, c_hi - c_lo), 0.0, 1.0)
     # the quantiles rise, so the edges do; the running max only irons out round-off
-    return tf.stop_gradient(_cummax(e_lo + frac * (e_hi - e_lo)))
+    return tf.stop_gradient(_cummax(sampling.inverse_cdf(edges, pdf, u)))
 
 
 def _cummax(x: tf.Tensor) -> tf.Tensor:

@@ -59,30 +59,41 @@ def sample_pdf(bins: tf.Tensor, weights: tf.Tensor, num_samples: int, *,
       [R, N] sorted samples inside [bins[:, 0], bins[:, -1]].
     """
     bins = tf.stop_gradient(tf.cast(bins, tf.float32))
-    weights = tf.stop_gradient(tf.cast(weights, tf.float32))
-    weights = tf.where(tf.math.is_finite(weights), tf.maximum(weights, 0.0), 0.0)
-    m = tf.shape(weights)[-1]
-    total = tf.reduce_sum(weights, -1, keepdims=True)
-    uniform = tf.ones_like(weights) / tf.cast(m, tf.float32)
-    pdf = tf.where(total > 0, weights / tf.where(total > 0, total, 1.0), uniform)
+    pdf, uniform = normalised(weights)
     pdf = pdf + 1e-5 * uniform
     pdf = pdf / tf.reduce_sum(pdf, -1, keepdims=True)
-    cdf = tf.math.cumsum(pdf, -1)
-    cdf = tf.concat([tf.zeros_like(cdf[:, :1]), cdf[:, :-1], tf.ones_like(cdf[:, :1])], -1)
     r = tf.shape(bins)[0]
     if seed is None:
         u = tf.broadcast_to(tf.linspace(0.0, 1.0, num_samples)[None], [r, num_samples])
     else:
         u = tf.random.stateless_uniform([r, num_samples], seed=seed)
-    idx = tf.searchsorted(cdf, u, side="right")
+    return tf.sort(inverse_cdf(bins, pdf, u), axis=-1)
+
+
+def normalised(weights: tf.Tensor) -> Tuple[tf.Tensor, tf.Tensor]:
+    """Per-ray bin probabilities of weights [R, M] (not finite or negative: 0; all 0:
+    uniform), and the uniform ones [R, M]; gradients stopped."""
+    weights = tf.stop_gradient(tf.cast(weights, tf.float32))
+    weights = tf.where(tf.math.is_finite(weights), tf.maximum(weights, 0.0), 0.0)
+    total = tf.reduce_sum(weights, -1, keepdims=True)
+    uniform = tf.ones_like(weights) / tf.cast(tf.shape(weights)[-1], tf.float32)
+    return tf.where(total > 0, weights / tf.where(total > 0, total, 1.0), uniform), uniform
+
+
+def inverse_cdf(bins: tf.Tensor, pdf: tf.Tensor, u: tf.Tensor) -> tf.Tensor:
+    """Where the piecewise-linear CDF of the bin probabilities pdf [R, M] (summing to 1)
+    over the bin edges bins [R, M + 1] reaches each quantile u [R, N] in [0, 1]:
+    [R, N], inside [bins[:, 0], bins[:, -1]], in u's order."""
+    m = tf.shape(pdf)[-1]
+    cdf = tf.math.cumsum(pdf, -1)
+    cdf = tf.concat([tf.zeros_like(cdf[:, :1]), cdf[:, :-1], tf.ones_like(cdf[:, :1])], -1)
+    idx = tf.searchsorted(cdf, u, side="right")  # cdf[idx - 1] <= u < cdf[idx]
     below = tf.maximum(idx - 1, 0)
     above = tf.minimum(idx, m)
     cdf_lo, cdf_hi = tf.gather(cdf, below, batch_dims=1), tf.gather(cdf, above, batch_dims=1)
     bin_lo, bin_hi = tf.gather(bins, below, batch_dims=1), tf.gather(bins, above, batch_dims=1)
-    denom = cdf_hi - cdf_lo
-    frac = tf.clip_by_value(tf.math.divide_no_nan(u - cdf_lo, denom), 0.0, 1.0)
-    samples = bin_lo + frac * (bin_hi - bin_lo)
-    return tf.sort(samples, axis=-1)
+    frac = tf.clip_by_value(tf.math.divide_no_nan(u - cdf_lo, cdf_hi - cdf_lo), 0.0, 1.0)
+    return bin_lo + frac * (bin_hi - bin_lo)
 
 
 def pool_samples(z_vals: tf.Tensor, deltas: tf.Tensor, k: int) -> Tuple[tf.Tensor, tf.Tensor]:
