@@ -162,7 +162,8 @@ def test_rays_that_miss_the_box_empty_and_opaque_rays(sigma):
     bg = tf.constant([1.0, 1.0, 1.0])
     for seed in (None, tf.constant([0, 1], tf.int64)):
         out = pipeline.render_stage_proposal(SlabField(sigma), sampler, o, d, d, near, far, bg,
-                                             n_samples=8, use_mask=True, seed=seed)
+                                             n_samples=8, use_mask=True, seed=seed,
+                                             jitter_seed=seed)
         rgb, acc = out.rgb.numpy(), out.acc.numpy()
         assert np.isfinite(rgb).all() and np.isfinite(acc).all()
         np.testing.assert_allclose(rgb[2], 1.0)  # missed: the background
@@ -271,3 +272,16 @@ def test_cheaper_prop_on_fern_in_ndc(tmp_path):
     view = trainer.render_image(trainer.scene.poses[trainer.scene.splits["test"][0]],
                                 trainer.scene.downscaled(8))
     assert np.isfinite(view["rgb"]).all() and view["rgb"].std() > 0
+
+
+def test_the_rounds_jitter_only_with_a_jitter_seed():
+    """--noperturb trains on the evaluation's intervals (no jitter); a seed moves them."""
+    sampler = proposal.ProposalSampler([Slab(3.0)], [16], padding=0.1, anneal_steps=0)
+    o, d = tf.constant([[-2.0, 0, 0]]), tf.constant([[1.0, 0, 0]])
+    near, far = tf.constant([1.0]), tf.constant([3.0])
+    plain = sampler.sample(o, d, near, far, 8).edges.numpy()
+    trained = sampler.sample(o, d, near, far, 8, training=True).edges.numpy()
+    np.testing.assert_array_equal(plain, trained)
+    jittered = sampler.sample(o, d, near, far, 8, training=True,
+                              seed=tf.constant([0, 1], tf.int64)).edges.numpy()
+    assert not np.array_equal(plain, jittered)

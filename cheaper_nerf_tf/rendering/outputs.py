@@ -29,7 +29,6 @@ class StageOutput(NamedTuple):
       pass was asked for it (--distortion > 0, the final pass in training); else None.
     interlevel [R]: each ray's interlevel loss (rendering/proposal.py), in training with
       the proposal estimator; else None.
-    proposal_points []: the proposal networks' evaluations (0 without them).
     """
 
     rgb: tf.Tensor
@@ -45,7 +44,6 @@ class StageOutput(NamedTuple):
     z_vals: Optional[tf.Tensor] = None
     distortion: Optional[tf.Tensor] = None
     interlevel: Optional[tf.Tensor] = None
-    proposal_points: Optional[tf.Tensor] = None
 
 
 class RayOutputs(NamedTuple):

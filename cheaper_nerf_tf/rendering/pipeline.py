@@ -141,27 +141,25 @@ def render_stage_proposal(field: Field, sampler: ProposalSampler, origins: tf.Te
                           directions: tf.Tensor, viewdirs: tf.Tensor, near: tf.Tensor,
                           far: tf.Tensor, background: tf.Tensor, *, n_samples: int,
                           use_mask: bool, mask_threshold: float = 0.0,
-                          seed: Optional[tf.Tensor] = None, noise_std: float = 0.0,
+                          seed: Optional[tf.Tensor] = None,
+                          jitter_seed: Optional[tf.Tensor] = None, noise_std: float = 0.0,
                           distortion: bool = False) -> StageOutput:
     """Render rays [R] on the n_samples intervals the proposal rounds place
     (proposal.py), the field at their midpoints pooled by its pool factor (k intervals
     a point, their deltas summed: the paper's pooling on the proposal's samples).
 
-    seed: training (jittered rounds, annealed histograms, density noise, and each ray's
-    interlevel loss in the output) or None (evaluation).
+    seed: training (annealed histograms, density noise, and each ray's interlevel loss
+    in the output) or None (evaluation); jitter_seed: the rounds jittered (--perturb).
     Returns a StageOutput with weights and z_vals [R, n_samples / k] (the pooled
     intervals' weights and mean midpoints) and, in training, interlevel [R].
     """
     k = field.pool_factor
-    seeds = [None, None] if seed is None else tf.unstack(
-        tf.random.experimental.stateless_split(seed, 2))
-    props = sampler.sample(origins, directions, near, far, n_samples, seed=seeds[0])
+    props = sampler.sample(origins, directions, near, far, n_samples,
+                           training=seed is not None, seed=jitter_seed)
     edges = props.edges
-    z = 0.5 * (edges[:, 1:] + edges[:, :-1])
-    deltas = (edges[:, 1:] - edges[:, :-1]) * tf.norm(directions, axis=-1, keepdims=True)
+    z, points, deltas = proposal.intervals(origins, directions, edges)
     z_pooled, deltas_pooled = sampling.pool_samples(z, deltas, k)
-    points = origins[:, None, :] + directions[:, None, :] * z[..., None]
-    noise = ({"noise_std": noise_std, "noise_seed": seeds[1]}
+    noise = ({"noise_std": noise_std, "noise_seed": seed}
              if noise_std > 0 and seed is not None else {})
     rgb, sigma = field(points, viewdirs, **noise)
     out = compositing.render_samples(rgb, sigma, z_pooled, deltas_pooled, background,
@@ -178,7 +176,7 @@ def render_stage_proposal(field: Field, sampler: ProposalSampler, origins: tf.Te
                        live_points=tf.math.count_nonzero(sigma > 0, dtype=tf.int32),
                        pool=tf.constant(k, tf.int32), samples=tf.size(z),
                        weights=out["weights"], z_vals=z_pooled, distortion=dist,
-                       interlevel=interlevel, proposal_points=props.evaluated)
+                       interlevel=interlevel)
 
 
 def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor],
@@ -220,7 +218,7 @@ def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor]
         return RayOutputs(render_stage_proposal(
             coarse, proposal_sampler, o, d, v, near, far, background,
             n_samples=cfg.n_samples, use_mask=cfg.density_mask,
-            mask_threshold=cfg.mask_threshold, seed=seed,
+            mask_threshold=cfg.mask_threshold, seed=seeds[1], jitter_seed=jitter,
             noise_std=noise_std if seed is not None else 0.0, distortion=distortion))
     if estimator is not None and cfg.marches(aabb):
         step = marching.step_for(cfg, aabb)

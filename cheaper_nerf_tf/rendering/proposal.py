@@ -122,13 +122,21 @@ def anneal(step, steps: int) -> tf.Tensor:
     return ANNEAL_SLOPE * f / ((ANNEAL_SLOPE - 1.0) * f + 1.0)
 
 
+def intervals(origins: tf.Tensor, directions: tf.Tensor, edges: tf.Tensor):
+    """The intervals between edges [R, n + 1] of rays [R]: their midpoints [R, n], the
+    points there [R, n, 3] and their lengths in world units [R, n]."""
+    mids = 0.5 * (edges[:, 1:] + edges[:, :-1])
+    points = origins[:, None, :] + directions[:, None, :] * mids[..., None]
+    deltas = (edges[:, 1:] - edges[:, :-1]) * tf.norm(directions, axis=-1, keepdims=True)
+    return mids, points, deltas
+
+
 class Proposals(NamedTuple):
     """edges [R, n + 1]: the intervals the field runs on; rounds: (edges, weights) of
-    each proposal round, for the interlevel loss; evaluated []: proposal queries."""
+    each proposal round, for the interlevel loss."""
 
     edges: tf.Tensor
     rounds: Tuple[Tuple[tf.Tensor, tf.Tensor], ...]
-    evaluated: tf.Tensor
 
 
 class ProposalSampler:
@@ -154,25 +162,24 @@ class ProposalSampler:
         return [v for net in self.nets for v in net.trainable_variables]
 
     def sample(self, origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor,
-               far: tf.Tensor, n: int, seed: Optional[tf.Tensor] = None) -> Proposals:
+               far: tf.Tensor, n: int, *, training: bool = False,
+               seed: Optional[tf.Tensor] = None) -> Proposals:
         """The field's n intervals for rays [R] in [near, far] [R]: every round's
         network at its intervals' midpoints, each histogram resampled into the next.
-        seed: training (jitter and annealing) or None (evaluation: deterministic)."""
+        training: the histograms annealed by the run's step; seed: every round jittered
+        (None: deterministic, as in evaluation or with --noperturb)."""
         seeds = ([None] * (len(self.nets) + 1) if seed is None else tf.unstack(
             tf.random.experimental.stateless_split(seed, len(self.nets) + 1)))
-        power = (tf.constant(1.0) if seed is None or self.step is None
-                 else anneal(self.step, self.anneal_steps))
+        power = (anneal(self.step, self.anneal_steps) if training and self.step is not None
+                 else tf.constant(1.0))
         edges = even_edges(near, far, self.samples[0], seeds[0])
-        rounds, evaluated = [], 0
-        norm = tf.norm(directions, axis=-1, keepdims=True)
+        rounds = []
         for i, net in enumerate(self.nets):
-            mids = 0.5 * (edges[:, 1:] + edges[:, :-1])
-            points = origins[:, None, :] + directions[:, None, :] * mids[..., None]
+            mids, points, deltas = intervals(origins, directions, edges)
             sigma = tf.reshape(net(tf.reshape(points, [-1, 3])), tf.shape(mids))
-            weights = compositing.compute_weights(sigma, (edges[:, 1:] - edges[:, :-1]) * norm)[0]
+            weights = compositing.compute_weights(sigma, deltas)[0]
             rounds.append((edges, weights))
-            evaluated += tf.size(mids)
             count = self.samples[i + 1] if i + 1 < len(self.nets) else n
             edges = resample_edges(edges, tf.pow(tf.stop_gradient(weights), power), count,
                                    padding=self.padding, seed=seeds[i + 1])
-        return Proposals(edges, tuple(rounds), evaluated)
+        return Proposals(edges, tuple(rounds))
