@@ -171,12 +171,27 @@ def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
             total = tf.reduce_sum(rgb_ * d_rgb) + tf.reduce_sum(raw_ * d_raw)
         return tape.gradient(total, mlp_variables + [feats])[-1]
 
-    # as the step runs them: under XLA beside the TF lookup, TF's ops beside the C++ one
+    # as the step runs them: under XLA beside the TF lookup, the fused op (or TF's own
+    # ops: layers_only) beside the C++ one
     mlp_fwd = tf.function(lambda: field._mlp(feats, views)[0], jit_compile=field.uses_xla)
-    mlp_vjp = tf.function(mlp_vjp, jit_compile=field.uses_xla)
-    out["mlp_fwd"] = {"seconds": median_time(lambda: mlp_fwd().numpy(), repeats), "points": k}
-    out["mlp_fwd_bwd"] = {"seconds": median_time(lambda: mlp_vjp().numpy(), repeats),
+    vjp = tf.function(mlp_vjp, jit_compile=field.uses_xla)
+    out["mlp_fwd"] = {"seconds": median_time(lambda: mlp_fwd().numpy(), repeats), "points": k,
+                      "kernel": field.mlp_kernel}
+    out["mlp_fwd_bwd"] = {"seconds": median_time(lambda: vjp().numpy(), repeats),
                           "points": k}
+    if enc.kernel == "native":  # the other ways to run them, in this process
+        for name, policy, layers_only in [("mlp_fwd_bwd_layers", "float32", True),
+                                          ("mlp_fwd_bwd_bf16", "mixed_bfloat16", False),
+                                          ("mlp_fwd_bwd_layers_bf16", "mixed_bfloat16", True)]:
+            before = field.dtype_policy.name
+            field.set_mlp_policy(policy)
+            field.layers_only = layers_only
+            kind = field.mlp_kernel
+            other = tf.function(mlp_vjp)  # traced under this policy and kernel
+            out[name] = {"seconds": median_time(lambda o=other: o().numpy(), repeats),
+                         "points": k, "kernel": kind}
+            field.set_mlp_policy(before)
+            field.layers_only = False
 
     rgb = tf.random.stateless_uniform([k, 3], [3, 4])
     sigma = tf.random.stateless_uniform([k], [5, 6]) * 50
@@ -234,6 +249,11 @@ def place(p: Dict[str, Dict[str, float]], c: Dict[str, float], field) -> Dict[st
         "encoding_bwd": p["encoding_bwd"]["points"] * hashed_rows / gather,
         "mlp_fwd": p["mlp_fwd"]["points"] * mlp_flops / flops,
         "mlp_fwd_bwd": 3 * p["mlp_fwd_bwd"]["points"] * mlp_flops / flops,
+        "mlp_fwd_bwd_layers": 3 * p["mlp_fwd_bwd"]["points"] * mlp_flops / flops,
+        "mlp_fwd_bwd_bf16": 3 * p["mlp_fwd_bwd"]["points"] * mlp_flops
+        / c["matmul_flops_bfloat16"],
+        "mlp_fwd_bwd_layers_bf16": 3 * p["mlp_fwd_bwd"]["points"] * mlp_flops
+        / c["matmul_flops_bfloat16"],
         # about 12 float arrays of K read or written, forward and backward
         "composite_fwd_bwd": 12 * 8 * p["composite_fwd_bwd"]["samples"] / bw,
         # variable, gradient, m, v read; variable, m, v written (float32)
@@ -266,7 +286,8 @@ def markdown(results: List[Dict], c: Dict[str, float], cmd: str, model: str) -> 
                   "| part | ms per step | share of the step | at the ceiling, ms | "
                   "x above the ceiling | work |", "|---|---|---|---|---|---|"]
         for name, row in p.items():
-            work = ", ".join(f"{k} {v:.0f}" for k, v in row.items() if k != "seconds")
+            work = ", ".join(f"{k} {v:.0f}" if not isinstance(v, str) else f"{k} {v}"
+                             for k, v in row.items() if k != "seconds")
             at = ceil.get(name)
             lines.append(f"| {name} | {1e3 * row['seconds']:.2f} | "
                          f"{100 * row['seconds'] / step:.0f}% | "

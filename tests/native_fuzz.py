@@ -10,7 +10,7 @@ arbitrary layouts the op accepts. Each case is printed before it runs, so that t
 line of a crashed run names it. Exit 0: every case held. $FUZZ_EXAMPLES: cases per
 hypothesis search (default 100).
 
-    OP: encode | encode_grad | march | composite | threads (writes one fixed case's outputs of every
+    OP: encode | encode_grad | march | composite | mlp | threads (writes one fixed case's outputs of every
     op to the .npz given after it, with the intra-op thread count after that, for the
     one-thread against all-thread comparison)
 """
@@ -31,6 +31,7 @@ from fuzz_compositing import (  # noqa: E402
     composite_run,
     fuzz_composite,
 )
+from fuzz_mlp import broken_mlp_inputs_are_refused, fuzz_mlp, mlp_run  # noqa: E402
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
@@ -323,7 +324,14 @@ def thread_case(path: str) -> None:
     comp, d_comp = composite_run(
         rng.random((k, 3)), 10.0 ** rng.uniform(-3, 3, k), rng.random(k),
         rng.uniform(0, 0.1, k), ids, 3000, "native")
+    dims = [32, 64, 16]
+    mlp = mlp_run(rng.normal(size=(5000, 32)).astype(np.float32),
+                  [rng.normal(size=(a, b)).astype(np.float32) for a, b in zip(dims, dims[1:])],
+                  [rng.normal(size=b).astype(np.float32) for b in dims[1:]],
+                  rng.normal(size=(5000, 16)).astype(np.float32))
+    mlp = [mlp[0], mlp[1], *mlp[2], *mlp[3]]
     np.savez(path, features=enc(x).numpy(), d_table=enc.lookup_grad(x, g).numpy(),
+             **{f"mlp_{i}": a for i, a in enumerate(mlp)},
              **{f"composite_{i}": a for i, a in enumerate(comp + d_comp)},
              **{name: getattr(got, name).numpy() for name in
                 ("ray_ids", "t_starts", "t_ends", "t_points", "points", "candidate")})
@@ -348,6 +356,9 @@ def main(argv) -> int:
     elif op == "composite":
         broken_composite_inputs_are_refused()
         fuzz_composite()
+    elif op == "mlp":
+        broken_mlp_inputs_are_refused()
+        fuzz_mlp()
     else:
         raise SystemExit(f"unknown op {op!r}")
     print("all cases held", flush=True)

@@ -39,6 +39,7 @@ import keras
 import numpy as np
 import tensorflow as tf
 
+from cheaper_nerf_tf import native
 from cheaper_nerf_tf.fields.hash_encoding import HashEncoding, spherical_harmonics
 from cheaper_nerf_tf.fields.pooling import check_poolable, group_mean
 
@@ -73,6 +74,19 @@ def inside_unit_cube(u):
     return tf.reduce_all((u >= 0.0) & (u <= 1.0), -1)
 
 
+def fused_dense(x, layers: Sequence[keras.layers.Dense], bf16: bool = False):
+    """Dense layers (ReLU'd but the last, which is linear) on float32 x [N, D] as one
+    native.mlp call on their own variables -> [N, last units] float32; the first call
+    builds the layers, as calling them would."""
+    width = x.shape[-1]
+    for layer in layers:
+        if not layer.built:
+            layer.build((None, width))
+        width = layer.units
+    return native.mlp(x, [layer.kernel for layer in layers], [layer.bias for layer in layers],
+                      bf16=bf16)
+
+
 @keras.saving.register_keras_serializable(package="cheaper_nerf_tf")
 class HashField(keras.Model):
     """Hash encoding + tiny MLPs over a scene box, in the field contract.
@@ -98,6 +112,7 @@ class HashField(keras.Model):
         self.extent = tf.constant(box[1] - box[0])
         self.pool_factor = int(pool_factor)
         self.xla = bool(xla)
+        self.layers_only = False  # mlp_kernel
         policy = self.dtype_policy
         self.encoding = HashEncoding(num_levels, features_per_level, log2_table_size, min_res,
                                      max_res, kernel=kernel, dtype=policy, name="encoding")
@@ -184,6 +199,11 @@ class HashField(keras.Model):
     def _density_net(self, feats):
         """The density logit [N] (float32) and geometry features from the encoding's
         features [N, L F]."""
+        kernel = self.mlp_kernel
+        if kernel != "keras":
+            out = fused_dense(tf.cast(feats, tf.float32), self.density_net,
+                              kernel == "fused_bf16")
+            return out[:, 0], out[:, 1:]
         h = feats
         for layer in self.density_net:
             h = layer(h)
@@ -193,10 +213,27 @@ class HashField(keras.Model):
         """rgb [N, 3] and the density logit [N] at points [N, 3] (float32 out)."""
         return self._mlp(self.encoding(self._unit(points)), viewdirs)
 
+    @property
+    def mlp_kernel(self) -> str:
+        """How the MLPs run: "fused" (native.mlp, float32) beside the C++ encoding,
+        "fused_bf16" (native.mlp with bfloat16 products) there under mixed_bfloat16 where
+        the CPU has AVX512-BF16, else "keras" (the layers themselves; also wherever
+        layers_only is set, the reference that benchmarks and tests compare with)."""
+        if self.encoding.kernel != "native" or self.layers_only:
+            return "keras"
+        dtype = self.dtype_policy.compute_dtype
+        if dtype == "float32":
+            return "fused"
+        return "fused_bf16" if dtype == "bfloat16" and native.mlp_bf16() else "keras"
+
     def _mlp(self, feats, viewdirs):
         """rgb [N, 3] and the density logit [N] (float32) from the encoding's features
         [N, L F] and view directions [N, 3]."""
         raw, geo = self._density_net(feats)
+        kernel = self.mlp_kernel
+        if kernel != "keras":
+            h = tf.concat([geo, spherical_harmonics(viewdirs)], -1)
+            return tf.sigmoid(fused_dense(h, self.color_net, kernel == "fused_bf16")), raw
         h = tf.concat([geo, tf.cast(spherical_harmonics(viewdirs), geo.dtype)], -1)
         for layer in self.color_net:
             h = layer(h)

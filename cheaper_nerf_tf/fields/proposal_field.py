@@ -18,7 +18,7 @@ import numpy as np
 import tensorflow as tf
 
 from cheaper_nerf_tf.fields.hash_encoding import HashEncoding
-from cheaper_nerf_tf.fields.hash_field import inside_unit_cube, trunc_exp
+from cheaper_nerf_tf.fields.hash_field import fused_dense, inside_unit_cube, trunc_exp
 
 
 @keras.saving.register_keras_serializable(package="cheaper_nerf_tf")
@@ -56,7 +56,11 @@ class ProposalDensity(keras.Model):
     def call(self, points):
         """points [N, 3] -> sigma [N] float32, exactly 0 outside the box."""
         u = (tf.convert_to_tensor(points, tf.float32) - self.lower) / self.extent
-        raw = self.out(self.hidden(self.encoding(u)))[:, 0]
+        feats = self.encoding(u)
+        if self.encoding.kernel == "native":  # one C++ op beside the C++ lookup
+            raw = fused_dense(feats, [self.hidden, self.out])[:, 0]
+        else:
+            raw = self.out(self.hidden(feats))[:, 0]
         return tf.where(inside_unit_cube(u), trunc_exp(raw), tf.zeros_like(raw))
 
     def get_config(self):

@@ -50,7 +50,8 @@ from cheaper_nerf_tf.config import KERNELS
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SOURCES = [os.path.join(HERE, name) for name in ("hash_encoding.cc", "marching.cc",
-                                                 "compositing.cc")]
+                                                 "compositing.cc", "mlp.cc")]
+HEADERS = [os.path.join(HERE, name) for name in ("tf_op.h", "mlp_kernels.h")]
 PREFIX = "_cpu_ops-"
 SANITIZE_PREFIX = "_cpu_ops_asan-"
 # the null checks are left out: under them GCC 12 rejects constant expressions in the
@@ -98,7 +99,7 @@ def build_dir() -> str:
 def library_path() -> str:
     """Where the library for these sources, flags and TensorFlow lives."""
     digest = hashlib.sha1()
-    for source in SOURCES + [os.path.join(HERE, "tf_op.h")]:
+    for source in SOURCES + HEADERS:
         with open(source, "rb") as f:
             digest.update(f.read())
     digest.update(" ".join(compile_command("")).encode())
@@ -268,3 +269,46 @@ def _composite_packed_grad(op, *d_outputs):
                  for out, d in zip(op.outputs, d_outputs)]
     grads = _ops().composite_packed_grad(*op.inputs, *d_outputs)
     return list(grads) + [None, None]
+
+
+# --- the fused MLP --------------------------------------------------------------------------
+
+MLP_ISAS = ("auto", "avx512", "avx2", "portable")
+
+
+def mlp(x, weights: Sequence, biases: Sequence, keep: bool = False, isa: str = "auto",
+        bf16: bool = False):
+    """relu(... relu(x W_0 + b_0) ...) W_L-1 + b_L-1 for float32 x [N, D_0], weights
+    [D_i, D_i+1] and biases [D_i+1] -> [N, D_L], one op (mlp.cc); differentiable in x
+    and every weight and bias (the registered gradient). keep: the forward pass keeps
+    the hidden activations for the backward pass (training) instead of the backward
+    computing them again; isa: mlp.cc's instruction set ("auto": the CPU's widest)."""
+    if isa not in MLP_ISAS:
+        raise ValueError(f"isa={isa!r} is not one of {', '.join(MLP_ISAS)}")
+    tensors = dict(x=x, weights=list(weights), biases=list(biases))
+    for name in ("weights", "biases"):
+        tensors[name] = [tf.convert_to_tensor(t) for t in tensors[name]]
+    tensors["x"] = tf.convert_to_tensor(x)
+    for t in [tensors["x"], *tensors["weights"], *tensors["biases"]]:
+        if t.dtype != tf.float32:
+            raise TypeError(f"mlp: every input must be float32, got {t.dtype.name} (the "
+                            "Keras layers run other precisions)")
+    y, _ = _ops().fused_mlp(tensors["x"], tensors["weights"], tensors["biases"],
+                            keep=bool(keep), isa=isa, bf16=bool(bf16))
+    return y
+
+
+def mlp_bf16() -> bool:
+    """Whether this CPU runs mlp(bf16=True) (AVX512-BF16)."""
+    return available() and {"avx512f", "avx512bw", "avx512vl", "avx512dq",
+                            "avx512_bf16"} <= _cpu_flags()
+
+
+@tf.RegisterGradient("FusedMLP")
+def _fused_mlp_grad(op, dy, _d_hidden):
+    layers = op.get_attr("L")
+    x, weights, biases = op.inputs[0], op.inputs[1:1 + layers], op.inputs[1 + layers:]
+    dy = tf.zeros_like(op.outputs[0]) if dy is None else dy
+    grads = _ops().fused_mlp_grad(x, list(weights), list(biases), dy, op.outputs[1],
+                                  isa=op.get_attr("isa"), bf16=op.get_attr("bf16"))
+    return [grads[0], *grads[1], *grads[2]]

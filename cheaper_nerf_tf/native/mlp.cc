@@ -1,0 +1,542 @@
+// A small MLP as one op each way on the CPU (tiny-cuda-nn's fused MLP, for a CPU's
+// caches): a block of points goes through every layer while it is in L1/L2, the bias
+// and ReLU folded into each layer's loop, no [N, width] tensor written between layers.
+// cheaper_nerf_tf/native/__init__.py's mlp() wraps it; the Keras layers are the
+// reference (tests/test_native_mlp.py) and the fallback.
+//
+//   FusedMLP(x [N, D0], weights L x [D_i, D_i+1], biases L x [D_i+1]; keep, isa)
+//     -> y [N, D_L], hidden [N, H] (keep) or [0, H]
+//   FusedMLPGrad(x, weights, biases, dy [N, D_L], hidden [N, H] or [0, H]; isa)
+//     -> dx [N, D0], d_weights L x [D_i, D_i+1], d_biases L x [D_i+1]
+//
+// Layers 0 .. L-2 are ReLU'd, the last is linear. hidden holds the hidden layers'
+// activations side by side (H = D_1 + ... + D_L-1): with keep the backward reads them
+// instead of computing the forward pass again (a trade of memory traffic for FLOPs).
+// The weight gradients are summed per chunk of points (a fixed split of N, whatever the
+// thread count) and the chunks in order, so one thread and many give the same bits.
+//
+// The inner loops (mlp_kernels.h) are compiled once per instruction set, AVX-512,
+// AVX2+FMA and portable (GCC's vector extensions: NEON on ARM, SSE on x86), and chosen
+// when the op runs from what the CPU reports (isa "auto"), so a library built on one x86
+// CPU runs on another. isa names one to test it; one the CPU lacks is refused.
+// Every input is checked before it is read: shapes that chain, widths in [1, 1024],
+// float32 (InvalidArgument names the input).
+
+#include <algorithm>
+#include <cstdint>
+#include <cstring>
+#include <string>
+#include <utility>
+#include <vector>
+
+#if defined(__x86_64__) || defined(_M_X64)
+#include <immintrin.h>
+#define CHEAPER_NERF_X86 1
+#endif
+
+#include "tf_op.h"
+
+namespace {
+
+constexpr int kPad = 16;     // floats a padded row is a multiple of (one AVX-512 vector)
+constexpr int kBlock = 48;   // points a block: activations and weights stay in L1/L2
+constexpr int kMaxWidth = 1024;
+constexpr int kMaxLayers = 16;
+constexpr int64_t kChunk = 512;  // at least this many points per weight-gradient partial
+constexpr int64_t kMaxChunks = 64;
+
+inline int Padded(int d) { return (d + kPad - 1) / kPad * kPad; }
+
+// The network, its weights packed with zero-padded rows: w[i] [D_i, pad_i+1],
+// wt[i] = w[i]^T [D_i+1, pad_i] (for the input gradient), b[i] [pad_i+1].
+struct Net {
+  std::vector<int> dims, pad;
+  std::vector<std::vector<float>> w, wt, b;
+  int layers() const { return static_cast<int>(dims.size()) - 1; }
+  int widest() const { return *std::max_element(pad.begin(), pad.end()); }
+  int hidden() const {  // H: the hidden layers' widths
+    int h = 0;
+    for (int i = 1; i < layers(); ++i) h += dims[i];
+    return h;
+  }
+};
+
+namespace portable {
+typedef float V4 __attribute__((vector_size(16)));
+struct S {
+  using V = V4;
+  static constexpr int kLanes = 4, kAcc = 8;
+  static V Load(const float* p) { V v; std::memcpy(&v, p, sizeof v); return v; }
+  static void Store(float* p, V v) { std::memcpy(p, &v, sizeof v); }
+  static V LoadPart(const float* p, int n) {
+    V v = Zero();
+    for (int i = 0; i < n; ++i) v[i] = p[i];
+    return v;
+  }
+  static void StorePart(float* p, V v, int n) {
+    for (int i = 0; i < n; ++i) p[i] = v[i];
+  }
+  static V Set1(float x) { return V{x, x, x, x}; }
+  static V Zero() { return V{0, 0, 0, 0}; }
+  static V Fma(V a, V b, V c) { return a * b + c; }
+  static V Add(V a, V b) { return a + b; }
+  static V Relu(V a) { return a <= 0 ? Zero() : a; }  // NaN stays NaN, as tf.nn.relu
+  static V Pass(V h, V d) { return h > 0 ? d : Zero(); }
+};
+#include "mlp_kernels.h"
+}  // namespace portable
+
+#if defined(CHEAPER_NERF_X86) && defined(__GNUC__)
+#if defined(__clang__)
+#pragma clang attribute push(__attribute__((target("avx2,fma"))), apply_to = function)
+#else
+#pragma GCC push_options
+#pragma GCC target("avx2,fma")
+#endif
+namespace avx2 {
+struct S {
+  using V = __m256;
+  static constexpr int kLanes = 8, kAcc = 11;
+  static V Load(const float* p) { return _mm256_loadu_ps(p); }
+  static void Store(float* p, V v) { _mm256_storeu_ps(p, v); }
+  static __m256i Mask(int n) {  // lanes below n
+    return _mm256_cmpgt_epi32(_mm256_set1_epi32(n), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+  }
+  static V LoadPart(const float* p, int n) { return _mm256_maskload_ps(p, Mask(n)); }
+  static void StorePart(float* p, V v, int n) { _mm256_maskstore_ps(p, Mask(n), v); }
+  static V Set1(float x) { return _mm256_set1_ps(x); }
+  static V Zero() { return _mm256_setzero_ps(); }
+  static V Fma(V a, V b, V c) { return _mm256_fmadd_ps(a, b, c); }
+  static V Add(V a, V b) { return _mm256_add_ps(a, b); }
+  static V Relu(V a) { return _mm256_max_ps(Zero(), a); }  // max(0, NaN) is NaN
+  static V Pass(V h, V d) { return _mm256_and_ps(_mm256_cmp_ps(h, Zero(), _CMP_GT_OQ), d); }
+};
+#include "mlp_kernels.h"
+}  // namespace avx2
+#if defined(__clang__)
+#pragma clang attribute pop
+#pragma clang attribute push(__attribute__((target("avx512f,avx512vl,avx512dq,avx512bw,fma"))), apply_to = function)
+#else
+#pragma GCC pop_options
+#pragma GCC push_options
+#pragma GCC target("avx512f,avx512vl,avx512dq,avx512bw,fma")
+#endif
+namespace avx512 {
+struct S {
+  using V = __m512;
+  static constexpr int kLanes = 16, kAcc = 24;
+  static V Load(const float* p) { return _mm512_loadu_ps(p); }
+  static void Store(float* p, V v) { _mm512_storeu_ps(p, v); }
+  static V LoadPart(const float* p, int n) {
+    return _mm512_maskz_loadu_ps(static_cast<__mmask16>((1u << n) - 1), p);
+  }
+  static void StorePart(float* p, V v, int n) {
+    _mm512_mask_storeu_ps(p, static_cast<__mmask16>((1u << n) - 1), v);
+  }
+  static V Set1(float x) { return _mm512_set1_ps(x); }
+  static V Zero() { return _mm512_setzero_ps(); }
+  static V Fma(V a, V b, V c) { return _mm512_fmadd_ps(a, b, c); }
+  static V Add(V a, V b) { return _mm512_add_ps(a, b); }
+  static V Relu(V a) { return _mm512_max_ps(Zero(), a); }
+  static V Pass(V h, V d) {
+    return _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(h, Zero(), _CMP_GT_OQ), d);
+  }
+};
+#include "mlp_kernels.h"
+}  // namespace avx512
+#if defined(__clang__)
+#pragma clang attribute pop
+#pragma clang attribute push(__attribute__((target("avx512f,avx512vl,avx512dq,avx512bw,avx512bf16,fma"))), apply_to = function)
+#else
+#pragma GCC pop_options
+#pragma GCC push_options
+#pragma GCC target("avx512f,avx512vl,avx512dq,avx512bw,avx512bf16,fma")
+#endif
+namespace bf16 {
+using avx512::KRowsFor;
+using avx512::RowsFor;
+#include "mlp_bf16.h"
+}  // namespace bf16
+#if defined(__clang__)
+#pragma clang attribute pop
+#else
+#pragma GCC pop_options
+#endif
+#endif
+
+// One instruction set's two block functions.
+struct Kernels {
+  void (*forward)(const Net&, const float*, int, float* const*, int);
+  void (*copy_in)(const float*, int64_t, int, int, float*, int);
+  void (*copy_out)(const float*, int, int, float*, int64_t, int);
+  void (*backward)(const Net&, float* const*, int, float*, float*, float*, float* const*,
+                   float* const*);
+  bool bf16 = false;  // the bf16 namespace's blocks instead (mlp_bf16.h)
+};
+
+// Whether the CPU runs the bfloat16 kernels (AVX512-BF16 beside AVX-512).
+bool HasBf16() {
+#if defined(CHEAPER_NERF_X86) && defined(__GNUC__)
+  return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
+         __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512bw") &&
+         __builtin_cpu_supports("avx512bf16");
+#else
+  return false;
+#endif
+}
+
+absl::Status ChooseFloatKernels(const std::string& isa, Kernels* k);
+
+// The kernels for the isa and bf16 attributes: "auto" takes the widest the CPU has;
+// bf16 needs AVX512-BF16 (isa auto or avx512).
+absl::Status ChooseKernels(OpKernelConstruction* ctx, Kernels* k) {
+  std::string isa;
+  bool bf16 = false;
+  TF_RETURN_IF_ERROR(ctx->GetAttr("isa", &isa));
+  TF_RETURN_IF_ERROR(ctx->GetAttr("bf16", &bf16));
+  TF_RETURN_IF_ERROR(ChooseFloatKernels(isa, k));
+  if (!bf16) return absl::OkStatus();
+  if (!HasBf16() || (isa != "auto" && isa != "avx512")) {
+    return tensorflow::errors::InvalidArgument(
+        "bf16 needs a CPU with AVX512-BF16 and isa auto or avx512 (this CPU ",
+        HasBf16() ? "has" : "lacks", " it, isa = '", isa, "'); run float32 instead");
+  }
+  k->bf16 = true;
+  return absl::OkStatus();
+}
+
+absl::Status ChooseFloatKernels(const std::string& isa, Kernels* k) {
+  std::string want = isa;
+#if defined(CHEAPER_NERF_X86) && defined(__GNUC__)
+  const bool has512 = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
+                      __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512bw");
+  const bool has2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+  if (want == "auto") want = has512 ? "avx512" : has2 ? "avx2" : "portable";
+  if ((want == "avx512" && has512) || (want == "avx2" && has2)) {
+    *k = want == "avx512" ? Kernels{avx512::Forward, avx512::CopyIn, avx512::CopyOut, avx512::Backward}
+                          : Kernels{avx2::Forward, avx2::CopyIn, avx2::CopyOut, avx2::Backward};
+    return absl::OkStatus();
+  }
+#else
+  if (want == "auto") want = "portable";
+#endif
+  if (want == "portable") {
+    *k = Kernels{portable::Forward, portable::CopyIn, portable::CopyOut, portable::Backward};
+    return absl::OkStatus();
+  }
+  return tensorflow::errors::InvalidArgument(
+      "isa = '", isa, "' is not one this CPU runs (auto, portable",
+#if defined(CHEAPER_NERF_X86)
+      ", avx2 or avx512 where the CPU has them",
+#endif
+      ")");
+}
+
+// The network from inputs 1 (weights) and 2 (biases), checked against x's width, packed.
+absl::Status ReadNet(OpKernelContext* ctx, int64_t in_width, Net* net) {
+  using tensorflow::errors::InvalidArgument;
+  tensorflow::OpInputList weights, biases;
+  TF_RETURN_IF_ERROR(ctx->input_list("weights", &weights));
+  TF_RETURN_IF_ERROR(ctx->input_list("biases", &biases));
+  const int layers = weights.size();
+  if (layers < 1 || layers > kMaxLayers || biases.size() != layers) {
+    return InvalidArgument("between 1 and ", kMaxLayers, " layers, as many biases as "
+                           "weights; got ", layers, " weights and ", biases.size(), " biases");
+  }
+  net->dims.assign(1, static_cast<int>(std::min<int64_t>(in_width, kMaxWidth + 1)));
+  for (int i = 0; i < layers; ++i) {
+    const Tensor& w = weights[i];
+    if (w.dims() != 2 || w.dim_size(0) != net->dims[i]) {
+      return InvalidArgument("weights[", i, "] must have shape [", net->dims[i],
+                             ", *] (the previous width first), got ", w.shape().DebugString());
+    }
+    const int64_t out = w.dim_size(1);
+    if (out < 1 || out > kMaxWidth || in_width < 1 || in_width > kMaxWidth) {
+      return InvalidArgument("every width must lie in [1, ", kMaxWidth, "]: x has ", in_width,
+                             ", weights[", i, "] gives ", out);
+    }
+    TF_RETURN_IF_ERROR(ExpectShape(biases[i], ("biases[" + std::to_string(i) + "]").c_str(),
+                                   {out}));
+    net->dims.push_back(static_cast<int>(out));
+  }
+  for (int d : net->dims) net->pad.push_back(Padded(d));
+  for (int i = 0; i < layers; ++i) {
+    const int din = net->dims[i], dout = net->dims[i + 1];
+    const int pin = net->pad[i], pout = net->pad[i + 1];
+    const float* w = weights[i].flat<float>().data();
+    const float* b = biases[i].flat<float>().data();
+    std::vector<float> packed(static_cast<size_t>(din) * pout, 0.0f);
+    std::vector<float> trans(static_cast<size_t>(dout) * pin, 0.0f);
+    std::vector<float> bias(pout, 0.0f);
+    for (int k = 0; k < din; ++k) {
+      for (int j = 0; j < dout; ++j) {
+        packed[k * pout + j] = w[k * dout + j];
+        trans[j * pin + k] = w[k * dout + j];
+      }
+    }
+    std::copy(b, b + dout, bias.begin());
+    net->w.push_back(std::move(packed));
+    net->wt.push_back(std::move(trans));
+    net->b.push_back(std::move(bias));
+  }
+  return absl::OkStatus();
+}
+
+// One block's scratch: the activations act[0 .. L] [kBlock, pad_i] and two gradient
+// buffers [kBlock, widest].
+struct Scratch {
+  std::vector<float> memory;
+  std::vector<float*> act;
+  float *dz = nullptr, *dh = nullptr, *dx = nullptr;
+  explicit Scratch(const Net& net) {
+    size_t total = 3 * static_cast<size_t>(kBlock) * net.widest();
+    for (int p : net.pad) total += static_cast<size_t>(kBlock) * p;
+    memory.assign(total, 0.0f);
+    float* at = memory.data();
+    for (int p : net.pad) {
+      act.push_back(at);
+      at += static_cast<size_t>(kBlock) * p;
+    }
+    dz = at;
+    dh = dz + kBlock * net.widest();
+    dx = dh + kBlock * net.widest();
+  }
+};
+
+// The `hidden` input's check: [N, H] (kept activations) or [0, H] (recompute).
+absl::Status ExpectHidden(const Tensor& t, int64_t n, int h) {
+  if (t.dims() == 2 && t.dim_size(1) == h && (t.dim_size(0) == n || t.dim_size(0) == 0)) {
+    return absl::OkStatus();
+  }
+  return tensorflow::errors::InvalidArgument("hidden must have shape [", n, ", ", h, "] or [0, ",
+                                             h, "], got ", t.shape().DebugString());
+}
+
+class FusedMLPOp : public OpKernel {
+ public:
+  explicit FusedMLPOp(OpKernelConstruction* ctx) : OpKernel(ctx) {
+    OP_REQUIRES_OK(ctx, ctx->GetAttr("keep", &keep_));
+    OP_REQUIRES_OK(ctx, ChooseKernels(ctx, &kernels_));
+    OP_REQUIRES(ctx, !(keep_ && kernels_.bf16),
+                tensorflow::errors::InvalidArgument("keep is float32's (bf16 computes the "
+                                                    "activations again in the backward pass)"));
+  }
+
+  void Compute(OpKernelContext* ctx) override {
+    const Tensor& x = ctx->input(0);
+    OP_REQUIRES_OK(ctx, ExpectShape(x, "x", {-1, -1}));
+    Net net;
+    OP_REQUIRES_OK(ctx, ReadNet(ctx, x.dim_size(1), &net));
+    const int64_t n = x.dim_size(0);
+    const int layers = net.layers(), h = net.hidden();
+    Tensor *y = nullptr, *hidden = nullptr;
+    OP_REQUIRES_OK(ctx, ctx->allocate_output(0, TensorShape({n, net.dims[layers]}), &y));
+    OP_REQUIRES_OK(ctx, ctx->allocate_output(1, TensorShape({keep_ ? n : 0, h}), &hidden));
+    const float* xs = x.flat<float>().data();
+    float* ys = y->flat<float>().data();
+    float* hs = hidden->flat<float>().data();
+    const int64_t blocks = (n + kBlock - 1) / kBlock;
+    auto* workers = ctx->device()->tensorflow_cpu_worker_threads();
+#if defined(CHEAPER_NERF_X86) && defined(__GNUC__)
+    if (kernels_.bf16) {
+      const bf16::Packed packed = bf16::Pack(net);
+      tensorflow::Shard(NumThreads(ctx), workers->workers, blocks, 50000,
+                        [&](int64_t begin, int64_t end) {
+        bf16::ForwardBlocks(net, packed, xs, n, begin, end, ys);
+      });
+      return;
+    }
+#endif
+    tensorflow::Shard(NumThreads(ctx), workers->workers, blocks, 100000,
+                      [&](int64_t begin, int64_t end) {
+      Scratch s(net);
+      for (int64_t blk = begin; blk < end; ++blk) {
+        const int64_t r0 = blk * kBlock;
+        const int rows = static_cast<int>(std::min<int64_t>(kBlock, n - r0));
+        const int d0 = net.dims[0], dl = net.dims[layers];
+        const float* in = xs + r0 * d0;  // a whole block is read where it is
+        if (rows < kBlock) {
+          kernels_.copy_in(in, d0, d0, rows, s.act[0], net.pad[0]);
+          in = s.act[0];
+        }
+        kernels_.forward(net, in, rows < kBlock ? net.pad[0] : d0, s.act.data(), layers);
+        kernels_.copy_out(s.act[layers], net.pad[layers], rows, ys + r0 * dl, dl, dl);
+        for (int i = 1, col = 0; keep_ && i < layers; col += net.dims[i], ++i) {
+          kernels_.copy_out(s.act[i], net.pad[i], rows, hs + r0 * h + col, h, net.dims[i]);
+        }
+      }
+    });
+  }
+
+ private:
+  bool keep_ = false;
+  Kernels kernels_{};
+};
+
+class FusedMLPGradOp : public OpKernel {
+ public:
+  explicit FusedMLPGradOp(OpKernelConstruction* ctx) : OpKernel(ctx) {
+    OP_REQUIRES_OK(ctx, ChooseKernels(ctx, &kernels_));
+  }
+
+  void Compute(OpKernelContext* ctx) override {
+    const Tensor& x = ctx->input(0);
+    OP_REQUIRES_OK(ctx, ExpectShape(x, "x", {-1, -1}));
+    Net net;
+    OP_REQUIRES_OK(ctx, ReadNet(ctx, x.dim_size(1), &net));
+    const int64_t n = x.dim_size(0);
+    const int layers = net.layers(), h = net.hidden();
+    const int first_dy = 1 + 2 * layers;  // inputs: x, L weights, L biases, dy, hidden
+    const Tensor& dy = ctx->input(first_dy);
+    const Tensor& hidden = ctx->input(first_dy + 1);
+    OP_REQUIRES_OK(ctx, ExpectShape(dy, "dy", {n, net.dims[layers]}));
+    OP_REQUIRES_OK(ctx, ExpectHidden(hidden, n, h));
+    const bool kept = hidden.dim_size(0) == n && n > 0 && layers > 1;
+
+    Tensor* dx = nullptr;
+    OP_REQUIRES_OK(ctx, ctx->allocate_output(0, TensorShape({n, net.dims[0]}), &dx));
+    tensorflow::OpOutputList d_weights, d_biases;
+    OP_REQUIRES_OK(ctx, ctx->output_list("d_weights", &d_weights));
+    OP_REQUIRES_OK(ctx, ctx->output_list("d_biases", &d_biases));
+
+    // per chunk: every layer's dW [D_i, pad_i+1] ... and db [pad_i+1], padded
+    std::vector<size_t> w_at, b_at;
+    size_t per_chunk = 0;
+    for (int i = 0; i < layers; ++i) {
+      w_at.push_back(per_chunk);
+      per_chunk += static_cast<size_t>(net.pad[i]) * net.pad[i + 1];
+      b_at.push_back(per_chunk);
+      per_chunk += net.pad[i + 1];
+    }
+    const int64_t chunks = std::max<int64_t>(
+        1, std::min<int64_t>(kMaxChunks, (n + kChunk - 1) / kChunk));
+    const int64_t blocks = (n + kBlock - 1) / kBlock;
+    const int64_t blocks_per_chunk = (blocks + chunks - 1) / chunks;
+    std::vector<float> partial(per_chunk * chunks, 0.0f);
+
+    const float* xs = x.flat<float>().data();
+    const float* dys = dy.flat<float>().data();
+    const float* hs = hidden.flat<float>().data();
+    float* dxs = dx->flat<float>().data();
+    auto* workers = ctx->device()->tensorflow_cpu_worker_threads();
+#if defined(CHEAPER_NERF_X86) && defined(__GNUC__)
+    const bf16::Packed packed = kernels_.bf16 ? bf16::Pack(net) : bf16::Packed();
+#endif
+    tensorflow::Shard(NumThreads(ctx), workers->workers, chunks, 1000000,
+                      [&](int64_t begin, int64_t end) {
+      Scratch s(net);
+      std::vector<float*> dw(layers), db(layers);
+      for (int64_t c = begin; c < end; ++c) {
+        float* mine = partial.data() + c * per_chunk;
+        for (int i = 0; i < layers; ++i) {
+          dw[i] = mine + w_at[i];
+          db[i] = mine + b_at[i];
+        }
+        const int64_t first = c * blocks_per_chunk;
+        const int64_t last = std::min(blocks, (c + 1) * blocks_per_chunk);
+#if defined(CHEAPER_NERF_X86) && defined(__GNUC__)
+        if (kernels_.bf16) {  // the activations computed again, in bfloat16
+          bf16::BackwardBlocks(net, packed, xs, dys, n, first, last, dxs, dw.data(), db.data());
+          continue;
+        }
+#endif
+        for (int64_t blk = first; blk < last; ++blk) {
+          const int64_t r0 = blk * kBlock;
+          const int rows = static_cast<int>(std::min<int64_t>(kBlock, n - r0));
+          const int d0 = net.dims[0], dl = net.dims[layers];
+          kernels_.copy_in(xs + r0 * d0, d0, d0, rows, s.act[0], net.pad[0]);
+          if (kept) {
+            for (int i = 1, col = 0; i < layers; col += net.dims[i], ++i) {
+              kernels_.copy_in(hs + r0 * h + col, h, net.dims[i], rows, s.act[i], net.pad[i]);
+            }
+          } else {
+            kernels_.forward(net, s.act[0], net.pad[0], s.act.data(), layers - 1);
+          }
+          kernels_.copy_in(dys + r0 * dl, dl, dl, rows, s.dz, net.pad[layers]);
+          kernels_.backward(net, s.act.data(), rows, s.dz, s.dh, s.dx, dw.data(), db.data());
+          kernels_.copy_out(s.dx, net.pad[0], rows, dxs + r0 * d0, d0, d0);
+        }
+      }
+    });
+
+    // the chunks' partial sums, in chunk order, unpadded into the outputs
+    for (int i = 0; i < layers; ++i) {
+      const int din = net.dims[i], dout = net.dims[i + 1], pout = net.pad[i + 1];
+      Tensor *gw = nullptr, *gb = nullptr;
+      OP_REQUIRES_OK(ctx, d_weights.allocate(i, TensorShape({din, dout}), &gw));
+      OP_REQUIRES_OK(ctx, d_biases.allocate(i, TensorShape({dout}), &gb));
+      float* w = gw->flat<float>().data();
+      float* b = gb->flat<float>().data();
+      std::fill(w, w + static_cast<size_t>(din) * dout, 0.0f);
+      std::fill(b, b + dout, 0.0f);
+      for (int64_t c = 0; c < chunks; ++c) {
+        const float* pw = partial.data() + c * per_chunk + w_at[i];
+        const float* pb = partial.data() + c * per_chunk + b_at[i];
+        for (int k = 0; k < din; ++k) {
+          for (int j = 0; j < dout; ++j) w[k * dout + j] += pw[k * pout + j];
+        }
+        for (int j = 0; j < dout; ++j) b[j] += pb[j];
+      }
+    }
+  }
+
+ private:
+  Kernels kernels_{};
+};
+
+}  // namespace
+
+REGISTER_OP("FusedMLP")
+    .Input("x: float")
+    .Input("weights: L * float")
+    .Input("biases: L * float")
+    .Output("y: float")
+    .Output("hidden: float")
+    .Attr("L: int >= 1")
+    .Attr("keep: bool = false")
+    .Attr("isa: string = 'auto'")
+    .Attr("bf16: bool = false")
+    .SetShapeFn([](shape_inference::InferenceContext* c) {
+      int layers;
+      bool keep;
+      TF_RETURN_IF_ERROR(c->GetAttr("L", &layers));
+      TF_RETURN_IF_ERROR(c->GetAttr("keep", &keep));
+      shape_inference::ShapeHandle x, w;
+      TF_RETURN_IF_ERROR(c->WithRank(c->input(0), 2, &x));
+      shape_inference::DimensionHandle hidden = c->MakeDim(0);
+      for (int i = 0; i < layers; ++i) {
+        TF_RETURN_IF_ERROR(c->WithRank(c->input(1 + i), 2, &w));
+        if (i + 1 < layers) TF_RETURN_IF_ERROR(c->Add(hidden, c->Dim(w, 1), &hidden));
+      }
+      c->set_output(0, c->Matrix(c->Dim(x, 0), c->Dim(w, 1)));
+      c->set_output(1, c->Matrix(keep ? c->Dim(x, 0) : c->MakeDim(0), hidden));
+      return absl::OkStatus();
+    });
+
+REGISTER_OP("FusedMLPGrad")
+    .Input("x: float")
+    .Input("weights: L * float")
+    .Input("biases: L * float")
+    .Input("dy: float")
+    .Input("hidden: float")
+    .Output("dx: float")
+    .Output("d_weights: L * float")
+    .Output("d_biases: L * float")
+    .Attr("L: int >= 1")
+    .Attr("isa: string = 'auto'")
+    .Attr("bf16: bool = false")
+    .SetShapeFn([](shape_inference::InferenceContext* c) {
+      int layers;
+      TF_RETURN_IF_ERROR(c->GetAttr("L", &layers));
+      shape_inference::ShapeHandle x;
+      TF_RETURN_IF_ERROR(c->WithRank(c->input(0), 2, &x));
+      c->set_output(0, x);
+      for (int i = 0; i < layers; ++i) {
+        c->set_output(1 + i, c->input(1 + i));
+        c->set_output(1 + layers + i, c->input(1 + layers + i));
+      }
+      return absl::OkStatus();
+    });
+
+REGISTER_KERNEL_BUILDER(Name("FusedMLP").Device(DEVICE_CPU), FusedMLPOp);
+REGISTER_KERNEL_BUILDER(Name("FusedMLPGrad").Device(DEVICE_CPU), FusedMLPGradOp);
