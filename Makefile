@@ -117,7 +117,7 @@ SAN_CXX := $(or $(CXX),g++)
 SAN_ENV = CHEAPER_NERF_SANITIZE=1 ASAN_OPTIONS=detect_leaks=0:halt_on_error=1 UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1
 test-sanitize: install  ## the C++ ops' tests and fuzzing under AddressSanitizer and UBSan
 	$(SAN_ENV) $(PY) -m cheaper_nerf_tf.native
-	$(SAN_ENV) LD_PRELOAD="$$($(SAN_CXX) -print-file-name=libasan.so) $$($(SAN_CXX) -print-file-name=libubsan.so)" $(PY) -m pytest -q -p no:cacheprovider tests/test_native.py tests/test_native_fuzz.py tests/test_native_compositing.py $(ARGS)
+	$(SAN_ENV) LD_PRELOAD="$$($(SAN_CXX) -print-file-name=libasan.so) $$($(SAN_CXX) -print-file-name=libubsan.so)" $(PY) -m pytest -q -p no:cacheprovider tests/test_native.py tests/test_native_fuzz.py tests/test_native_compositing.py tests/test_native_mlp.py $(ARGS)
 
 lint: install
 	$(VENV)/bin/ruff check cheaper_nerf_tf experiments tests

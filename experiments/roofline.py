@@ -169,7 +169,9 @@ def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
             tape.watch(feats)
             rgb_, raw_ = field._mlp(feats, views)
             total = tf.reduce_sum(rgb_ * d_rgb) + tf.reduce_sum(raw_ * d_raw)
-        return tape.gradient(total, mlp_variables + [feats])[-1]
+        # every gradient is used: a tf.function prunes the ops of those it does not
+        # return (the weights' gradients, when only the input's was returned)
+        return tf.add_n([tf.reduce_sum(g) for g in tape.gradient(total, mlp_variables + [feats])])
 
     # as the step runs them: under XLA beside the TF lookup, the fused op (or TF's own
     # ops: layers_only) beside the C++ one

@@ -82,8 +82,11 @@ class CheaperHash(CheaperOcc):
         return optimizers.loss_scaled(cfg, optimizers.kernels_only(opt, variables))
 
     def fixed_precision(self, cfg: Config) -> Optional[Tuple[str, str]]:
-        return "float32", ("the hash field: its 64-wide MLPs and table lookups are not "
-                           "measured to gain from bfloat16")
+        """float32: bfloat16 products (the fused MLP op, --precision=mixed_bfloat16) were
+        measured 2-8% faster a step on a Zen 5 but not at equal quality (embedded scene,
+        3 minutes: -0.41 dB; lego_100, 5 minutes: +0.12; docs/roofline.md)."""
+        return "float32", ("the hash field: bfloat16 (its fused MLP op) is not measured to "
+                           "keep the quality at equal time")
 
     def hooks(self, trainer) -> List[hooks.Hook]:
         return super().hooks(trainer) + self.field_hooks(trainer)

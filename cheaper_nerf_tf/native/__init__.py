@@ -5,11 +5,15 @@
     march(rays, bounds, dt, count, grid, seed, pool, budget) -> pooled packed samples
     composite(rgb [K, 3], sigma, t, deltas [K], ray_ids [K], num_rays) -> per-ray sums
         color [R, 3], depth [R], acc [R] and weights [K] (differentiable in all four)
+    mlp(x [N, D0], weights, biases) -> [N, D_L], ReLU'd hidden layers (differentiable in
+        all; float32, or bfloat16 products where the CPU has AVX512-BF16)
 
 hash_encoding.cc serves fields/hash_encoding.py, marching.cc rendering/marching.py,
-compositing.cc rendering/compositing.py's render_packed; each
-caller keeps its pure-TF path as the reference these ops are tested against
-(tests/test_native.py) and as the fallback. The library is compiled with the flags
+compositing.cc rendering/compositing.py's render_packed, mlp.cc the hash field's and
+the proposal network's MLPs; each caller keeps its pure-TF path (for the MLPs, the Keras
+layers) as the reference these ops are tested against (tests/test_native*.py) and as
+the fallback. mlp.cc's inner loops are compiled for AVX-512, AVX2 and a portable path
+and chosen when it runs, so that its x86 intrinsics never decide the build. The library is compiled with the flags
 tf.sysconfig gives (`make install` does it; so does the first use, where it is missing
 or stale) into this folder, under a name that holds a digest of the sources, the flags
 and the TensorFlow version, so a changed source or another TensorFlow builds anew. The
@@ -28,8 +32,8 @@ $CHEAPER_NERF_NATIVE_DIR, where set, holds the libraries instead of this folder 
 read-only install; the tests' forced failures).
 
 Each op checks the rank, shape and dtype of its inputs and the range of its attributes
-before it reads them, with InvalidArgument naming the input (hash_encoding.cc,
-marching.cc; fuzzed by tests/test_native_fuzz.py).
+before it reads them, with InvalidArgument naming the input (fuzzed by
+tests/test_native_fuzz.py).
 """
 
 from __future__ import annotations
@@ -51,7 +55,8 @@ from cheaper_nerf_tf.config import KERNELS
 HERE = os.path.dirname(os.path.abspath(__file__))
 SOURCES = [os.path.join(HERE, name) for name in ("hash_encoding.cc", "marching.cc",
                                                  "compositing.cc", "mlp.cc")]
-HEADERS = [os.path.join(HERE, name) for name in ("tf_op.h", "mlp_kernels.h")]
+HEADERS = [os.path.join(HERE, name) for name in ("tf_op.h", "mlp_isa.h", "mlp_kernels.h",
+                                                 "mlp_bf16.h")]
 PREFIX = "_cpu_ops-"
 SANITIZE_PREFIX = "_cpu_ops_asan-"
 # the null checks are left out: under them GCC 12 rejects constant expressions in the
