@@ -105,13 +105,11 @@ def main(argv):
         f, b = row["forward_ms"], row["forward_backward_ms"]
         lines.append(f"| {name} | {row['kernel']} | {f[0]:.2f} / {f[1]:.2f} | "
                      f"{b[0]:.2f} / {b[1]:.2f} | {base / b[0]:.2f} |")
-    print("\n".join(lines))
     if FLAGS.out:
-        os.makedirs(FLAGS.out, exist_ok=True)
-        commands.write_json(os.path.join(FLAGS.out, "mlp_kernels.json"),
-                            {"command": cmd, "cpu": model, "points": n, "rows": rows})
-        with open(os.path.join(FLAGS.out, "mlp_kernels.md"), "w") as fh:
-            fh.write("\n".join(lines) + "\n")
+        commands.write_result(FLAGS.out, "mlp_kernels",
+                              {"command": cmd, "cpu": model, "points": n, "rows": rows}, lines)
+    else:
+        print("\n".join(lines))
 
 
 if __name__ == "__main__":

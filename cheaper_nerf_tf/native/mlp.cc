@@ -134,6 +134,12 @@ struct Scratch {
   }
 };
 
+// x [N, D0] (input 0) and the network after it, checked and packed.
+absl::Status ReadInputs(OpKernelContext* ctx, Net* net) {
+  TF_RETURN_IF_ERROR(ExpectShape(ctx->input(0), "x", {-1, -1}));
+  return ReadNet(ctx, ctx->input(0).dim_size(1), net);
+}
+
 // The `hidden` input's check: [N, H] (kept activations) or [0, H] (recompute).
 absl::Status ExpectHidden(const Tensor& t, int64_t n, int h) {
   if (t.dims() == 2 && t.dim_size(1) == h && (t.dim_size(0) == n || t.dim_size(0) == 0)) {
@@ -155,9 +161,8 @@ class FusedMLPOp : public OpKernel {
 
   void Compute(OpKernelContext* ctx) override {
     const Tensor& x = ctx->input(0);
-    OP_REQUIRES_OK(ctx, ExpectShape(x, "x", {-1, -1}));
     Net net;
-    OP_REQUIRES_OK(ctx, ReadNet(ctx, x.dim_size(1), &net));
+    OP_REQUIRES_OK(ctx, ReadInputs(ctx, &net));
     const int64_t n = x.dim_size(0);
     const int layers = net.layers(), h = net.hidden();
     Tensor *y = nullptr, *hidden = nullptr;
@@ -212,9 +217,8 @@ class FusedMLPGradOp : public OpKernel {
 
   void Compute(OpKernelContext* ctx) override {
     const Tensor& x = ctx->input(0);
-    OP_REQUIRES_OK(ctx, ExpectShape(x, "x", {-1, -1}));
     Net net;
-    OP_REQUIRES_OK(ctx, ReadNet(ctx, x.dim_size(1), &net));
+    OP_REQUIRES_OK(ctx, ReadInputs(ctx, &net));
     const int64_t n = x.dim_size(0);
     const int layers = net.layers(), h = net.hidden();
     const int first_dy = 1 + 2 * layers;  // inputs: x, L weights, L biases, dy, hidden
