@@ -25,9 +25,10 @@ of the table (measured on the 2-core CPU: 160 against 6 ms a step for a 2^15 tab
 
 On a CPU the encoding runs in C++ instead (HashEncoding's kernel "native",
 cheaper_nerf_tf/native): a C++ op cannot run inside an XLA program, and beside it the
-MLPs run faster as TensorFlow's own ops (oneDNN) than under XLA (one core of the Xeon,
-16384 points: 19.7 against 24.1 ms forward and backward), so that query is plain
-TensorFlow, unpadded, and the table's gradient is the op's dense scatter-add.
+MLPs ran faster as TensorFlow's own ops (oneDNN) than under XLA (one core of the Xeon,
+16384 points: 19.7 against 24.1 ms forward and backward) and now run as one fused C++
+op each way (native.mlp; mlp_kernel), so that query is unpadded and the table's
+gradient is the encoding op's dense scatter-add.
 """
 
 from __future__ import annotations

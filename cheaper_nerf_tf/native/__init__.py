@@ -290,21 +290,21 @@ def mlp(x, weights: Sequence, biases: Sequence, keep: bool = False, isa: str = "
     computing them again; isa: mlp.cc's instruction set ("auto": the CPU's widest)."""
     if isa not in MLP_ISAS:
         raise ValueError(f"isa={isa!r} is not one of {', '.join(MLP_ISAS)}")
-    tensors = dict(x=x, weights=list(weights), biases=list(biases))
-    for name in ("weights", "biases"):
-        tensors[name] = [tf.convert_to_tensor(t) for t in tensors[name]]
-    tensors["x"] = tf.convert_to_tensor(x)
-    for t in [tensors["x"], *tensors["weights"], *tensors["biases"]]:
+    x = tf.convert_to_tensor(x)
+    weights = [tf.convert_to_tensor(w) for w in weights]
+    biases = [tf.convert_to_tensor(b) for b in biases]
+    for t in [x, *weights, *biases]:
         if t.dtype != tf.float32:
             raise TypeError(f"mlp: every input must be float32, got {t.dtype.name} (the "
                             "Keras layers run other precisions)")
-    y, _ = _ops().fused_mlp(tensors["x"], tensors["weights"], tensors["biases"],
-                            keep=bool(keep), isa=isa, bf16=bool(bf16))
+    y, _ = _ops().fused_mlp(x, weights, biases, keep=bool(keep), isa=isa, bf16=bool(bf16))
     return y
 
 
+@functools.lru_cache(maxsize=None)
 def mlp_bf16() -> bool:
-    """Whether this CPU runs mlp(bf16=True) (AVX512-BF16)."""
+    """Whether this CPU runs mlp(bf16=True) (AVX512-BF16); read once (HashField asks at
+    every call)."""
     return available() and {"avx512f", "avx512bw", "avx512vl", "avx512dq",
                             "avx512_bf16"} <= _cpu_flags()
 

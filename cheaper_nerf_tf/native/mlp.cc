@@ -48,7 +48,8 @@ constexpr int64_t kMaxChunks = 64;
 inline int Padded(int d) { return (d + kPad - 1) / kPad * kPad; }
 
 // The network, its weights packed with zero-padded rows: w[i] [D_i, pad_i+1],
-// wt[i] = w[i]^T [D_i+1, pad_i] (for the input gradient), b[i] [pad_i+1].
+// wt[i] = w[i]^T [D_i+1, pad_i] (the backward pass's, for the input gradient), b[i]
+// [pad_i+1].
 struct Net {
   std::vector<int> dims, pad;
   std::vector<std::vector<float>> w, wt, b;
@@ -63,8 +64,9 @@ struct Net {
 
 #include "mlp_isa.h"
 
-// The network from inputs 1 (weights) and 2 (biases), checked against x's width, packed.
-absl::Status ReadNet(OpKernelContext* ctx, int64_t in_width, Net* net) {
+// The network from inputs 1 (weights) and 2 (biases), checked against x's width, packed;
+// the transposes (wt) only for the backward pass, which alone reads them.
+absl::Status ReadNet(OpKernelContext* ctx, int64_t in_width, bool transposes, Net* net) {
   using tensorflow::errors::InvalidArgument;
   tensorflow::OpInputList weights, biases;
   TF_RETURN_IF_ERROR(ctx->input_list("weights", &weights));
@@ -97,18 +99,17 @@ absl::Status ReadNet(OpKernelContext* ctx, int64_t in_width, Net* net) {
     const float* w = weights[i].flat<float>().data();
     const float* b = biases[i].flat<float>().data();
     std::vector<float> packed(static_cast<size_t>(din) * pout, 0.0f);
-    std::vector<float> trans(static_cast<size_t>(dout) * pin, 0.0f);
     std::vector<float> bias(pout, 0.0f);
-    for (int k = 0; k < din; ++k) {
-      for (int j = 0; j < dout; ++j) {
-        packed[k * pout + j] = w[k * dout + j];
-        trans[j * pin + k] = w[k * dout + j];
-      }
-    }
+    for (int k = 0; k < din; ++k) std::copy(w + k * dout, w + (k + 1) * dout, &packed[k * pout]);
     std::copy(b, b + dout, bias.begin());
     net->w.push_back(std::move(packed));
-    net->wt.push_back(std::move(trans));
     net->b.push_back(std::move(bias));
+    if (!transposes) continue;
+    std::vector<float> trans(static_cast<size_t>(dout) * pin, 0.0f);
+    for (int k = 0; k < din; ++k) {
+      for (int j = 0; j < dout; ++j) trans[j * pin + k] = w[k * dout + j];
+    }
+    net->wt.push_back(std::move(trans));
   }
   return absl::OkStatus();
 }
@@ -134,10 +135,10 @@ struct Scratch {
   }
 };
 
-// x [N, D0] (input 0) and the network after it, checked and packed.
-absl::Status ReadInputs(OpKernelContext* ctx, Net* net) {
+// x [N, D0] (input 0) and the network after it, checked and packed (ReadNet).
+absl::Status ReadInputs(OpKernelContext* ctx, bool transposes, Net* net) {
   TF_RETURN_IF_ERROR(ExpectShape(ctx->input(0), "x", {-1, -1}));
-  return ReadNet(ctx, ctx->input(0).dim_size(1), net);
+  return ReadNet(ctx, ctx->input(0).dim_size(1), transposes, net);
 }
 
 // The `hidden` input's check: [N, H] (kept activations) or [0, H] (recompute).
@@ -162,7 +163,7 @@ class FusedMLPOp : public OpKernel {
   void Compute(OpKernelContext* ctx) override {
     const Tensor& x = ctx->input(0);
     Net net;
-    OP_REQUIRES_OK(ctx, ReadInputs(ctx, &net));
+    OP_REQUIRES_OK(ctx, ReadInputs(ctx, /*transposes=*/false, &net));
     const int64_t n = x.dim_size(0);
     const int layers = net.layers(), h = net.hidden();
     Tensor *y = nullptr, *hidden = nullptr;
@@ -218,7 +219,7 @@ class FusedMLPGradOp : public OpKernel {
   void Compute(OpKernelContext* ctx) override {
     const Tensor& x = ctx->input(0);
     Net net;
-    OP_REQUIRES_OK(ctx, ReadInputs(ctx, &net));
+    OP_REQUIRES_OK(ctx, ReadInputs(ctx, /*transposes=*/true, &net));
     const int64_t n = x.dim_size(0);
     const int layers = net.layers(), h = net.hidden();
     const int first_dy = 1 + 2 * layers;  // inputs: x, L weights, L biases, dy, hidden

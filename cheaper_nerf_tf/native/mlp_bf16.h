@@ -55,8 +55,9 @@ inline Packed Pack(const Net& net) {
   Packed p;
   for (int i = 0; i < net.layers(); ++i) {
     p.w2.emplace_back();
-    p.wt2.emplace_back();
     PairUp(net.w[i], net.dims[i], net.pad[i + 1], &p.w2.back(), net.pad[i]);
+    if (net.wt.empty()) continue;  // the forward pass's net: no transposes
+    p.wt2.emplace_back();
     PairUp(net.wt[i], net.dims[i + 1], net.pad[i], &p.wt2.back(), net.pad[i + 1]);
   }
   return p;
