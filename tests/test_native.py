@@ -103,6 +103,29 @@ def test_encode_grad_equals_the_tf_gradient_and_the_registered_one():
 
 
 @needs_native
+def test_the_vector_loops_give_the_scalar_loops_bits():
+    # F = 2 takes hash_kernels.h's block loops, F = 3 the scalar loop (ScalarCorners): a
+    # third column of zeros leaves the other two summed in the same order, so the two
+    # paths agree bit for bit, forward and backward, on hashed and dense levels, faces,
+    # corners and points outside the cube
+    enc = encoding(levels=8, features=2, log2_size=9, min_res=2, max_res=200)
+    args = enc.resolutions, enc.offsets, enc.sizes
+    assert any(enc.hashed) and not all(enc.hashed)
+    x = points(5000, seed=3)
+    t2 = enc.table
+    t3 = tf.concat([t2, tf.zeros([t2.shape[0], 1])], 1)
+    f2 = native.encode(x, t2, *args).numpy().reshape(5000, -1, 2)
+    f3 = native.encode(x, t3, *args).numpy().reshape(5000, -1, 3)
+    np.testing.assert_array_equal(f2, f3[..., :2])
+    g2 = tf.random.stateless_normal([5000, f2.shape[1] * 2], [5, 6])
+    g3 = tf.reshape(tf.concat([tf.reshape(g2, [5000, -1, 2]), tf.zeros([5000, f2.shape[1], 1])],
+                              -1), [5000, -1])
+    d2 = native.encode_grad(x, g2, *args, t2.shape[0]).numpy()
+    d3 = native.encode_grad(x, g3, *args, t2.shape[0]).numpy()
+    np.testing.assert_array_equal(d2, d3[:, :2])
+
+
+@needs_native
 @pytest.mark.parametrize("xla", [True, False])
 def test_the_hash_field_is_the_same_on_either_kernel(xla):
     ref = HashField(num_levels=8, log2_table_size=12, max_res=128, kernel="tf", xla=xla)

@@ -19,7 +19,10 @@
 //
 // Why level-major loops: one level's table (2^15 x 2 floats = 256 KiB) stays in the L2
 // cache while a block of points is looked up in it. The backward pass is parallel over
-// levels, whose rows are disjoint, so its scatter-add needs no atomics.
+// levels, whose rows are disjoint, so its scatter-add needs no atomics. The loops
+// themselves (a block's corners computed as vectors, then read or added) are in
+// hash_kernels.h; F outside 1, 2, 4, 8, or a table past 2^31 rows, takes the scalar loop
+// (hash::ScalarCorners) they are tested against.
 
 #include <algorithm>
 #include <cmath>
@@ -27,22 +30,14 @@
 #include <cstring>
 #include <vector>
 
+#include "hash_kernels.h"
 #include "tf_op.h"
 
 namespace {
 
-constexpr uint32_t kPrime1 = 2654435761u;
-constexpr uint32_t kPrime2 = 805459861u;
-// points per block of the forward pass: a block's points and features stay in L1/L2
-constexpr int64_t kBlock = 1024;
-
-struct Level {
-  float res;        // N_l
-  int64_t offset;   // first row
-  int64_t size;     // rows
-  int64_t stride;   // N_l + 1 (dense levels)
-  bool hashed;
-};
+using hash::kBlock;
+using hash::Level;
+using hash::ScalarCorners;
 
 // Bounds that keep every index computation inside int64 (and a level's corner count,
 // (N + 1)^3, representable).
@@ -87,34 +82,12 @@ inline int64_t RowsUsed(const std::vector<Level>& levels) {
   return levels.empty() ? 0 : levels.back().offset + levels.back().size;
 }
 
-// The 8 corners of point p's cell at one level: table rows and trilinear weights.
-inline void Corners(const float* p, const Level& lv, int64_t rows[8], float w[8]) {
-  float frac[3];
-  uint32_t cell[3];
-  for (int a = 0; a < 3; ++a) {
-    // clamped onto [0, 1]; NaN fails both tests and reads as 0
-    const float x = p[a] > 0.0f ? (p[a] < 1.0f ? p[a] : 1.0f) : 0.0f;
-    const float pos = x * lv.res;
-    const float c = std::min(std::floor(pos), lv.res - 1.0f);
-    frac[a] = pos - c;
-    cell[a] = static_cast<uint32_t>(c);
-  }
-  for (int c = 0; c < 8; ++c) {
-    const uint32_t ox = (c >> 2) & 1, oy = (c >> 1) & 1, oz = c & 1;
-    const uint32_t vx = cell[0] + ox, vy = cell[1] + oy, vz = cell[2] + oz;
-    int64_t i;
-    if (lv.hashed) {
-      // the low bits of the int64 products of the TF path are those of uint32 products
-      i = static_cast<int64_t>((vx ^ (vy * kPrime1) ^ (vz * kPrime2)) &
-                               static_cast<uint32_t>(lv.size - 1));
-    } else {
-      i = vx + vy * lv.stride + vz * lv.stride * lv.stride;
-    }
-    rows[c] = lv.offset + i;
-    const float wx = ox ? frac[0] : 1.0f - frac[0];
-    const float wy = oy ? frac[1] : 1.0f - frac[1];
-    const float wz = oz ? frac[2] : 1.0f - frac[2];
-    w[c] = wx * wy * wz;
+// A block's clamped coordinates as three arrays (hash::CornersOf's input).
+inline void ClampBlock(const float* p, int n, float* x, float* y, float* z) {
+  for (int i = 0; i < n; ++i) {
+    x[i] = hash::Clamp01(p[3 * i]);
+    y[i] = hash::Clamp01(p[3 * i + 1]);
+    z[i] = hash::Clamp01(p[3 * i + 2]);
   }
 }
 
@@ -122,33 +95,34 @@ class HashEncodeOp : public OpKernel {
  public:
   explicit HashEncodeOp(OpKernelConstruction* ctx) : OpKernel(ctx) { ReadLevels(ctx, &levels_); }
 
-  // Points [b0, b1) in blocks of kBlock, level by level; kF = 0: F at run time (f).
+  // Points [b0, b1) in blocks of kBlock, level by level; kF = 0: F at run time (f), the
+  // scalar loop.
   template <int kF>
   void EncodeBlocks(const float* p, const float* t, float* o, int64_t b0, int64_t b1,
                     int64_t width, int64_t f) const {
-    constexpr int kMax = kF > 0 ? kF : 8;
+    alignas(64) float x[kBlock], y[kBlock], z[kBlock];
+    hash::Corners corners;
     for (int64_t s = b0; s < b1; s += kBlock) {
-      const int64_t e = std::min(s + kBlock, b1);
+      const int n = static_cast<int>(std::min<int64_t>(kBlock, b1 - s));
+      ClampBlock(p + 3 * s, n, x, y, z);
       for (size_t l = 0; l < levels_.size(); ++l) {
         const Level& lv = levels_[l];
-        for (int64_t i = s; i < e; ++i) {
+        if constexpr (kF > 0) {
+          if (hash::NarrowRows(lv)) {
+            hash::CornersOf(x, y, z, n, lv, &corners);
+            hash::Gather<kF>(corners, n, t, o + s * width + l * f, width);
+            continue;
+          }
+        }
+        for (int64_t i = s; i < s + n; ++i) {
           int64_t rows[8];
           float w[8];
-          Corners(p + 3 * i, lv, rows, w);
+          ScalarCorners(p + 3 * i, lv, rows, w);
           float* dst = o + i * width + l * f;
-          if (kF > 0) {
-            float acc[kMax] = {};
-            for (int c = 0; c < 8; ++c) {
-              const float* src = t + rows[c] * kF;
-              for (int k = 0; k < kF; ++k) acc[k] += w[c] * src[k];
-            }
-            for (int k = 0; k < kF; ++k) dst[k] = acc[k];
-          } else {
-            for (int64_t k = 0; k < f; ++k) dst[k] = 0.0f;
-            for (int c = 0; c < 8; ++c) {
-              const float* src = t + rows[c] * f;
-              for (int64_t k = 0; k < f; ++k) dst[k] += w[c] * src[k];
-            }
+          for (int64_t k = 0; k < f; ++k) dst[k] = 0.0f;
+          for (int c = 0; c < 8; ++c) {
+            const float* src = t + rows[c] * f;
+            for (int64_t k = 0; k < f; ++k) dst[k] += w[c] * src[k];
           }
         }
       }
@@ -202,6 +176,34 @@ class HashEncodeGradOp : public OpKernel {
     OP_REQUIRES_OK(ctx, ctx->GetAttr("rows", &rows_));
   }
 
+  // d[rows of lv] += the corners' weights times g[i * width + k] for every point i < n.
+  template <int kF>
+  static void ScatterLevel(const float* p, const float* g, int64_t n, int64_t width,
+                           const Level& lv, float* d) {
+    alignas(64) float x[kBlock], y[kBlock], z[kBlock];
+    hash::Corners corners;
+    for (int64_t s = 0; s < n; s += kBlock) {
+      const int m = static_cast<int>(std::min<int64_t>(kBlock, n - s));
+      ClampBlock(p + 3 * s, m, x, y, z);
+      hash::CornersOf(x, y, z, m, lv, &corners);
+      hash::Scatter<kF>(corners, m, g + s * width, width, d);
+    }
+  }
+
+  static void ScalarScatterLevel(const float* p, const float* g, int64_t n, int64_t width,
+                                 int64_t f, const Level& lv, float* d) {
+    for (int64_t i = 0; i < n; ++i) {
+      int64_t rows[8];
+      float w[8];
+      ScalarCorners(p + 3 * i, lv, rows, w);
+      const float* src = g + i * width;
+      for (int c = 0; c < 8; ++c) {
+        float* dst = d + rows[c] * f;
+        for (int64_t k = 0; k < f; ++k) dst[k] += w[c] * src[k];
+      }
+    }
+  }
+
   void Compute(OpKernelContext* ctx) override {
     const Tensor& points = ctx->input(0);
     const Tensor& grad = ctx->input(1);
@@ -235,15 +237,12 @@ class HashEncodeGradOp : public OpKernel {
       for (int64_t l = begin; l < end; ++l) {
         const Level& lv = levels_[l];
         std::memset(d + lv.offset * f, 0, sizeof(float) * lv.size * f);
-        for (int64_t i = 0; i < n; ++i) {
-          int64_t rows[8];
-          float w[8];
-          Corners(p + 3 * i, lv, rows, w);
-          const float* src = g + i * width + l * f;
-          for (int c = 0; c < 8; ++c) {
-            float* dst = d + rows[c] * f;
-            for (int64_t k = 0; k < f; ++k) dst[k] += w[c] * src[k];
-          }
+        switch (hash::NarrowRows(lv) ? f : 0) {
+          case 1: ScatterLevel<1>(p, g + l, n, width, lv, d); break;
+          case 2: ScatterLevel<2>(p, g + l * 2, n, width, lv, d); break;
+          case 4: ScatterLevel<4>(p, g + l * 4, n, width, lv, d); break;
+          case 8: ScatterLevel<8>(p, g + l * 8, n, width, lv, d); break;
+          default: ScalarScatterLevel(p, g + l * f, n, width, f, lv, d);
         }
       }
     };
