@@ -35,6 +35,8 @@
 
 namespace {
 
+#include "march_pool.h"
+
 inline uint64_t SplitMix(uint64_t x) {
   x += 0x9E3779B97F4A7C15ull;
   x = (x ^ (x >> 30)) * 0xBF58476D1CE4E5B9ull;
@@ -214,79 +216,79 @@ class MarchOp : public OpKernel {
       if (in_span) try_span(span_start, t_end);
     };
 
-    // pass 1 counts the kept samples, which fix the pool factor; pass 2 pools each
-    // ray's kept samples as it finds them, so the unpooled samples are never written.
-    // Each shard (a contiguous range of rays) fills its own buffer; the buffers, in ray
-    // order, are then copied into the outputs.
+    // One walk of each ray. Without a budget the factor is pool, known before the walk,
+    // and each ray's kept samples are pooled as they are found, so the unpooled samples
+    // are never written (a full view's tens of millions). With a budget the count of kept
+    // samples fixes the factor: the walk keeps them (a training batch's, as the TF path's
+    // march() does) and a second pass over them pools. Each shard (a contiguous range of
+    // rays) fills its own buffer; the buffers, in ray order, are then copied into the
+    // outputs.
     auto* workers = ctx->device()->tensorflow_cpu_worker_threads();
-    std::vector<int64_t> kept(rays, 0);
-    tensorflow::Shard(NumThreads(ctx), workers->workers, rays, 2000,
-                      [&](int64_t begin, int64_t end) {
-                        for (int64_t r = begin; r < end; ++r) {
-                          int64_t n = 0;
-                          visit(r, [&](int32_t, float, float, float, const float*) { ++n; });
-                          kept[r] = n;
-                        }
-                      });
+    const int64_t pool = ctx->input(11).scalar<int32_t>()();
+    const int64_t budget = ctx->input(12).scalar<int32_t>()();
+    std::map<int64_t, Buffer> shards;  // by first ray
+    std::map<int64_t, Found> found;    // by first ray (with a budget)
+    tensorflow::mutex mu;
+    tensorflow::Shard(NumThreads(ctx), workers->workers, rays, 4000, [&](int64_t begin, int64_t end) {
+      Buffer b;
+      Found f;
+      for (int64_t r = begin; r < end; ++r) {
+        if (budget > 0) {
+          visit(r, [&](int32_t i, float t0, float t1, float tp, const float* p) {
+            f.samples.push_back({i, t0, t1, tp, {p[0], p[1], p[2]}});
+          });
+          f.ends.push_back(static_cast<int64_t>(f.samples.size()));
+          continue;
+        }
+        Pooler group(&b, pool, static_cast<int32_t>(r), count[r]);
+        visit(r, [&](int32_t i, float t0, float t1, float tp, const float* p) {
+          group.Add(i, t0, t1, tp, p);
+          ++b.samples;
+        });
+        group.Close();
+      }
+      tensorflow::mutex_lock lock(mu);
+      if (budget > 0) {
+        found.emplace(begin, std::move(f));
+      } else {
+        shards.emplace(begin, std::move(b));
+      }
+    });
     int64_t samples = 0;
-    for (int64_t r = 0; r < rays; ++r) samples += kept[r];
+    for (const auto& kv : shards) samples += kv.second.samples;
+    for (const auto& kv : found) samples += static_cast<int64_t>(kv.second.samples.size());
     OP_REQUIRES(ctx, samples <= INT32_MAX,
                 tensorflow::errors::InvalidArgument(samples, " kept samples: more than 2^31 - 1;"
                                                     " march fewer rays at a time"));
     // marching.march_pooled's factor: k, or k m with m = ceil(K / (k budget)) >= 1
-    const int64_t k = ctx->input(11).scalar<int32_t>()();
-    const int64_t budget = ctx->input(12).scalar<int32_t>()();
     const int64_t factor = std::min<int64_t>(
-        INT32_MAX,
-        budget > 0 ? k * std::max<int64_t>(1, (samples + k * budget - 1) / (k * budget)) : k);
-
-    struct Buffer {
-      std::vector<int32_t> ray, cand;
-      std::vector<float> t0, t1, tp, p, order;
-    };
-    std::map<int64_t, Buffer> shards;  // by first ray
-    tensorflow::mutex mu;
-    tensorflow::Shard(
-        NumThreads(ctx), workers->workers, rays, 4000, [&](int64_t begin, int64_t end) {
-          Buffer b;
-          for (int64_t r = begin; r < end; ++r) {
-            const float n = static_cast<float>(std::max(count[r], 1));
-            // a group: `members` consecutive kept samples of one run (no empty gap)
-            int32_t prev = -2;
-            int64_t run_pos = 0, members = 0;
-            float sum_tp = 0.0f, sum_p[3] = {0.0f, 0.0f, 0.0f};
-            auto close = [&]() {
-              if (members == 0) return;
-              const float m = static_cast<float>(members);
-              b.tp.push_back(sum_tp / m);
-              for (int a = 0; a < 3; ++a) b.p.push_back(sum_p[a] / m);
-              members = 0;
-            };
-            visit(r, [&](int32_t i, float t0, float t1, float tp, const float* p) {
-              if (i != prev + 1) run_pos = 0;  // a new run starts a new group
-              if (run_pos % factor == 0) {
-                close();
-                b.ray.push_back(static_cast<int32_t>(r));
-                b.cand.push_back(i);
-                b.t0.push_back(t0);
-                b.order.push_back(static_cast<float>(i) / n);
-                b.t1.push_back(t1);
-                sum_tp = tp;
-                for (int a = 0; a < 3; ++a) sum_p[a] = p[a];
-              } else {
-                b.t1.back() = std::max(b.t1.back(), t1);
-                sum_tp += tp;
-                for (int a = 0; a < 3; ++a) sum_p[a] += p[a];
+        INT32_MAX, budget > 0 ? pool * std::max<int64_t>(1, (samples + pool * budget - 1) /
+                                                              (pool * budget))
+                              : pool);
+    if (budget > 0) {
+      std::vector<std::pair<int64_t, const Found*>> ordered;
+      for (const auto& kv : found) ordered.emplace_back(kv.first, &kv.second);
+      tensorflow::Shard(NumThreads(ctx), workers->workers, static_cast<int64_t>(ordered.size()), 100000,
+            [&](int64_t begin, int64_t end) {
+              for (int64_t j = begin; j < end; ++j) {
+                const int64_t first = ordered[j].first;
+                const Found& f = *ordered[j].second;
+                Buffer b;
+                int64_t s = 0;
+                for (size_t k = 0; k < f.ends.size(); ++k) {
+                  const int64_t r = first + static_cast<int64_t>(k);
+                  Pooler group(&b, factor, static_cast<int32_t>(r), count[r]);
+                  for (; s < f.ends[k]; ++s) {
+                    const Found::Sample& x = f.samples[s];
+                    group.Add(x.i, x.t0, x.t1, x.tp, x.p);
+                  }
+                  group.Close();
+                }
+                tensorflow::mutex_lock lock(mu);
+                shards.emplace(first, std::move(b));
               }
-              ++members;
-              ++run_pos;
-              prev = i;
             });
-            close();
-          }
-          tensorflow::mutex_lock lock(mu);
-          shards.emplace(begin, std::move(b));
-        });
+    }
     int64_t total = 0;
     std::vector<std::pair<int64_t, const Buffer*>> parts;  // (output offset, buffer)
     for (const auto& kv : shards) {
