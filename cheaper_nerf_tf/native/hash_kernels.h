@@ -147,11 +147,40 @@ inline void CornersOf(const float* x, const float* y, const float* z, int n, con
   }
 }
 
+// Points ahead whose rows the forward prefetches: in training the table comes from L3
+// (Adam has just rewritten all of it), and a point's 8 rows are 8 cache misses the loop
+// would wait for. 16-32 measured best on the Zen 5 (a lego_100 step's points, the table
+// rewritten between calls: 1.2-1.3x over none); 4 was slower than none. The backward
+// needs none: each level's gradient rows are zeroed just before they are added into.
+constexpr int kPrefetch = 16;
+
+// The gather loops stay scalar: vectorised across points, GCC assembles each vector from
+// single loads (vinsertps) and spills, slower than the loads alone.
+#if defined(__clang__)
+#define CHEAPER_NERF_SCALAR_LOOP _Pragma("clang loop vectorize(disable)")
+#define CHEAPER_NERF_SCALAR_FN
+#elif defined(__GNUC__)
+#define CHEAPER_NERF_SCALAR_LOOP
+#define CHEAPER_NERF_SCALAR_FN __attribute__((optimize("no-tree-vectorize")))
+#else
+#define CHEAPER_NERF_SCALAR_LOOP
+#define CHEAPER_NERF_SCALAR_FN
+#endif
+
+template <int kF>
+inline void PrefetchRows(const Corners& k, int i, const float* t) {
+  for (int c = 0; c < 8; ++c) {
+    __builtin_prefetch(t + static_cast<int64_t>(k.row[c * kBlock + i]) * kF);
+  }
+}
+
 // out[i * width + k] = sum over corners c (in order) of w_c table[row_c, k], k < kF.
 template <int kF>
-inline void Gather(const Corners& k, int n, const float* __restrict t, float* __restrict out,
-                   int64_t width) {
+CHEAPER_NERF_SCALAR_FN void Gather(const Corners& k, int n, const float* __restrict t,
+                                   float* __restrict out, int64_t width) {
+  CHEAPER_NERF_SCALAR_LOOP
   for (int i = 0; i < n; ++i) {
+    if (i + kPrefetch < n) PrefetchRows<kF>(k, i + kPrefetch, t);
     float acc[kF] = {};
     for (int c = 0; c < 8; ++c) {
       const float wc = k.w[c * kBlock + i];
@@ -164,8 +193,9 @@ inline void Gather(const Corners& k, int n, const float* __restrict t, float* __
 
 // d[row_c, k] += w_c g[i * width + k] for every point i < n and corner c (in order).
 template <int kF>
-inline void Scatter(const Corners& k, int n, const float* __restrict g, int64_t width,
-                    float* __restrict d) {
+CHEAPER_NERF_SCALAR_FN void Scatter(const Corners& k, int n, const float* __restrict g,
+                                    int64_t width, float* __restrict d) {
+  CHEAPER_NERF_SCALAR_LOOP
   for (int i = 0; i < n; ++i) {
     float gi[kF];
     for (int f = 0; f < kF; ++f) gi[f] = g[i * width + f];
@@ -176,6 +206,8 @@ inline void Scatter(const Corners& k, int n, const float* __restrict g, int64_t 
     }
   }
 }
+#undef CHEAPER_NERF_SCALAR_LOOP
+#undef CHEAPER_NERF_SCALAR_FN
 
 }  // namespace hash
 
