@@ -244,7 +244,8 @@ class OccupancyEstimator:
         if full not in self._fns:
             fraction = 1.0 if full else self.fraction
             self._fns[full] = tf.function(
-                lambda seed: self.grid.refresh(self.density_fn, seed, fraction=fraction))
+                lambda seed: self.grid.refresh(self.density_fn, seed, fraction=fraction),
+                autograph=False)
         seed = tf.constant([self.seed, 1_000_003 + step], tf.int64)
         out = {k: float(v) for k, v in self._fns[full](seed).items()}
         self.queried_points += int(out["queried_points"])

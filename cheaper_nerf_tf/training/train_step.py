@@ -4,6 +4,12 @@ tf.function is applied here only, so every other module runs eagerly in tests. B
 take what they use explicitly: the config, the fields, a RenderContext (the scene's
 bounds and background, its box, the occupancy grid or the proposal networks), and for
 training the optimizer, the step counter and the distribution strategy.
+
+Both are traced without AutoGraph (autograph=False), as is the grid's refresh
+(estimators.py): the code they call is plain Python over tensors, whose one
+data-dependent branch is an explicit tf.cond, and AutoGraph's first conversion of every
+function a cheaper_hash step calls took 6.9 s of its 7.2-s first step (one core of the
+Zen 5; 0.4 s without). A Python `if` on a tensor there now fails when it is traced.
 """
 
 from __future__ import annotations
@@ -128,7 +134,7 @@ def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
         step.assign_add(1)
         return stats._replace(finite=tf.cast(finite, tf.float32))
 
-    return tf.function(step_fn, reduce_retracing=True)
+    return tf.function(step_fn, reduce_retracing=True, autograph=False)
 
 
 def make_chunk_renderer(cfg: Config, coarse, fine, ctx: RenderContext) -> Callable:
@@ -136,7 +142,7 @@ def make_chunk_renderer(cfg: Config, coarse, fine, ctx: RenderContext) -> Callab
     render_chunk(origins, directions, viewdirs) -> ChunkOutput."""
     spec = tf.TensorSpec([None, 3], tf.float32)
 
-    @tf.function(input_signature=[spec, spec, spec])
+    @tf.function(input_signature=[spec, spec, spec], autograph=False)
     def render_chunk(origins, directions, viewdirs):
         out = ctx.render(coarse, fine, {"origins": origins, "directions": directions,
                                         "viewdirs": viewdirs}, cfg)
