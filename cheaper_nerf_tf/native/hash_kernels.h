@@ -1,11 +1,11 @@
-// The hash encoding's inner loops, without TensorFlow (hash_encoding.cc's ops call them;
-// tests/native_bench/ times them alone). A block of up to kBlock points is looked up at one
-// level in two passes:
+// The hash encoding's inner loops, without TensorFlow (hash_encoding.cc's ops call them).
+// A block of up to kBlock points is looked up at one level in two passes:
 //
 //   1. CornersOf: every point's 8 corner rows and trilinear weights, as arrays over the
-//      block's points (structure of arrays), in straight-line loops the compiler turns into
-//      vector code (AVX2 under the build's x86-64-v3; AVX-512 in its own target region,
-//      hash_encoding.cc chooses when the op is built);
+//      block's points (structure of arrays), in one straight-line loop the compiler turns
+//      into vector code (AVX2 under the build's x86-64-v3, NEON on aarch64). An AVX-512
+//      build of the same loop measured no faster on the Zen 5, so nothing is chosen at
+//      run time here;
 //   2. Gather / Scatter: the rows read and summed into the features (forward), or the
 //      features' gradient added into the rows (backward), point by point.
 //
@@ -13,7 +13,7 @@
 // (ScalarCorners, kept for levels too wide for 32-bit rows and as the reference): its
 // index arithmetic, not the reads, bounded it. Both compute each weight and index with the
 // same float32 operations as HashEncoding.call, and sum the corners in the same order, so
-// the two give the same bits.
+// the two give the same bits (tests/test_native.py).
 #ifndef CHEAPER_NERF_TF_NATIVE_HASH_KERNELS_H_
 #define CHEAPER_NERF_TF_NATIVE_HASH_KERNELS_H_
 
@@ -71,7 +71,7 @@ inline void ScalarCorners(const float* p, const Level& lv, int64_t rows[8], floa
 
 // A block's points at one level: row[c * kBlock + i] and w[c * kBlock + i] for corner c
 // (ScalarCorners' order: c = 4 ox + 2 oy + oz) of point i < n. x, y, z are the points'
-// clamped coordinates. Needs offset + size <= 2^31 (WideRows decides).
+// clamped coordinates. Needs offset + size <= 2^31 (NarrowRows).
 struct Corners {
   int32_t row[8 * kBlock];
   float w[8 * kBlock];
