@@ -82,9 +82,9 @@ inline int64_t RowsUsed(const std::vector<Level>& levels) {
   return levels.empty() ? 0 : levels.back().offset + levels.back().size;
 }
 
-// A block's clamped coordinates as three arrays (hash::CornersOf's input).
-inline void ClampBlock(const float* p, int n, float* x, float* y, float* z) {
-  for (int i = 0; i < n; ++i) {
+// n points' clamped coordinates as three arrays (hash::CornersOf's input).
+inline void ClampBlock(const float* p, int64_t n, float* x, float* y, float* z) {
+  for (int64_t i = 0; i < n; ++i) {
     x[i] = hash::Clamp01(p[3 * i]);
     y[i] = hash::Clamp01(p[3 * i + 1]);
     z[i] = hash::Clamp01(p[3 * i + 2]);
@@ -176,16 +176,15 @@ class HashEncodeGradOp : public OpKernel {
     OP_REQUIRES_OK(ctx, ctx->GetAttr("rows", &rows_));
   }
 
-  // d[rows of lv] += the corners' weights times g[i * width + k] for every point i < n.
+  // d[rows of lv] += the corners' weights times g[i * width + k] for every point i < n;
+  // x, y, z [n]: the points' clamped coordinates (ClampBlock, once for every level).
   template <int kF>
-  static void ScatterLevel(const float* p, const float* g, int64_t n, int64_t width,
-                           const Level& lv, float* d) {
-    alignas(64) float x[kBlock], y[kBlock], z[kBlock];
+  static void ScatterLevel(const float* x, const float* y, const float* z, const float* g,
+                           int64_t n, int64_t width, const Level& lv, float* d) {
     hash::Corners corners;
     for (int64_t s = 0; s < n; s += kBlock) {
       const int m = static_cast<int>(std::min<int64_t>(kBlock, n - s));
-      ClampBlock(p + 3 * s, m, x, y, z);
-      hash::CornersOf(x, y, z, m, lv, &corners);
+      hash::CornersOf(x + s, y + s, z + s, m, lv, &corners);
       hash::Scatter<kF>(corners, m, g + s * width, width, d);
     }
   }
@@ -233,15 +232,19 @@ class HashEncodeGradOp : public OpKernel {
       gap = lv.offset + lv.size;
     }
     std::memset(d + used * f, 0, sizeof(float) * (rows_ - used) * f);
+    // the block loops' coordinates, clamped once for all levels (F 1, 2, 4 or 8)
+    std::vector<float> xyz(f == 1 || f == 2 || f == 4 || f == 8 ? 3 * n : 0);
+    const float *x = xyz.data(), *y = x + n, *z = y + n;
+    if (!xyz.empty()) ClampBlock(p, n, xyz.data(), xyz.data() + n, xyz.data() + 2 * n);
     auto work = [&](int64_t begin, int64_t end) {
       for (int64_t l = begin; l < end; ++l) {
         const Level& lv = levels_[l];
         std::memset(d + lv.offset * f, 0, sizeof(float) * lv.size * f);
         switch (hash::NarrowRows(lv) ? f : 0) {
-          case 1: ScatterLevel<1>(p, g + l, n, width, lv, d); break;
-          case 2: ScatterLevel<2>(p, g + l * 2, n, width, lv, d); break;
-          case 4: ScatterLevel<4>(p, g + l * 4, n, width, lv, d); break;
-          case 8: ScatterLevel<8>(p, g + l * 8, n, width, lv, d); break;
+          case 1: ScatterLevel<1>(x, y, z, g + l, n, width, lv, d); break;
+          case 2: ScatterLevel<2>(x, y, z, g + l * 2, n, width, lv, d); break;
+          case 4: ScatterLevel<4>(x, y, z, g + l * 4, n, width, lv, d); break;
+          case 8: ScatterLevel<8>(x, y, z, g + l * 8, n, width, lv, d); break;
           default: ScalarScatterLevel(p, g + l * f, n, width, f, lv, d);
         }
       }

@@ -229,7 +229,8 @@ class MarchOp : public OpKernel {
     std::map<int64_t, Buffer> shards;  // by first ray
     std::map<int64_t, Found> found;    // by first ray (with a budget)
     tensorflow::mutex mu;
-    tensorflow::Shard(NumThreads(ctx), workers->workers, rays, 4000, [&](int64_t begin, int64_t end) {
+    tensorflow::Shard(NumThreads(ctx), workers->workers, rays, 4000,
+                      [&](int64_t begin, int64_t end) {
       Buffer b;
       Found f;
       for (int64_t r = begin; r < end; ++r) {
@@ -268,7 +269,8 @@ class MarchOp : public OpKernel {
     if (budget > 0) {
       std::vector<std::pair<int64_t, const Found*>> ordered;
       for (const auto& kv : found) ordered.emplace_back(kv.first, &kv.second);
-      tensorflow::Shard(NumThreads(ctx), workers->workers, static_cast<int64_t>(ordered.size()), 100000,
+      tensorflow::Shard(NumThreads(ctx), workers->workers,
+                        static_cast<int64_t>(ordered.size()), 100000,
             [&](int64_t begin, int64_t end) {
               for (int64_t j = begin; j < end; ++j) {
                 const int64_t first = ordered[j].first;
