@@ -113,10 +113,11 @@ class HashEncoding(keras.layers.Layer):
 
     def call(self, x):
         x = tf.cast(x, tf.float32)
+        if self.kernel == "native":  # the C++ lookup clamps each coordinate as below
+            return tf.cast(self.lookup(x), self.compute_dtype)
         # clip_by_value, but NaN (which fails x > 0) to 0, as the C++ lookup clamps
         x = tf.where(x > 0.0, tf.minimum(x, 1.0), 0.0)
-        out = self.lookup(x) if self.kernel == "native" else self.lookup_tf(x)
-        return tf.cast(out, self.compute_dtype)
+        return tf.cast(self.lookup_tf(x), self.compute_dtype)
 
     def lookup(self, x: tf.Tensor) -> tf.Tensor:
         """The C++ lookup: points [N, 3] in [0, 1]^3 -> float32 features [N, L F]."""
@@ -166,7 +167,9 @@ def spherical_harmonics(d: tf.Tensor) -> tf.Tensor:
     x, y, z = d[:, 0], d[:, 1], d[:, 2]
     c = _SH_C
     xx, yy, zz = x * x, y * y, z * z
-    return tf.stack([
+    # stacked as rows and transposed: a stack along the last axis copies 4 bytes at a
+    # time (0.85 ms at a lego_100 step's 13k points, the transpose a tenth of it)
+    return tf.transpose(tf.stack([
         tf.fill(tf.shape(x), c[0]),
         -c[1] * y, c[1] * z, -c[1] * x,
         c[2] * x * y, -c[2] * y * z, c[3] * (3.0 * zz - 1.0), -c[2] * x * z,
@@ -174,4 +177,4 @@ def spherical_harmonics(d: tf.Tensor) -> tf.Tensor:
         c[5] * y * (yy - 3.0 * xx), c[6] * x * y * z, c[7] * y * (1.0 - 5.0 * zz),
         c[8] * z * (5.0 * zz - 3.0), c[7] * x * (1.0 - 5.0 * zz), c[9] * z * (xx - yy),
         c[5] * x * (3.0 * yy - xx),
-    ], -1)
+    ], 0))

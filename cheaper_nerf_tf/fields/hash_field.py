@@ -204,7 +204,10 @@ class HashField(keras.Model):
         if kernel != "keras":
             out = fused_dense(tf.cast(feats, tf.float32), self.density_net,
                               kernel == "fused_bf16")
-            return out[:, 0], out[:, 1:]
+            # split, not two slices: the gradient of out[:, 1:] was a StridedSliceGrad of
+            # 1 ms a lego_100 step, a concat's is a fifth of it
+            raw, geo = tf.split(out, [1, out.shape[-1] - 1], axis=1)
+            return tf.reshape(raw, [-1]), geo
         h = feats
         for layer in self.density_net:
             h = layer(h)

@@ -42,6 +42,13 @@ def query_in_segments(field: Field, points: tf.Tensor, views: tf.Tensor, ray_ids
     """
     seeds = ([None] * segments if noise_seed is None else
              tf.unstack(tf.random.experimental.stateless_split(noise_seed, segments)))
+    if segments == 1:
+        # one piece holds every point in order: no selection, and no scatter back (the
+        # pair cost 1.2 ms of a 27-ms lego_100 cheaper_hash step for an identity)
+        noise = ({} if noise_std <= 0 or seeds[0] is None else
+                 {"noise_std": noise_std, "noise_seed": seeds[0]})
+        rgb, sigma = field.query(points, views, **noise)
+        return tf.cast(rgb, tf.float32), tf.cast(sigma, tf.float32), tf.shape(points)[0]
     tau_max = -math.log(early_stop) if early_stop > 0 else None
     tau = tf.zeros([num_rays])
     idxs, rgbs, sigmas = [], [], []
