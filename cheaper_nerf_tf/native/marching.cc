@@ -28,6 +28,7 @@
 #include <cmath>
 #include <cstdint>
 #include <map>
+#include <memory>
 #include <utility>
 #include <vector>
 
@@ -128,28 +129,57 @@ class MarchOp : public OpKernel {
     const int res = res_;
     const bool jitter = jitter_;
 
-    // try_candidate(r, i, fn): candidate i of ray r, computed as the TF path computes
-    // it; fn(i, t0, t1, tp, p) when it is kept
-    auto try_candidate = [&](int64_t r, int32_t i, auto&& fn) {
-      const float* orr = o + 3 * r;
-      const float* drr = d + 3 * r;
-      const float t0 = near[r] + static_cast<float>(i) * dt[r];
-      const float t1 = std::min(t0 + dt[r], far[r]);
-      if (!(t1 > t0)) return;
-      const float u = jitter ? Uniform(key, r, i) : 0.5f;
-      const float tp = t0 + (t1 - t0) * u;
-      float p[3];
-      bool inside = true;
-      int ijk[3];
-      for (int a = 0; a < 3; ++a) {
-        p[a] = orr[a] + drr[a] * tp;
-        inside &= (p[a] >= lo[a]) & (p[a] <= hi[a]);
-        // clamped as a float first: a far-off point's cell may not fit in an int
-        const float c = std::floor((p[a] - lo[a]) / cell[a]);
-        ijk[a] = static_cast<int>(std::min(std::max(c, 0.0f), static_cast<float>(res - 1)));
+    // try_range(r, i0, i1, fn): candidates i0 .. i1 of ray r, computed as the TF path
+    // computes them; fn(i, t0, t1, tp, p) for each one kept, in order. A chunk of
+    // candidates at a time, in straight-line loops that GCC vectorises (the three
+    // divisions a candidate were most of a fully occupied grid's walk), then the kept
+    // ones handed on one by one.
+    auto try_range = [&](int64_t r, int32_t i0, int32_t i1, auto&& fn) {
+      constexpr int kChunk = 64;
+      float t0[kChunk], t1[kChunk], tp[kChunk], u[kChunk], p[3][kChunk];
+      int32_t ijk[3][kChunk], keep[kChunk];  // int32, not bool: GCC vectorises int masks
+      const float near_r = near[r], far_r = far[r], dt_r = dt[r];
+      const float top = static_cast<float>(res - 1);
+      // one axis of a chunk's points: p = o + d tp, inside the box, and its cell
+      auto axis = [&](int ax, int m) {
+        const float oa = o[3 * r + ax], da = d[3 * r + ax], lo_a = lo[ax], hi_a = hi[ax];
+        const float cell_a = cell[ax];
+        float* pa = p[ax];
+        int32_t* ca = ijk[ax];
+        for (int j = 0; j < m; ++j) {
+          const float x = oa + da * tp[j];
+          pa[j] = x;
+          keep[j] &= static_cast<int32_t>(x >= lo_a) & static_cast<int32_t>(x <= hi_a);
+          // floor((x - lo) / cell) clamped onto [0, res - 1]: clamped first as a float,
+          // a truncation gives the same cell (NaN reads as 0: outside, never kept)
+          const float v = (x - lo_a) / cell_a;
+          const float c = v > 0.0f ? v : 0.0f;
+          ca[j] = static_cast<int32_t>(c < top ? c : top);
+        }
+      };
+      for (int32_t first = i0; first <= i1; first += kChunk) {
+        const int m = static_cast<int>(std::min<int64_t>(kChunk, int64_t{i1} - first + 1));
+        for (int j = 0; j < m; ++j) u[j] = jitter ? Uniform(key, r, first + j) : 0.5f;
+        for (int j = 0; j < m; ++j) {
+          const float a = near_r + static_cast<float>(first + j) * dt_r;
+          const float b = a + dt_r;
+          t0[j] = a;
+          t1[j] = far_r < b ? far_r : b;  // std::min(t0 + dt, far)
+          tp[j] = a + (t1[j] - a) * u[j];
+          keep[j] = static_cast<int32_t>(t1[j] > a);
+        }
+        axis(0, m);
+        axis(1, m);
+        axis(2, m);
+        for (int j = 0; j < m; ++j) {
+          if (!keep[j]) continue;
+          const int64_t cell_j = (static_cast<int64_t>(ijk[0][j]) * res + ijk[1][j]) * res +
+                                 ijk[2][j];
+          if (!occ[cell_j]) continue;
+          const float pj[3] = {p[0][j], p[1][j], p[2][j]};
+          fn(first + j, t0[j], t1[j], tp[j], pj);
+        }
       }
-      if (inside && occ[(static_cast<int64_t>(ijk[0]) * res + ijk[1]) * res + ijk[2]])
-        fn(i, t0, t1, tp, p);
     };
 
     // visit(r, fn): fn(...) for every kept candidate of ray r, in order. The ray's cells
@@ -186,7 +216,7 @@ class MarchOp : public OpKernel {
         }
       }
       if (outside) {  // rays not clipped to the box: every candidate
-        for (int32_t i = 0; i < n; ++i) try_candidate(r, i, fn);
+        try_range(r, 0, n - 1, fn);
         return;
       }
       int32_t next = 0;  // the first candidate not yet tried
@@ -196,22 +226,49 @@ class MarchOp : public OpKernel {
             n, std::max<double>(next, std::floor((ta - t_first) / step) - 1.0)));
         const int32_t i1 = static_cast<int32_t>(std::max<double>(
             -1.0, std::min<double>(n - 1, std::ceil((tb - t_first) / step) + 1.0)));
-        for (int32_t i = i0; i <= i1; ++i) try_candidate(r, i, fn);
+        try_range(r, i0, i1, fn);
         next = std::max(next, i1 + 1);
       };
+      // the walk in scalars: with the cell and its faces in arrays indexed by the axis,
+      // each step waited on the stores of the step before (40% of a trained grid's march)
+      double tx = t_max[0], ty = t_max[1], tz = t_max[2];
+      int x = ijk[0], y = ijk[1], z = ijk[2];
+      int64_t c = (static_cast<int64_t>(x) * res + y) * res + z;
+      const int64_t step_x = int64_t{dir[0]} * res * res, step_y = int64_t{dir[1]} * res;
+      const int64_t step_z = dir[2];
       double t_in = t_first, span_start = 0.0;
       bool in_span = false;
       while (t_in < t_end) {
-        const int a = t_max[0] < t_max[1] ? (t_max[0] < t_max[2] ? 0 : 2)
-                                           : (t_max[1] < t_max[2] ? 1 : 2);
-        const bool filled = occ[(static_cast<int64_t>(ijk[0]) * res + ijk[1]) * res + ijk[2]];
-        if (filled && !in_span) span_start = t_in;
-        if (!filled && in_span) try_span(span_start, t_in);
-        in_span = filled;
-        ijk[a] += dir[a];
-        t_in = t_max[a];
-        t_max[a] += t_delta[a];
-        if (ijk[a] < 0 || ijk[a] >= res) break;  // the ray leaves the box
+        const bool filled = occ[c];
+        if (filled != in_span) {
+          if (filled) {
+            span_start = t_in;
+          } else {
+            try_span(span_start, t_in);
+          }
+          in_span = filled;
+        }
+        // the nearest face's axis, ties as t_max[0] < t_max[1] ? (.. < t_max[2] ? 0 : 2)
+        // : (t_max[1] < t_max[2] ? 1 : 2) break them; leaving the box ends the walk
+        if (tx < ty && tx < tz) {
+          x += dir[0];
+          c += step_x;
+          t_in = tx;
+          tx += t_delta[0];
+          if (x < 0 || x >= res) break;
+        } else if (!(tx < ty) && ty < tz) {
+          y += dir[1];
+          c += step_y;
+          t_in = ty;
+          ty += t_delta[1];
+          if (y < 0 || y >= res) break;
+        } else {
+          z += dir[2];
+          c += step_z;
+          t_in = tz;
+          tz += t_delta[2];
+          if (z < 0 || z >= res) break;
+        }
       }
       if (in_span) try_span(span_start, t_end);
     };
@@ -233,12 +290,18 @@ class MarchOp : public OpKernel {
                       [&](int64_t begin, int64_t end) {
       Buffer b;
       Found f;
+      if (budget > 0) {  // room for every candidate, up to 2^20 samples (then it grows)
+        int64_t candidates = 0;
+        for (int64_t r = begin; r < end; ++r) candidates += std::max(count[r], 0);
+        f.Reserve(std::min<int64_t>(candidates, 1 << 20));
+        f.ends.reserve(end - begin);
+      }
       for (int64_t r = begin; r < end; ++r) {
         if (budget > 0) {
           visit(r, [&](int32_t i, float t0, float t1, float tp, const float* p) {
-            f.samples.push_back({i, t0, t1, tp, {p[0], p[1], p[2]}});
+            f.Add({i, t0, t1, tp, {p[0], p[1], p[2]}});
           });
-          f.ends.push_back(static_cast<int64_t>(f.samples.size()));
+          f.ends.push_back(f.size());
           continue;
         }
         Pooler group(&b, pool, static_cast<int32_t>(r), count[r]);
@@ -257,7 +320,7 @@ class MarchOp : public OpKernel {
     });
     int64_t samples = 0;
     for (const auto& kv : shards) samples += kv.second.samples;
-    for (const auto& kv : found) samples += static_cast<int64_t>(kv.second.samples.size());
+    for (const auto& kv : found) samples += kv.second.size();
     OP_REQUIRES(ctx, samples <= INT32_MAX,
                 tensorflow::errors::InvalidArgument(samples, " kept samples: more than 2^31 - 1;"
                                                     " march fewer rays at a time"));
@@ -275,13 +338,14 @@ class MarchOp : public OpKernel {
               for (int64_t j = begin; j < end; ++j) {
                 const int64_t first = ordered[j].first;
                 const Found& f = *ordered[j].second;
-                Buffer b;
+                Buffer b;  // about a group per factor samples, and a few a ray more
+                b.Reserve(f.size() / factor + 2 * static_cast<int64_t>(f.ends.size()));
                 int64_t s = 0;
                 for (size_t k = 0; k < f.ends.size(); ++k) {
                   const int64_t r = first + static_cast<int64_t>(k);
                   Pooler group(&b, factor, static_cast<int32_t>(r), count[r]);
                   for (; s < f.ends[k]; ++s) {
-                    const Found::Sample& x = f.samples[s];
+                    const Found::Sample& x = f[s];
                     group.Add(x.i, x.t0, x.t1, x.tp, x.p);
                   }
                   group.Close();
