@@ -121,15 +121,20 @@ def render_stage_packed(field: Field, origins: tf.Tensor, directions: tf.Tensor,
         marching.segments_of(pts.order, segments), num_rays, segments=segments,
         early_stop=early_stop, noise_std=noise_std, noise_seed=noise_seed)
     keep = sigma > (mask_threshold if use_mask else -1.0)
-    ray_ids = tf.boolean_mask(pts.ray_ids, keep)
-    out = compositing.render_packed(tf.boolean_mask(rgb, keep), tf.boolean_mask(sigma, keep),
-                                    tf.boolean_mask(pts.t_points, keep),
-                                    tf.boolean_mask(deltas, keep), ray_ids, num_rays,
+    packed = [pts.ray_ids, rgb, sigma, pts.t_points, deltas]
+    if distortion:
+        packed += [pts.t_starts, pts.t_ends]
+    # the density mask; where it drops nothing (the grid has left only live points, the
+    # common case) the masks and their gradients are skipped: 0.9 ms of a 25-ms lego_100
+    # step for the same tensors
+    ray_ids, rgb, sigma_k, t_points, deltas, *ends = tf.cond(
+        tf.reduce_all(keep), lambda: packed,
+        lambda: [tf.boolean_mask(x, keep) for x in packed])
+    out = compositing.render_packed(rgb, sigma_k, t_points, deltas, ray_ids, num_rays,
                                     background, kernel=kernel)
     dist = None
     if distortion:
-        dist = regularizers.distortion_packed(out["weights"], tf.boolean_mask(pts.t_starts, keep),
-                                              tf.boolean_mask(pts.t_ends, keep), ray_ids,
+        dist = regularizers.distortion_packed(out["weights"], ends[0], ends[1], ray_ids,
                                               num_rays)
     return StageOutput(out["rgb"], out["depth"], out["disp"], out["acc"],
                        composited=tf.reduce_sum(tf.cast(keep, tf.int32)), mlp_points=count,
