@@ -217,7 +217,9 @@ def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
              for i, var in enumerate(variables)]
     apply = tf.function(lambda: opt.apply(grads, variables))
     params = int(sum(np.prod(var.shape) for var in variables))
-    t_adam = median_time(lambda: (apply(), variables[0].numpy()), repeats)
+    # the call returns when the update is done: reading a variable back to wait for it
+    # (as this did before 21 Dec 2026) copied the 3.7-MB table too
+    t_adam = median_time(lambda: (apply(), opt.iterations.numpy()), repeats)
     out["adam"] = {"seconds": t_adam, "params": params}
 
     sched = trainer.estimator
