@@ -10,7 +10,7 @@ arbitrary layouts the op accepts. Each case is printed before it runs, so that t
 line of a crashed run names it. Exit 0: every case held. $FUZZ_EXAMPLES: cases per
 hypothesis search (default 100).
 
-    OP: encode | encode_grad | march | composite | mlp | threads (writes one fixed case's outputs of every
+    OP: encode | encode_grad | march | composite | mlp | field_head | threads (writes one fixed case's outputs of every
     op to the .npz given after it, with the intra-op thread count after that, for the
     one-thread against all-thread comparison)
 """
@@ -31,6 +31,7 @@ from fuzz_compositing import (  # noqa: E402
     composite_run,
     fuzz_composite,
 )
+from fuzz_field_head import broken_field_head_inputs_are_refused, fuzz_field_head  # noqa: E402
 from fuzz_mlp import broken_mlp_inputs_are_refused, fuzz_mlp, mlp_run  # noqa: E402
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
@@ -359,6 +360,9 @@ def main(argv) -> int:
     elif op == "mlp":
         broken_mlp_inputs_are_refused()
         fuzz_mlp()
+    elif op == "field_head":
+        broken_field_head_inputs_are_refused()
+        fuzz_field_head()
     else:
         raise SystemExit(f"unknown op {op!r}")
     print("all cases held", flush=True)

@@ -24,7 +24,8 @@ def run_worker(*args, env=None, timeout=600):
 
 
 @needs_native
-@pytest.mark.parametrize("op", ["encode", "encode_grad", "march", "composite", "mlp"])
+@pytest.mark.parametrize("op", ["encode", "encode_grad", "march", "composite", "mlp",
+                                "field_head"])
 def test_the_op_refuses_bad_input_or_equals_its_reference(op):
     done, last = run_worker(op)
     assert done.returncode == 0, (

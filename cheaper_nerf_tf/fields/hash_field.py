@@ -233,11 +233,15 @@ class HashField(keras.Model):
     def _mlp(self, feats, viewdirs):
         """rgb [N, 3] and the density logit [N] (float32) from the encoding's features
         [N, L F] and view directions [N, 3]."""
-        raw, geo = self._density_net(feats)
         kernel = self.mlp_kernel
         if kernel != "keras":
-            h = tf.concat([geo, spherical_harmonics(viewdirs)], -1)
-            return tf.sigmoid(fused_dense(h, self.color_net, kernel == "fused_bf16")), raw
+            bf16 = kernel == "fused_bf16"
+            out = fused_dense(tf.cast(feats, tf.float32), self.density_net, bf16)
+            # the split, the harmonics and the concat as one op (1.1 ms of a lego_100
+            # step in TF ops); the same bits as those ops run eagerly
+            raw, h = native.field_head(out, tf.cast(viewdirs, tf.float32))
+            return tf.sigmoid(fused_dense(h, self.color_net, bf16)), raw
+        raw, geo = self._density_net(feats)
         h = tf.concat([geo, tf.cast(spherical_harmonics(viewdirs), geo.dtype)], -1)
         for layer in self.color_net:
             h = layer(h)

@@ -7,10 +7,12 @@
         color [R, 3], depth [R], acc [R] and weights [K] (differentiable in all four)
     mlp(x [N, D0], weights, biases) -> [N, D_L], ReLU'd hidden layers (differentiable in
         all; float32, or bfloat16 products where the CPU has AVX512-BF16)
+    field_head(out [N, 1 + G], viewdirs [N, 3]) -> raw [N], color_in [N, G + 16]
+        (differentiable in out)
 
 hash_encoding.cc serves fields/hash_encoding.py, marching.cc rendering/marching.py,
 compositing.cc rendering/compositing.py's render_packed, mlp.cc the hash field's and
-the proposal network's MLPs; each caller keeps its pure-TF path (for the MLPs, the Keras
+the proposal network's MLPs, field_head.cc the hash field's step between its two; each caller keeps its pure-TF path (for the MLPs, the Keras
 layers) as the reference these ops are tested against (tests/test_native*.py) and as
 the fallback. mlp.cc's inner loops are compiled for AVX-512, AVX2 and a portable path
 and chosen when it runs, so that its x86 intrinsics never decide the build. The library is compiled with the flags
@@ -54,7 +56,8 @@ from cheaper_nerf_tf.config import KERNELS
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SOURCES = [os.path.join(HERE, name) for name in ("hash_encoding.cc", "marching.cc",
-                                                 "compositing.cc", "mlp.cc")]
+                                                 "compositing.cc", "mlp.cc",
+                                                 "field_head.cc")]
 HEADERS = [os.path.join(HERE, name) for name in ("tf_op.h", "mlp_isa.h", "mlp_kernels.h",
                                                  "mlp_bf16.h", "hash_kernels.h",
                                                  "march_pool.h")]
@@ -318,3 +321,26 @@ def _fused_mlp_grad(op, dy, _d_hidden):
     grads = _ops().fused_mlp_grad(x, list(weights), list(biases), dy, op.outputs[1],
                                   isa=op.get_attr("isa"), bf16=op.get_attr("bf16"))
     return [grads[0], *grads[1], *grads[2]]
+
+
+# --- the hash field's head ------------------------------------------------------------------
+
+def field_head(out, viewdirs):
+    """The density network's output out [N, 1 + G] and view directions [N, 3] (float32)
+    -> the density logit raw [N] = out[:, 0] and the colour network's input color_in
+    [N, G + 16] = [out[:, 1:], spherical_harmonics(viewdirs)], the same bits as those TF
+    ops (field_head.cc); differentiable in out (the view directions are data)."""
+    out = tf.convert_to_tensor(out)
+    viewdirs = tf.convert_to_tensor(viewdirs)
+    for name, t in (("out", out), ("viewdirs", viewdirs)):
+        if t.dtype != tf.float32:
+            raise TypeError(f"field_head: {name} must be float32, got {t.dtype.name}")
+    raw, color_in = _ops().field_head(out, viewdirs)
+    return raw, color_in
+
+
+@tf.RegisterGradient("FieldHead")
+def _field_head_grad(op, d_raw, d_color_in):
+    d_raw = tf.zeros_like(op.outputs[0]) if d_raw is None else d_raw
+    d_color_in = tf.zeros_like(op.outputs[1]) if d_color_in is None else d_color_in
+    return [_ops().field_head_grad(d_raw, d_color_in), None]
