@@ -60,7 +60,7 @@ SOURCES = [os.path.join(HERE, name) for name in ("hash_encoding.cc", "marching.c
                                                  "field_head.cc")]
 HEADERS = [os.path.join(HERE, name) for name in ("tf_op.h", "mlp_isa.h", "mlp_kernels.h",
                                                  "mlp_bf16.h", "hash_kernels.h",
-                                                 "march_pool.h")]
+                                                 "march_pool.h", "march_walk.h")]
 PREFIX = "_cpu_ops-"
 SANITIZE_PREFIX = "_cpu_ops_asan-"
 # the null checks are left out: under them GCC 12 rejects constant expressions in the
