@@ -50,11 +50,11 @@ QUOTED = [
      + [final("lego200-budget-15m", m, "psnr") for m in ("cheaper_occ", "cheaper", "vanilla")]),
     (r"([\d.]+) dB after 5\s+minutes on 2 cores \(\[lego-hash-5m-native\]",
      [final("lego-hash-5m-native", "cheaper_hash", "psnr")]),
-    (r"lego_100 ([\d.]+) -> ([\d.]+) s a step \(1.91x with the cores swapped\), fern "
-     r"([\d.]+) -> ([\d.]+) \(\[lego-hash-600-vector\]",
+    (r"lego_100 ([\d.]+) -> ([\d.]+) s a step \(1.97-2.66x over the VM's spells\), fern "
+     r"([\d.]+) -> ([\d.]+) \(\[lego-hash-600-march\]",
      [lambda f=f: run(f, "cheaper_hash")["seconds_per_step"]
-      for f in ("lego-hash-600-ad7eac2", "lego-hash-600-vector", "fern-hash-300-ad7eac2",
-                "fern-hash-300-vector")]),
+      for f in ("lego-hash-600-ad7eac2-2", "lego-hash-600-march", "fern-hash-300-ad7eac2-2",
+                "fern-hash-300-march")]),
     (r"both passes ends at ([\d.]+) dB against\s+vanilla's ([\d.]+) and the control's ([\d.]+)",
      [final("lego-hierarchical-budget-47m", m, "psnr")
       for m in ("h_cheaper", "h_vanilla", "h_equal_cost")]),
