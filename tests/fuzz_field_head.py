@@ -7,7 +7,7 @@ TF ops, forward and backward."""
 
 import numpy as np
 import tensorflow as tf
-from fuzz_common import EXAMPLES, REFUSED, SPECIAL, say
+from fuzz_common import EXAMPLES, SPECIAL, refused, say
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -70,21 +70,9 @@ def broken_field_head_inputs_are_refused() -> None:
              ("viewdirs", tf.zeros([5, 16]), tf.zeros([5, 3, 1])),
              ("float32", tf.zeros([5, 16], tf.float64), tf.zeros([5, 3]))]
     for name, out, viewdirs in cases:
-        say("field_head broken", name, out.shape, viewdirs.shape)
-        try:
-            native.field_head(out, viewdirs)
-        except REFUSED as e:
-            assert name in str(e), f"the error does not name {name}: {e}"
-            continue
-        raise AssertionError(f"field_head accepted a broken {name}")
+        refused("field_head", name, lambda o=out, v=viewdirs: native.field_head(o, v))
     grad = native._ops().field_head_grad
     for name, d_raw, d_color in [("d_raw", tf.zeros([5, 1]), tf.zeros([5, 31])),
                                  ("d_color_in", tf.zeros([5]), tf.zeros([4, 31])),
                                  ("d_color_in", tf.zeros([5]), tf.zeros([5, 15]))]:
-        say("field_head grad broken", name)
-        try:
-            grad(d_raw, d_color)
-        except REFUSED as e:
-            assert name in str(e), f"the error does not name {name}: {e}"
-            continue
-        raise AssertionError(f"field_head's gradient accepted a broken {name}")
+        refused("field_head's gradient", name, lambda r=d_raw, c=d_color: grad(r, c))
