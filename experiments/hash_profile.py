@@ -50,7 +50,7 @@ def profile(batch_size: int, root: str):
     n0 = len(trainer.step_times)
     stats = trainer.train()
     step = float(np.median(trainer.step_times[n0:]))
-    points = int(round(stats["mlp_points"]))
+    points = int(round(stats["mean_mlp_points"]))
     field = trainer.coarse
     # points where the grid is occupied, with view directions: what the step feeds it
     grid = trainer.grid

@@ -277,3 +277,28 @@ def test_heldout_psnr_is_scored_at_full_size_never_on_the_preview(tiny_embedded,
     hooks.HeldoutImages(writer, 1, render, scene, scene.downscaled(2), lambda d: d,
                         pace=lambda: None).after_step(hooks.StepInfo(1, {}, 1))
     assert sizes == [8]
+
+
+def test_train_reports_every_steps_mean_not_its_last_windows(tiny_embedded, tmp_path):
+    """The benchmark's MLP points a step: the mean over the call's steps (the logged
+    window's mean covers the last window only, whose length depends on the time)."""
+    cfg = tiny_config(tiny_embedded, tmp_path / "run", "cheaper_occ", max_steps=6,
+                      log_every=4, image_every=0, ckpt_every=0
+                      ).replace(render={"occ_warmup": 2, "occ_update_every": 1})
+    trainer = Trainer(cfg, log=lambda s: None)
+    seen, make = [], trainer.make_train_step
+
+    def recording():
+        fn = make()
+
+        def step(batch):
+            out = fn(batch)
+            seen.append(float(out.mlp_points))
+            return out
+        return step
+
+    trainer.make_train_step = recording
+    stats = trainer.train()
+    assert len(seen) == 6 and len(set(seen)) > 1  # the grid changes the points
+    assert stats["mean_mlp_points"] == pytest.approx(np.mean(seen))
+    assert stats["mlp_points"] == pytest.approx(np.mean(seen[4:]))  # the last window's

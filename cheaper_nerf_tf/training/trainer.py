@@ -149,8 +149,10 @@ class Trainer(Run):
 
         Returns the last logged statistics plus steps_run, train_seconds (time in data and
         train steps only: no logging, images or checkpoints), seconds (wall time),
-        bad_steps, all_masked_steps and stage_warnings. Per-step times are appended to
-        self.step_times.
+        mean_mlp_points and mean_composited_fraction (over every step of this call: the
+        logged window's means cover its last window only, whose length depends on the
+        time), bad_steps, all_masked_steps and stage_warnings. Per-step times are
+        appended to self.step_times.
         """
         if not self.is_chief:
             return self._train(until, max_seconds)
@@ -222,6 +224,7 @@ class Trainer(Run):
         after = [h for h in loop_hooks if not h.in_step]
         info: Optional[hooks.StepInfo] = None
         bad_run = 0
+        sums = [0.0, 0.0, 0]  # this call's MLP points, composited fractions, steps
         t_begin = time.perf_counter()
         batches = iter(dataset)
         with checkpoints.SaveOnInterrupt(self.save, lambda: self.step_value,
@@ -238,6 +241,8 @@ class Trainer(Run):
                     self.budget_lr.fraction.assign(self.elapsed / budget)
                 stats = self._train_step(batch).to_floats()
                 info = hooks.StepInfo(self.step_value, stats, end, finite=stats.finite >= 1)
+                sums = [sums[0] + stats.mlp_points, sums[1] + stats.composited_fraction,
+                        sums[2] + 1]
                 for h in in_step:  # part of the step's cost
                     h.after_step(info)
                 dt = time.perf_counter() - t0
@@ -262,6 +267,9 @@ class Trainer(Run):
                 h.end(info)
         writer.flush()
         stats = dict(progress.stats)
+        if sums[2]:
+            stats.update(mean_mlp_points=sums[0] / sums[2],
+                         mean_composited_fraction=sums[1] / sums[2])
         stats.update(steps_run=self.step_value - start, train_seconds=train_seconds,
                      seconds=time.perf_counter() - t_begin, grid_points=self.grid_points,
                      **self.health.counters())

@@ -97,8 +97,8 @@ def train_round(trainer, run: Dict, i: int, t_end: float, log: Callable) -> bool
         log(f"[{run['method']}] resumed: its first step ({traced:.2f} s, with the tracing) "
             f"is charged {charged:.3f} s, its last round's seconds per step")
     run["rounds"].append({"round": i, "steps": steps, "seconds": seconds,
-                          "mlp_points": stats.get("mlp_points", float("nan")),
-                          "composited_fraction": stats.get("composited_fraction", 1.0),
+                          "mlp_points": stats.get("mean_mlp_points", float("nan")),
+                          "composited_fraction": stats.get("mean_composited_fraction", 1.0),
                           "grid_points": trainer.grid_points - grid0,
                           "all_masked_steps": trainer.health.all_masked_steps - masked0,
                           "bad_steps": trainer.health.bad_steps - bad0})

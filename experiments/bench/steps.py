@@ -97,8 +97,8 @@ def train_round(trainer, run: Dict, r: int, stop: int, log: Callable) -> None:
         log(f"[{run['method']}] resumed: its first step ({trainer.step_times[0]:.2f} s, with "
             f"the tracing) is charged {charged:.3f} s")
     run["rounds"].append({"round": r, "steps": steps, "seconds": seconds,
-                          "mlp_points": stats.get("mlp_points", float("nan")),
-                          "composited_fraction": stats.get("composited_fraction", 1.0),
+                          "mlp_points": stats.get("mean_mlp_points", float("nan")),
+                          "composited_fraction": stats.get("mean_composited_fraction", 1.0),
                           "grid_points": trainer.grid_points - grid0})
     run["train_seconds"] += seconds
     run["step"] = trainer.step_value
