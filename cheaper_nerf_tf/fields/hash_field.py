@@ -202,16 +202,16 @@ class HashField(keras.Model):
         features [N, L F]."""
         kernel = self.mlp_kernel
         if kernel != "keras":
-            out = fused_dense(tf.cast(feats, tf.float32), self.density_net,
-                              kernel == "fused_bf16")
-            # split, not two slices: the gradient of out[:, 1:] was a StridedSliceGrad of
-            # 1 ms a lego_100 step, a concat's is a fifth of it
-            raw, geo = tf.split(out, [1, out.shape[-1] - 1], axis=1)
-            return tf.reshape(raw, [-1]), geo
+            out = self._fused_density(feats, kernel)
+            return out[:, 0], out[:, 1:]  # training takes native.field_head (_mlp) instead
         h = feats
         for layer in self.density_net:
             h = layer(h)
         return tf.cast(h[:, 0], tf.float32), h[:, 1:]
+
+    def _fused_density(self, feats, kernel: str):
+        """The density network's output [N, 1 + geo_features] through native.mlp."""
+        return fused_dense(tf.cast(feats, tf.float32), self.density_net, kernel == "fused_bf16")
 
     def _query_dense(self, points, viewdirs):
         """rgb [N, 3] and the density logit [N] at points [N, 3] (float32 out)."""
@@ -235,12 +235,11 @@ class HashField(keras.Model):
         [N, L F] and view directions [N, 3]."""
         kernel = self.mlp_kernel
         if kernel != "keras":
-            bf16 = kernel == "fused_bf16"
-            out = fused_dense(tf.cast(feats, tf.float32), self.density_net, bf16)
             # the split, the harmonics and the concat as one op (1.1 ms of a lego_100
             # step in TF ops); the same bits as those ops run eagerly
-            raw, h = native.field_head(out, tf.cast(viewdirs, tf.float32))
-            return tf.sigmoid(fused_dense(h, self.color_net, bf16)), raw
+            raw, h = native.field_head(self._fused_density(feats, kernel),
+                                       tf.cast(viewdirs, tf.float32))
+            return tf.sigmoid(fused_dense(h, self.color_net, kernel == "fused_bf16")), raw
         raw, geo = self._density_net(feats)
         h = tf.concat([geo, tf.cast(spherical_harmonics(viewdirs), geo.dtype)], -1)
         for layer in self.color_net:

@@ -12,9 +12,9 @@
 
 hash_encoding.cc serves fields/hash_encoding.py, marching.cc rendering/marching.py,
 compositing.cc rendering/compositing.py's render_packed, mlp.cc the hash field's and
-the proposal network's MLPs, field_head.cc the hash field's step between its two; each caller keeps its pure-TF path (for the MLPs, the Keras
-layers) as the reference these ops are tested against (tests/test_native*.py) and as
-the fallback. mlp.cc's inner loops are compiled for AVX-512, AVX2 and a portable path
+the proposal network's MLPs, field_head.cc the hash field's step between its two; each
+caller keeps its pure-TF path (for the MLPs, the Keras layers) as the reference these
+ops are tested against (tests/test_native*.py) and as the fallback. mlp.cc's inner loops are compiled for AVX-512, AVX2 and a portable path
 and chosen when it runs, so that its x86 intrinsics never decide the build. The library is compiled with the flags
 tf.sysconfig gives (`make install` does it; so does the first use, where it is missing
 or stale) into this folder, under a name that holds a digest of the sources, the flags

@@ -224,7 +224,8 @@ class Trainer(Run):
         after = [h for h in loop_hooks if not h.in_step]
         info: Optional[hooks.StepInfo] = None
         bad_run = 0
-        sums = [0.0, 0.0, 0]  # this call's MLP points, composited fractions, steps
+        points_sum = fraction_sum = 0.0  # over this call's steps (len(step_times) counts them)
+        first_time = len(self.step_times)
         t_begin = time.perf_counter()
         batches = iter(dataset)
         with checkpoints.SaveOnInterrupt(self.save, lambda: self.step_value,
@@ -241,8 +242,8 @@ class Trainer(Run):
                     self.budget_lr.fraction.assign(self.elapsed / budget)
                 stats = self._train_step(batch).to_floats()
                 info = hooks.StepInfo(self.step_value, stats, end, finite=stats.finite >= 1)
-                sums = [sums[0] + stats.mlp_points, sums[1] + stats.composited_fraction,
-                        sums[2] + 1]
+                points_sum += stats.mlp_points
+                fraction_sum += stats.composited_fraction
                 for h in in_step:  # part of the step's cost
                     h.after_step(info)
                 dt = time.perf_counter() - t0
@@ -267,9 +268,10 @@ class Trainer(Run):
                 h.end(info)
         writer.flush()
         stats = dict(progress.stats)
-        if sums[2]:
-            stats.update(mean_mlp_points=sums[0] / sums[2],
-                         mean_composited_fraction=sums[1] / sums[2])
+        counted = len(self.step_times) - first_time
+        if counted:
+            stats.update(mean_mlp_points=points_sum / counted,
+                         mean_composited_fraction=fraction_sum / counted)
         stats.update(steps_run=self.step_value - start, train_seconds=train_seconds,
                      seconds=time.perf_counter() - t_begin, grid_points=self.grid_points,
                      **self.health.counters())
