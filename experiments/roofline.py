@@ -130,7 +130,7 @@ def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
     samples = marching.Packed(**march())
     kept = int(samples.size)
     # the step's own pooling: while the kept samples exceed --points_per_ray per ray, a
-    # larger factor (pipeline.render_stage_packed)
+    # larger factor (estimators.MarchingSampler)
     budget = cfg.train.batch_size * cfg.render.budget_per_ray(True)
     factor = max(1, -(-kept // budget)) if budget else 1
     samples = marching.pool(samples, factor)
@@ -222,8 +222,9 @@ def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
     t_adam = median_time(lambda: (apply(), opt.iterations.numpy()), repeats)
     out["adam"] = {"seconds": t_adam, "params": params}
 
-    sched = trainer.estimator
-    t_grid = median_time(lambda: sched.refresh(trainer.step_value), max(repeats // 3, 3))
+    sched = trainer.sampler
+    t_grid = median_time(lambda: sched.refresh(trainer.step_value, trainer.grid_density),
+                         max(repeats // 3, 3))
     out["grid_refresh_per_step"] = {"seconds": t_grid / cfg.render.occ_update_every,
                                     "points": sched.fraction * 2 * grid.num_cells}
 

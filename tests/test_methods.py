@@ -8,12 +8,14 @@ import os
 import keras
 import numpy as np
 import pytest
+import tensorflow as tf
 
 from cheaper_nerf_tf import methods
 from cheaper_nerf_tf.cli.flags import config_from_flagfile
 from cheaper_nerf_tf.config import Config, RenderConfig, TrainConfig
 from cheaper_nerf_tf.errors import ConfigError
 from cheaper_nerf_tf.methods.hooks import Hook
+from cheaper_nerf_tf.rendering.samplers import StratifiedSampler
 from cheaper_nerf_tf.training.trainer import Trainer
 from conftest import tiny_config
 
@@ -153,3 +155,49 @@ def test_a_registered_method_trains_resumes_and_is_recorded(tiny_embedded, tmp_p
         "toy", 2, True)
     again = Trainer(cfg.replace(train={"max_steps": 4}), log=lambda s: None)
     assert again.train()["steps_run"] == 1 and toy.counter.steps[-1] == 4
+
+
+class EvenSampler(StratifiedSampler):
+    """A new sampler in one class: the stratified samples, with each ray's opacity as a
+    loss term of its own."""
+
+    def loss_terms(self, samples, out):
+        return {"opacity": out.acc}
+
+
+class ToyLoss(methods.Method):
+    """A method that brings a sampler and a loss term: the trainer knows neither."""
+
+    name = "toy_loss"
+    fine_stage = False
+
+    def build_sampler(self, cfg, scene, box, step):
+        return EvenSampler(cfg.render.n_samples)
+
+    def losses(self, cfg, rendered, target):
+        out = super().losses(cfg, rendered, target)
+        out["opacity"] = 1e-3 * tf.reduce_mean(rendered.terms["opacity"])
+        return out
+
+
+def test_a_new_sampler_and_a_loss_term_train_and_are_logged_by_name(tiny_embedded, tmp_path):
+    """The train step sums the method's terms in order and logs each (train/loss_<name>);
+    training/ names none of them."""
+    methods.register(ToyLoss())
+    try:
+        cfg = tiny_config(tiny_embedded, tmp_path / "run", "toy_loss", max_steps=2,
+                          image_every=0).replace(render={"n_importance": 0})
+        trainer = Trainer(cfg, log=lambda s: None)
+        assert isinstance(trainer.sampler, EvenSampler)
+        stats = trainer.train()
+    finally:
+        methods.unregister("toy_loss")
+    assert stats["steps_run"] == 2
+    assert stats["loss_opacity"] > 0 and stats["loss_rgb_coarse"] > 0
+    assert stats["loss"] == pytest.approx(stats["loss_rgb_coarse"] + stats["loss_opacity"])
+    training = os.path.join(PACKAGE, "training")
+    for name in os.listdir(training):
+        if name.endswith(".py"):
+            text = open(os.path.join(training, name)).read()
+            for term in ("interlevel", "distortion", "rgb_coarse"):
+                assert term not in text, f"training/{name} names the loss term {term}"

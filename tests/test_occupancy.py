@@ -13,7 +13,8 @@ from cheaper_nerf_tf.fields.base import PooledField
 from cheaper_nerf_tf.fields.nerf import NeRFField
 from cheaper_nerf_tf.methods import render_config
 from cheaper_nerf_tf.rendering import estimators, occupancy, pipeline, rays
-from cheaper_nerf_tf.rendering.estimators import OccupancyEstimator
+from cheaper_nerf_tf.rendering.estimators import OccupancyEstimator, grid_sampler
+from cheaper_nerf_tf.rendering.samples import Intervals, Noise, RayBatch
 from cheaper_nerf_tf.training.trainer import Trainer
 from conftest import FERN, shared_scene
 
@@ -84,7 +85,7 @@ def test_pruned_rendering_equals_dense_rendering_where_the_grid_is_exact(pool):
     bg = tf.constant([1.0, 1.0, 1.0])
     dense = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, dense_cfg).coarse
     pruned = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, occ_cfg,
-                                  estimator=OccupancyEstimator(exact_grid())).coarse
+                                  sampler=grid_sampler(exact_grid(), occ_cfg, None)).coarse
     for key in ("rgb", "depth", "acc"):
         np.testing.assert_allclose(getattr(pruned, key).numpy(), getattr(dense, key).numpy(), atol=1e-5,
                                    err_msg=key)
@@ -98,7 +99,8 @@ def test_pruned_rendering_equals_dense_rendering_where_the_grid_is_exact(pool):
     ref = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, clipped_dense_cfg,
                                aabb=procedural.AABB).coarse
     fast = pipeline.render_rays(field, None, batch, 2.0, 6.0, bg, stop_cfg,
-                                estimator=OccupancyEstimator(exact_grid()), aabb=procedural.AABB).coarse
+                                sampler=grid_sampler(exact_grid(), stop_cfg, None),
+                                aabb=procedural.AABB).coarse
     np.testing.assert_allclose(fast.rgb.numpy(), ref.rgb.numpy(), atol=1e-3)
     assert int(fast.mlp_points) < int(pruned.mlp_points)
 
@@ -113,7 +115,8 @@ def test_an_all_empty_grid_renders_the_background_with_a_network():
     bg = tf.constant([0.2, 0.4, 0.6])
     with tf.GradientTape() as tape:
         out = pipeline.render_rays(field, field, batch, 2.0, 6.0, bg, cfg,
-                                   seed=tf.constant([1, 2]), estimator=OccupancyEstimator(grid),
+                                   seed=tf.constant([1, 2]),
+                                   sampler=grid_sampler(grid, cfg, procedural.AABB),
                                    aabb=procedural.AABB)
         loss = tf.reduce_mean(out.fine.rgb)
     grads = tape.gradient(loss, field.trainable_variables)
@@ -140,7 +143,7 @@ def test_rays_that_miss_the_box_cost_no_field_evaluation():
     cfg = render_config(method="cheaper_occ", n_samples=32, perturb=False, early_stop=0.0,
                        render_step=0)
     out = pipeline.render_rays(PooledField(field), None, batch, 2.0, 6.0, tf.ones(3), cfg,
-                               estimator=OccupancyEstimator(grid),
+                               sampler=grid_sampler(grid, cfg, procedural.AABB),
                                aabb=procedural.AABB).coarse
     # only the third ray (down the z axis, through the box) reaches the field, with all
     # but its last sample, which sits on the clipped far bound (an interval of length 0)
@@ -283,14 +286,21 @@ def test_the_point_budget_merges_kept_points_as_a_naive_loop_does(per_ray):
     grid = occupancy.OccupancyGrid(procedural.AABB, 4)
     grid.set_occupied(rng.uniform(size=grid.num_cells) < 0.6)
     views = tf.math.l2_normalize(tf.constant(rng.normal(size=(r, 3)), tf.float32), -1)
-    args = (_SmoothField(), grid, tf.constant(points), tf.constant(z), tf.constant(deltas),
-            views)
-    kw = dict(early_stop=0.0, segments=1, noise_std=0.0, noise_seed=None)
-    rgb, sigma, z_out, d_out, count, m = estimators.prune_merged(*args, points_per_ray=per_ray,
-                                                                **kw)
+    rays_ = RayBatch(tf.zeros([r, 3]), tf.zeros([r, 3]), views, None, None)
+    args = (grid, Intervals(tf.constant(z), tf.constant(deltas), 1), tf.constant(points),
+            tf.constant(z), tf.constant(deltas))
+    kw = dict(early_stop=0.0, segments=1)
+
+    def evaluated(pruned):
+        """(rgb, sigma, z, deltas, evaluated points) of the field at the pruned samples."""
+        ev = pruned.evaluate(_SmoothField(), rays_, Noise())
+        return ev.rgb, ev.sigma, pruned.z, pruned.deltas, ev.count
+
+    merged = estimators.prune_merged(*args, points_per_ray=per_ray, **kw)
+    _, sigma, z_out, d_out, count = evaluated(merged)
     keep = grid.query(tf.constant(points)).numpy() & (deltas > 0)
     m_ref = max(1, min(p, -(-int(keep.sum()) // (r * per_ray))))
-    assert int(m) == m_ref > 1
+    assert int(merged.merge) == m_ref > 1
     want_sigma, want_z, want_d = np.zeros((r, p)), z.copy(), deltas.copy()
     groups = 0
     for i in range(r):
@@ -309,14 +319,14 @@ def test_the_point_budget_merges_kept_points_as_a_naive_loop_does(per_ray):
     assert int(count) == groups  # one MLP point per group
     assert np.all(np.diff(z_out.numpy(), axis=-1) >= 0)  # still sorted for importance sampling
     # within the budget (m = 1) it is the plain pruning, exactly
-    plain = estimators.prune(*args, **kw)
+    plain = evaluated(estimators.prune(*args, **kw))
     wide = estimators.prune_merged(*args, points_per_ray=p, **kw)
-    assert int(wide.merge) == 1 and int(plain.evaluated) == int(keep.sum())
-    for a, b in zip(plain[:5], wide[:5]):
+    assert int(wide.merge) == 1 and int(plain[4]) == int(keep.sum())
+    for a, b in zip(plain, evaluated(wide)):
         np.testing.assert_array_equal(a.numpy(), b.numpy())
-    np.testing.assert_array_equal(plain.sigma.numpy() > 0, keep & (plain.sigma.numpy() > 0))
+    np.testing.assert_array_equal(plain[1].numpy() > 0, keep & (plain[1].numpy() > 0))
     grid.refreshes.assign(1)  # a refreshed grid prunes: the bound is the warm-up's only
     after = estimators.prune_merged(*args, points_per_ray=per_ray, **kw)
     assert int(after.merge) == 1
-    for a, b in zip(plain[:5], after[:5]):
+    for a, b in zip(plain, evaluated(after)):
         np.testing.assert_array_equal(a.numpy(), b.numpy())

@@ -8,7 +8,18 @@ import tensorflow as tf
 from cheaper_nerf_tf.data.procedural import AABB, AnalyticScene
 from cheaper_nerf_tf.fields.base import PooledField
 from cheaper_nerf_tf.rendering import compositing, marching, occupancy, pipeline, rays
-from cheaper_nerf_tf.rendering.estimators import OccupancyEstimator
+from cheaper_nerf_tf.rendering.estimators import MarchingSampler
+from cheaper_nerf_tf.rendering.samples import RayBatch
+
+
+def render_marched(field, o, d, v, near, far, bg, grid, *, step, max_per_ray, use_mask,
+                   early_stop=0.0, march_segments=1, points_per_ray=0):
+    """One pass over the samples a MarchingSampler over grid gives rays [R]."""
+    sampler = MarchingSampler(grid, step=step, max_per_ray=max_per_ray, early_stop=early_stop,
+                              segments=march_segments, points_per_ray=points_per_ray)
+    batch = RayBatch(o, d, v, near, far)
+    return pipeline.render_pass(field, batch, sampler.sample(batch, pool=field.pool_factor),
+                                bg, use_mask=use_mask)
 
 
 def rays_through_box(n, seed=0):
@@ -67,10 +78,10 @@ def test_packed_rendering_equals_the_dense_reference(k):
     o, d, v, near, far = rays_through_box(48)
     bg = tf.ones(3)
     step = 0.05
-    out = pipeline.render_stage_packed(field, o, d, v, near, far, bg, OccupancyEstimator(full_grid()),
-                                       step=step,
-                                       max_per_ray=marching.max_per_ray(AABB, step),
-                                       use_mask=True)
+    out = render_marched(field, o, d, v, near, far, bg, full_grid(),
+                         step=step,
+                         max_per_ray=marching.max_per_ray(AABB, step),
+                         use_mask=True)
     ref = dense_reference(scene.field, o, d, v, near, far, step, k, bg)
     for key in ("rgb", "acc", "depth"):
         np.testing.assert_allclose(getattr(out, key).numpy(), ref[key].numpy(), rtol=1e-4, atol=2e-5,
@@ -84,10 +95,10 @@ def test_an_exact_grid_prunes_without_changing_the_picture():
     bg = tf.ones(3)
     step = 0.02
     common = dict(step=step, max_per_ray=marching.max_per_ray(AABB, step), use_mask=True)
-    pruned = pipeline.render_stage_packed(PooledField(scene.field), o, d, v, near, far, bg,
-                                          OccupancyEstimator(exact_grid(scene)), **common)
-    dense = pipeline.render_stage_packed(PooledField(scene.field), o, d, v, near, far, bg,
-                                         OccupancyEstimator(full_grid()), **common)
+    pruned = render_marched(PooledField(scene.field), o, d, v, near, far, bg,
+                            exact_grid(scene), **common)
+    dense = render_marched(PooledField(scene.field), o, d, v, near, far, bg,
+                           full_grid(), **common)
     for key in ("rgb", "acc", "depth"):
         np.testing.assert_allclose(getattr(pruned, key).numpy(), getattr(dense, key).numpy(), rtol=1e-5,
                                    atol=1e-6, err_msg=key)
@@ -121,11 +132,11 @@ def test_early_stopping_skips_points_behind_opaque_matter():
     step = 0.02
     common = dict(step=step, max_per_ray=marching.max_per_ray(AABB, step), use_mask=True,
                   march_segments=4)
-    full = pipeline.render_stage_packed(PooledField(scene.field), o, d, v, near, far, bg,
-                                        OccupancyEstimator(exact_grid(scene)), **common)
-    stopped = pipeline.render_stage_packed(PooledField(scene.field), o, d, v, near, far, bg,
-                                           OccupancyEstimator(exact_grid(scene)),
-                                           early_stop=1e-4, **common)
+    full = render_marched(PooledField(scene.field), o, d, v, near, far, bg,
+                          exact_grid(scene), **common)
+    stopped = render_marched(PooledField(scene.field), o, d, v, near, far, bg,
+                             exact_grid(scene),
+                             early_stop=1e-4, **common)
     assert int(stopped.mlp_points) < int(full.mlp_points)
     np.testing.assert_allclose(stopped.rgb.numpy(), full.rgb.numpy(), atol=1e-3)
 
@@ -144,10 +155,10 @@ def test_rays_that_miss_the_box_or_cross_only_empty_cells_cost_nothing():
         calls.append(int(points.shape[0]))
         return scene.field(points, viewdirs)
 
-    out = pipeline.render_stage_packed(PooledField(field), o, d, tf.math.l2_normalize(d, -1),
-                                       near, far, bg, OccupancyEstimator(empty), step=0.05,
-                                       max_per_ray=200,
-                                       use_mask=True)
+    out = render_marched(PooledField(field), o, d, tf.math.l2_normalize(d, -1),
+                         near, far, bg, empty, step=0.05,
+                         max_per_ray=200,
+                         use_mask=True)
     assert int(out.mlp_points) == 0 and int(out.samples) == 0
     np.testing.assert_allclose(out.rgb.numpy(), [[0.2, 0.4, 0.6]] * 2)
     np.testing.assert_allclose(out.acc.numpy(), [0, 0])

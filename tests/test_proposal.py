@@ -153,17 +153,18 @@ def test_rays_that_miss_the_box_empty_and_opaque_rays(sigma):
     background where nothing is hit, the slab's colour where it is opaque, all finite,
     and the opaque field's samples fall in the slab."""
     from cheaper_nerf_tf.rendering import pipeline
+    from cheaper_nerf_tf.rendering.samples import RayBatch
 
-    sampler = proposal.ProposalSampler([Slab(sigma), Slab(sigma)], [16, 8], padding=0.1,
-                                       anneal_steps=0)
+    sampler = proposal.ProposalSampler([Slab(sigma), Slab(sigma)], [16, 8], n_samples=8,
+                                       padding=0.1, anneal_steps=0)
     o = tf.constant([[-2.0, 0, 0], [-2.0, 0.1, 0], [-2.0, 9.0, 0]])
     d = tf.constant([[1.0, 0, 0]] * 3)
     near, far = tf.constant([1.0, 1.0, 4.0]), tf.constant([3.0, 3.0, 4.0])
     bg = tf.constant([1.0, 1.0, 1.0])
     for seed in (None, tf.constant([0, 1], tf.int64)):
-        out = pipeline.render_stage_proposal(SlabField(sigma), sampler, o, d, d, near, far, bg,
-                                             n_samples=8, use_mask=True, seed=seed,
-                                             jitter_seed=seed)
+        batch = RayBatch(o, d, d, near, far)
+        samples = sampler.sample(batch, pool=1, jitter=seed, training=seed is not None)
+        out = pipeline.render_pass(SlabField(sigma), batch, samples, bg, use_mask=True)
         rgb, acc = out.rgb.numpy(), out.acc.numpy()
         assert np.isfinite(rgb).all() and np.isfinite(acc).all()
         np.testing.assert_allclose(rgb[2], 1.0)  # missed: the background
@@ -175,7 +176,8 @@ def test_rays_that_miss_the_box_empty_and_opaque_rays(sigma):
             z = out.z_vals.numpy()[:2] - 2.0  # x of each sample
             assert (np.abs(z) < 0.25 + 2 / 16).mean() > 0.8
         if seed is not None:
-            assert np.isfinite(out.interlevel.numpy()).all()
+            terms = sampler.loss_terms(samples, out)
+            assert np.isfinite(terms["interlevel"].numpy()).all()
 
 
 def prop_config(data_dir, run_dir, steps, **render):
@@ -210,7 +212,7 @@ def test_cheaper_prop_learns_resumes_and_renders(tiny_embedded, tmp_path):
     from cheaper_nerf_tf.training.trainer import Trainer
 
     trainer = Trainer(prop_config(tiny_embedded, tmp_path / "run", 120), log=lambda s: None)
-    assert trainer.grid is None and len(trainer.proposal.nets) == 2
+    assert trainer.grid is None and len(trainer.sampler.nets) == 2
     names = {v.path for v in trainer.trainable_variables}
     assert {"proposal_0/encoding/table", "proposal_1/density_out/bias"} <= names
 
@@ -226,20 +228,20 @@ def test_cheaper_prop_learns_resumes_and_renders(tiny_embedded, tmp_path):
                                   trainer.scene.focal, pose)
         o, d = tf.reshape(o, [-1, 3]), tf.reshape(d, [-1, 3])
         v = d / tf.norm(d, axis=-1, keepdims=True)
-        ctx = dataclasses.replace(trainer.context, proposal=sampler)
+        ctx = dataclasses.replace(trainer.context, sampler=sampler)
         out = ctx.render(trainer.coarse, None, {"origins": o, "directions": d, "viewdirs": v},
                          trainer.cfg, seed=tf.constant([0, 5], tf.int64))
-        return float(tf.reduce_mean(out.final.interlevel))
+        return float(tf.reduce_mean(out.terms["interlevel"]))
 
     untrained = trainer.evaluate("test", write=False, with_lpips=False)["psnr"]
     first = trainer.train()
     assert first["steps_run"] == 120 and np.isfinite(first["loss"])
-    fresh = trainer.method.build_proposal(trainer.cfg, trainer.aabb, trainer.step)
+    fresh = trainer.method.build_sampler(trainer.cfg, trainer.scene, trainer.aabb, trainer.step)
     # the trained proposals bound the field's weights far better than untrained ones
-    assert interlevel(trainer.proposal) < 0.3 * interlevel(fresh)
+    assert interlevel(trainer.sampler) < 0.3 * interlevel(fresh)
     trainer.save()
     run = load_run(prop_config(tiny_embedded, tmp_path / "run", 120), log=lambda s: None)
-    for a, b in zip(run.proposal.trainable_variables, trainer.proposal.trainable_variables):
+    for a, b in zip(run.sampler.trainable_variables, trainer.sampler.trainable_variables):
         np.testing.assert_array_equal(a.numpy(), b.numpy())
     pose = run.scene.poses[run.scene.splits["test"][0]]
     np.testing.assert_allclose(run.render_image(pose)["rgb"],
@@ -276,12 +278,13 @@ def test_cheaper_prop_on_fern_in_ndc(tmp_path):
 
 def test_the_rounds_jitter_only_with_a_jitter_seed():
     """--noperturb trains on the evaluation's intervals (no jitter); a seed moves them."""
-    sampler = proposal.ProposalSampler([Slab(3.0)], [16], padding=0.1, anneal_steps=0)
+    sampler = proposal.ProposalSampler([Slab(3.0)], [16], n_samples=8, padding=0.1,
+                                       anneal_steps=0)
     o, d = tf.constant([[-2.0, 0, 0]]), tf.constant([[1.0, 0, 0]])
     near, far = tf.constant([1.0]), tf.constant([3.0])
-    plain = sampler.sample(o, d, near, far, 8).edges.numpy()
-    trained = sampler.sample(o, d, near, far, 8, training=True).edges.numpy()
+    plain = sampler.propose(o, d, near, far, 8).edges.numpy()
+    trained = sampler.propose(o, d, near, far, 8, training=True).edges.numpy()
     np.testing.assert_array_equal(plain, trained)
-    jittered = sampler.sample(o, d, near, far, 8, training=True,
-                              seed=tf.constant([0, 1], tf.int64)).edges.numpy()
+    jittered = sampler.propose(o, d, near, far, 8, training=True,
+                               seed=tf.constant([0, 1], tf.int64)).edges.numpy()
     assert not np.array_equal(plain, jittered)

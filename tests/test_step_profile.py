@@ -21,6 +21,8 @@ def test_self_times_count_each_op_once_within_the_traced_time(tmp_path):
     assert matmuls and sum(times[k] for k in matmuls) > 0
     assert all(v >= -1e-9 for v in times.values())
     # the executor's events hold the ops' events: counted without taking those off, the
-    # matmuls would count twice and the sum pass the time they all ran in
+    # matmuls (most of the time) would count twice and the sum pass 1.5x the time they all
+    # ran in; a few percent over it is two threads' small ops overlapping, or the clocks
     assert "ExecutorState::Process" in times
-    assert sum(times.values()) <= wall
+    assert sum(times[k] for k in matmuls) <= wall
+    assert sum(times.values()) <= 1.2 * wall

@@ -8,8 +8,9 @@ of the package asks it instead of testing its name (nerfstudio's models are the 
     method.validate(cfg)             its own one-line ConfigErrors
     method.for_scene(cfg, scene, box, log) -> cfg   what it derives from the scene
     method.build_field(cfg, stage, policy, box)     the field of a stage
-    method.build_grid(cfg, scene, box)              its occupancy grid, or None
-    method.build_proposal(cfg, box, step)           its proposal sampler, or None
+    method.build_sampler(cfg, scene, box, step)     its sampler (rendering/samplers.py)
+    method.train_render_options(cfg)                what a train step renders besides rgb
+    method.losses(cfg, rendered, target)            its loss terms by name
     method.make_optimizer(cfg, variables)
     method.fixed_precision(cfg)      (policy, why) where --precision=auto has no choice
     method.hooks(trainer)            the loop hooks it brings (methods/hooks.py)
@@ -23,12 +24,14 @@ from __future__ import annotations
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import keras
+import tensorflow as tf
 
 from cheaper_nerf_tf import config as config_lib
 from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.errors import ConfigError
 from cheaper_nerf_tf.fields.nerf import NeRFField
 from cheaper_nerf_tf.methods import optimizers
+from cheaper_nerf_tf.rendering import samplers
 
 Logger = Callable[[str], None]
 # the value a setting has while it is the method's to fill (see Config's docstring)
@@ -105,14 +108,30 @@ class Method:
                           density_activation=m.density_activation, dtype=policy, name=stage)
         return field.build_for(n)
 
-    def build_grid(self, cfg: Config, scene, box):
-        """The run's occupancy grid over box [2, 3], or None (no grid)."""
-        return None
+    def build_sampler(self, cfg: Config, scene, box, step) -> samplers.Sampler:
+        """The run's sampler over box [2, 3] (None: the scene has no box); step: the
+        run's step variable, for samplers that follow it. NeRF's: stratified, and
+        coarse-to-fine with --n_importance."""
+        return samplers.from_config(cfg.render)
 
-    def build_proposal(self, cfg: Config, box, step):
-        """The run's proposal sampler (rendering/proposal.py) over box [2, 3], reading the
-        step variable `step` for its annealing; or None (no proposal networks)."""
-        return None
+    def train_render_options(self, cfg: Config) -> Dict[str, Any]:
+        """What a train step asks of rendering besides the rays (pipeline.render_rays's
+        keywords): the reference's density noise, and the per-ray distortion where
+        losses() uses it."""
+        return {"noise_std": cfg.model.raw_noise_std, "distortion": cfg.train.distortion > 0}
+
+    def losses(self, cfg: Config, rendered, target: tf.Tensor) -> Dict[str, tf.Tensor]:
+        """The loss terms of a training batch by name, in the order they are summed
+        (nerfstudio's get_loss_dict): rgb_<stage>, each pass's mean squared error
+        against target [R, 3]; distortion, mip-NeRF 360's on the final pass, weighted by
+        --distortion where it is on. rendered: the batch's RayOutputs. (--weight_decay
+        is the optimizer's, decoupled from the loss.)"""
+        out = {f"rgb_{stage}": tf.reduce_mean(tf.square(o.rgb - target))
+               for stage, o in rendered.stages().items()}
+        if cfg.train.distortion > 0:
+            out["distortion"] = cfg.train.distortion * tf.reduce_mean(
+                tf.cast(rendered.final.distortion, tf.float32))
+        return out
 
     def make_optimizer(self, cfg: Config, variables: Sequence = ()) -> keras.optimizers.Optimizer:
         """Adam on NeRF's decay of --lrate, --weight_decay on the MLP kernels only

@@ -10,7 +10,7 @@ from cheaper_nerf_tf.errors import ConfigError
 from cheaper_nerf_tf.methods import hooks
 from cheaper_nerf_tf.methods.base import register
 from cheaper_nerf_tf.methods.cheaper import CheaperNeRF
-from cheaper_nerf_tf.rendering import marching, occupancy
+from cheaper_nerf_tf.rendering import estimators, marching, occupancy
 
 
 class CheaperOcc(CheaperNeRF):
@@ -44,10 +44,17 @@ class CheaperOcc(CheaperNeRF):
         return occupancy.OccupancyGrid(box, r.occ_resolution, threshold=r.occ_threshold,
                                        decay=r.occ_decay, step_size=step, name="grid")
 
+    def build_sampler(self, cfg: Config, scene, box, step) -> estimators.OccupancyEstimator:
+        """The grid's sampler (estimators.grid_sampler): along the grid with
+        --render_step, else --n_samples per ray (coarse-to-fine with --n_importance)
+        pruned to it."""
+        return estimators.grid_sampler(self.build_grid(cfg, scene, box), cfg.render, box,
+                                       seed=cfg.train.seed)
+
     def hooks(self, trainer) -> List[hooks.Hook]:
         """The grid's refresh on its schedule and, where the warm-up runs in another
         precision, the switch back at the first refresh."""
-        out: List[hooks.Hook] = [hooks.GridRefresh(trainer.estimator)]
+        out: List[hooks.Hook] = [hooks.GridRefresh(trainer.sampler, trainer.grid_density)]
         if trainer.policy.warm_policy is not None:
             out.append(hooks.WarmupPrecision(trainer.policy, trainer.cfg.render.occ_warmup,
                                              trainer.retrace))

@@ -9,7 +9,9 @@ applies to those samples as to any: k consecutive intervals make one MLP point.
 
 from __future__ import annotations
 
-from typing import List
+from typing import Dict, List
+
+import tensorflow as tf
 
 from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.fields.proposal_field import ProposalDensity
@@ -29,17 +31,26 @@ class CheaperProp(CheaperHash):
     grid = False
     shape_groups = frozenset({"hash", "proposal"})
 
-    def build_grid(self, cfg: Config, scene, box):
-        return None
-
-    def build_proposal(self, cfg: Config, box, step) -> ProposalSampler:
+    def build_sampler(self, cfg: Config, scene, box, step) -> ProposalSampler:
+        """--prop_samples rounds, one ProposalDensity each over box [2, 3] (each round's
+        finest level twice the last's), annealed over --prop_anneal_steps of `step`."""
         p = cfg.proposal
         nets = [ProposalDensity(box, p.prop_levels, p.prop_log2_size,
                                 max_res=p.prop_max_res * 2 ** i, hidden=p.prop_hidden,
                                 kernel=cfg.render.kernels, name=f"proposal_{i}").build_for()
                 for i in range(len(p.prop_samples))]
-        return ProposalSampler(nets, p.prop_samples, padding=p.prop_padding,
-                               anneal_steps=p.prop_anneal_steps, step=step)
+        return ProposalSampler(nets, p.prop_samples, n_samples=cfg.render.n_samples,
+                               padding=p.prop_padding, anneal_steps=p.prop_anneal_steps,
+                               step=step)
+
+    def losses(self, cfg: Config, rendered, target: tf.Tensor) -> Dict[str, tf.Tensor]:
+        """The hash field's terms, then the proposal networks' interlevel loss weighted by
+        --interlevel (it trains them alone: the field's weights are held constant)."""
+        out = super().losses(cfg, rendered, target)
+        if cfg.proposal.interlevel > 0 and rendered.terms:
+            out["interlevel"] = cfg.proposal.interlevel * tf.reduce_mean(
+                rendered.terms["interlevel"])
+        return out
 
     def hooks(self, trainer) -> List[hooks.Hook]:
         return self.field_hooks(trainer)  # no grid to refresh

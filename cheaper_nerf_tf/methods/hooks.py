@@ -30,7 +30,8 @@ class StepStats(NamedTuple):
     coarse stage's samples composited (0: the mask dropped them all); pool_factor: the
     coarse stage's; psnr, live_fraction: {stage: value}, live_fraction being the share of
     the stage's MLP points with sigma > 0; occupied_fraction: the grid's, set by its
-    refresh hook (None without a grid).
+    refresh hook (None without a grid); losses: the method's loss terms by name
+    (Method.losses), whose sum is loss.
     """
 
     loss: Any
@@ -42,6 +43,7 @@ class StepStats(NamedTuple):
     psnr: Dict[str, Any]
     live_fraction: Dict[str, Any]
     occupied_fraction: Any = None
+    losses: Optional[Dict[str, Any]] = None
 
     def to_floats(self) -> "StepStats":
         return StepStats(*[_map(v, float) for v in self])
@@ -64,10 +66,13 @@ class StepStats(NamedTuple):
 
     def scalars(self) -> Dict[str, float]:
         """The numbers by their TensorBoard names (train/<name>): psnr_<stage> and
-        live_fraction_<stage> per stage; None values left out."""
+        live_fraction_<stage> per stage, loss_<term> per loss term; None values left
+        out."""
         out = {}
         for name, v in self._asdict().items():
-            items = {f"{name}_{s}": x for s, x in v.items()} if isinstance(v, dict) else {name: v}
+            prefix = "loss" if name == "losses" else name
+            items = ({f"{prefix}_{s}": x for s, x in v.items()} if isinstance(v, dict)
+                     else {name: v})
             out.update({k: x for k, x in items.items() if x is not None})
         return out
 
@@ -107,15 +112,16 @@ class Hook:
 
 
 class GridRefresh(Hook):
-    """The grid methods: the estimator's update (a grid refresh when due) after a step."""
+    """The grid methods: the grid sampler's update (a refresh from density_fn, sigma [N]
+    at points [N, 3], when due) after a step."""
 
     in_step = True
 
-    def __init__(self, estimator):
-        self.estimator = estimator
+    def __init__(self, estimator, density_fn: Callable):
+        self.estimator, self.density_fn = estimator, density_fn
 
     def after_step(self, info: StepInfo) -> None:
-        self.estimator.update(info.step)
+        self.estimator.update(info.step, self.density_fn)
         info.stats = info.stats._replace(occupied_fraction=self.estimator.occupied_fraction)
 
 

@@ -1,98 +1,34 @@
-"""nerfacc's estimator interface over the occupancy grid: which samples of a ray batch
-reach the field (sampling), and when the grid learns from the field (update).
+"""The occupancy grid as samplers (nerfacc's OccGridEstimator): which samples of a ray
+batch reach the field, and when the grid learns from the field's density.
 
-    est = OccupancyEstimator(grid, density_fn, warmup=..., every=..., fraction=..., seed=...)
-    est.sampling(field, points, z_vals, deltas, viewdirs, ...) -> Pruned
-    est.march(origins, directions, near, far, step, ...)      (samples along the grid)
-    est.update(step) -> bool                                   (a refresh when due)
+    OccupancyEstimator     the grid and its refresh schedule (update, catch_up)
+    GridSampler            prunes another sampler's pooled samples to the occupied cells
+                           (--n_samples per ray: cheaper_occ): samples.Pruned
+    MarchingSampler        samples every step along the rays, kept in occupied cells and
+                           pooled without crossing empty gaps (marching.py): samples.Packed
+    grid_sampler(grid, cfg, aabb)   the one a RenderConfig asks for
 
-Pruning runs the field only on kept samples (tf.boolean_mask before the MLP), in pieces
-along the rays when early stopping is on (query_in_segments, which the grid-following
-path of pipeline.py shares); pruned samples get sigma = 0, which the masked compositing
-drops exactly. The grid itself (its cells, bits and refresh) is occupancy.py's.
+Neither runs the field: the pass evaluates the kept points (samples.py), in pieces
+along the rays when early stopping is on; pruned samples get sigma = 0, which the
+masked compositing drops exactly. The grid itself (its cells, bits and refresh) is
+occupancy.py's.
 """
 
 from __future__ import annotations
 
-import math
-from typing import Callable, Dict, NamedTuple, Optional
+from typing import Callable, Dict, Optional, Tuple
 
 import tensorflow as tf
 
-from cheaper_nerf_tf.fields.base import Field
-from cheaper_nerf_tf.rendering import compositing, marching
+from cheaper_nerf_tf.rendering import marching
 from cheaper_nerf_tf.rendering.occupancy import DensityFn, OccupancyGrid
-
-
-def query_in_segments(field: Field, points: tf.Tensor, views: tf.Tensor, ray_ids: tf.Tensor,
-                       deltas: tf.Tensor, segment: tf.Tensor, num_rays, *, segments: int,
-                       early_stop: float, noise_std: float,
-                       noise_seed: Optional[tf.Tensor]):
-    """The field at flat points, piece by piece along the rays, with early stopping.
-
-    Args:
-      points: [N, 3] points to evaluate; views: [N, 3]; ray_ids: [N] their rays (in
-        [0, num_rays)); deltas: [N] their intervals; segment: [N] int32 in [0, segments):
-        the piece of its ray a point belongs to.
-      early_stop: transmittance below which a ray's points in later pieces are not
-        evaluated (0: off); the transmittance is accumulated without gradient (it only
-        selects points).
-    Returns:
-      rgb [N, 3], sigma [N] (zeros where not evaluated), count [] (field evaluations).
-    """
-    seeds = ([None] * segments if noise_seed is None else
-             tf.unstack(tf.random.experimental.stateless_split(noise_seed, segments)))
-    if segments == 1:
-        # one piece holds every point in order: no selection, and no scatter back (the
-        # pair cost 1.2 ms of a 27-ms lego_100 cheaper_hash step for an identity)
-        noise = ({} if noise_std <= 0 or seeds[0] is None else
-                 {"noise_std": noise_std, "noise_seed": seeds[0]})
-        rgb, sigma = field.query(points, views, **noise)
-        return tf.cast(rgb, tf.float32), tf.cast(sigma, tf.float32), tf.shape(points)[0]
-    tau_max = -math.log(early_stop) if early_stop > 0 else None
-    tau = tf.zeros([num_rays])
-    idxs, rgbs, sigmas = [], [], []
-    for g in range(segments):
-        sel = segment == g
-        if tau_max is not None and g > 0:
-            sel &= tf.gather(tau < tau_max, ray_ids)
-        idx = tf.where(sel)[:, 0]
-        noise = ({} if noise_std <= 0 or seeds[g] is None else
-                 {"noise_std": noise_std, "noise_seed": seeds[g]})
-        rgb_k, sig_k = field.query(tf.gather(points, idx), tf.gather(views, idx), **noise)
-        idxs.append(idx)
-        rgbs.append(tf.cast(rgb_k, tf.float32))
-        sigmas.append(tf.cast(sig_k, tf.float32))
-        if tau_max is not None:
-            tau += tf.stop_gradient(tf.math.unsorted_segment_sum(
-                compositing.optical_depth(sigmas[-1], tf.gather(deltas, idx)),
-                tf.gather(ray_ids, idx), num_rays))
-    where = tf.concat(idxs, 0)[:, None]
-    n = tf.shape(ray_ids, out_type=tf.int64)
-    sigma = tf.scatter_nd(where, tf.concat(sigmas, 0), n)
-    rgb = tf.scatter_nd(where, tf.concat(rgbs, 0), tf.concat([n, [3]], 0))
-    return rgb, sigma, tf.shape(where)[0]
-
-
-class Pruned(NamedTuple):
-    """The field's outputs at a stage's pooled samples after pruning.
-
-    rgb [R, P, 3] and sigma [R, P] (zeros where pruned or merged away); z_vals and deltas
-    [R, P] (a merged group's mean z in all its columns, its summed delta in its first);
-    evaluated [] the field evaluations; merge [] int32 the columns merged per group (1:
-    plain pruning).
-    """
-
-    rgb: tf.Tensor
-    sigma: tf.Tensor
-    z_vals: tf.Tensor
-    deltas: tf.Tensor
-    evaluated: tf.Tensor
-    merge: tf.Tensor
+from cheaper_nerf_tf.rendering.outputs import StageOutput
+from cheaper_nerf_tf.rendering.samplers import Sampler, from_config
+from cheaper_nerf_tf.rendering.samples import Intervals, Packed, Pruned, RayBatch
 
 
 def kept_samples(grid: OccupancyGrid, points: tf.Tensor, deltas: tf.Tensor,
-          segments: int, early_stop: float):
+                 segments: int, early_stop: float):
     """The pooled samples the grid keeps, and where a ray's pieces begin.
 
     Returns idx [K, 2] int64 (ray, column) in row-major order, edges [pieces - 1] int64
@@ -104,33 +40,25 @@ def kept_samples(grid: OccupancyGrid, points: tf.Tensor, deltas: tf.Tensor,
     return idx, edges, pieces
 
 
-def prune(field: Field, grid: OccupancyGrid, points: tf.Tensor,
-           z_vals: tf.Tensor, deltas: tf.Tensor, viewdirs: tf.Tensor, *,
-           early_stop: float, segments: int, noise_std: float,
-           noise_seed: Optional[tf.Tensor]) -> Pruned:
-    """Run the field only where the grid is occupied (and the ray is not yet opaque).
+def prune(grid: OccupancyGrid, base: Intervals, points: tf.Tensor, z_vals: tf.Tensor,
+          deltas: tf.Tensor, *, early_stop: float, segments: int) -> Pruned:
+    """The pooled samples in occupied cells (and, with early stopping, the pieces of
+    their rays: equal column ranges).
 
     Args:
-      points: [R, P, 3] pooled sample points; z_vals, deltas: [R, P]; viewdirs: [R, 3].
-      early_stop, segments: as query_in_segments, the pieces being equal column ranges.
+      base: the Intervals before pooling; points: [R, P, 3] the pooled points; z_vals,
+        deltas: [R, P] pooled.
     """
-    r, p = tf.shape(points)[0], points.shape[1]
     idx, edges, pieces = kept_samples(grid, points, deltas, segments, early_stop)
     segment = tf.cast(tf.searchsorted(edges, idx[:, 1], side="right"), tf.int32)
-    rgb_k, sig_k, evaluated = query_in_segments(
-        field, tf.gather_nd(points, idx), tf.gather(viewdirs, idx[:, 0]), idx[:, 0],
-        tf.gather_nd(deltas, idx), segment, r, segments=pieces, early_stop=early_stop,
-        noise_std=noise_std, noise_seed=noise_seed)
-    shape = tf.stack([tf.cast(r, tf.int64), p])
-    return Pruned(tf.scatter_nd(idx, rgb_k, tf.concat([shape, [3]], 0)),
-                  tf.scatter_nd(idx, sig_k, shape), z_vals, deltas, evaluated,
+    return Pruned(base, z_vals, deltas, idx, tf.gather_nd(points, idx),
+                  tf.gather_nd(deltas, idx), segment, pieces, early_stop,
                   tf.constant(1, tf.int32))
 
 
-def prune_merged(field: Field, grid: OccupancyGrid, points: tf.Tensor,
-                  z_vals: tf.Tensor, deltas: tf.Tensor, viewdirs: tf.Tensor, *,
-                  early_stop: float, segments: int, noise_std: float,
-                  noise_seed: Optional[tf.Tensor], points_per_ray: int) -> Pruned:
+def prune_merged(grid: OccupancyGrid, base: Intervals, points: tf.Tensor, z_vals: tf.Tensor,
+                 deltas: tf.Tensor, *, early_stop: float, segments: int,
+                 points_per_ray: int) -> Pruned:
     """prune with the warm-up's point bound (points_per_ray > 0).
 
     Before the grid's first refresh nothing is pruned yet: if the K kept points exceed
@@ -160,9 +88,6 @@ def prune_merged(field: Field, grid: OccupancyGrid, points: tf.Tensor,
     g_z = tf.math.unsorted_segment_sum(tf.gather_nd(z_vals, idx), slot, n) / count
     g_deltas = tf.math.unsorted_segment_sum(tf.gather_nd(deltas, idx), slot, n)
     segment = tf.cast(tf.searchsorted(edges, where[:, 1], side="right"), tf.int32)
-    rgb_k, sig_k, evaluated = query_in_segments(
-        field, g_points, tf.gather(viewdirs, where[:, 0]), where[:, 0], g_deltas, segment, r,
-        segments=pieces, early_stop=early_stop, noise_std=noise_std, noise_seed=noise_seed)
     heads = tf.scatter_nd(where, tf.ones_like(g_z, tf.bool), shape)  # a group's first column
     # every column of a kept group takes its mean z, so z stays sorted along the ray
     g_shape = tf.stack([tf.cast(r, tf.int64), groups])
@@ -171,66 +96,50 @@ def prune_merged(field: Field, grid: OccupancyGrid, points: tf.Tensor,
                          col_group, axis=1)
     z_out = tf.where(in_group, tf.gather(tf.scatter_nd(by_group, g_z, g_shape), col_group,
                                          axis=1), z_vals)
-    return Pruned(tf.scatter_nd(where, rgb_k, tf.concat([shape, [3]], 0)),
-                  tf.scatter_nd(where, sig_k, shape), z_out,
-                  tf.where(heads, tf.scatter_nd(where, g_deltas, shape), deltas),
-                  evaluated, tf.cast(m, tf.int32))
+    d_out = tf.where(heads, tf.scatter_nd(where, g_deltas, shape), deltas)
+    return Pruned(base, z_out, d_out, where, g_points, g_deltas, segment, pieces, early_stop,
+                  tf.cast(m, tf.int32))
 
 
-class OccupancyEstimator:
-    """The occupancy grid as an estimator: its sampling and its update.
+class OccupancyEstimator(Sampler):
+    """The occupancy grid and its refresh schedule; GridSampler and MarchingSampler
+    sample with it.
 
-    Sampling: which pooled samples of a ray batch reach the field (`sampling`, n_samples
-    per ray pruned; `march`, samples along the grid). Update: a refresh follows every
-    step s >= warmup with (s - warmup) % every == 0; the first visits every cell, later
-    ones a random `fraction` (and as many occupied cells). Refreshes are deterministic in
-    (seed, step), so a resumed run refreshes as an uninterrupted one.
+    A refresh follows every step s >= warmup with (s - warmup) % every == 0; the first
+    visits every cell, later ones a random `fraction` (and as many occupied cells).
+    Refreshes are deterministic in (seed, step), so a resumed run refreshes as an
+    uninterrupted one.
 
     Args:
       grid: the run's OccupancyGrid.
-      density_fn: sigma [N] at points [N, 3] (the largest over the run's fields); None
-        for an estimator that only samples (rendering, tests).
       warmup, every, fraction: --occ_warmup, --occ_update_every, --occ_update_fraction.
       seed: the run's seed.
+      early_stop, segments: a ray whose transmittance fell below early_stop is not
+        evaluated in its later pieces (segments pieces a ray; 0: off).
+      points_per_ray: a bound on the field's points a ray (0: none).
     """
 
-    def __init__(self, grid: OccupancyGrid, density_fn: Optional[DensityFn] = None, *,
-                 warmup: int = 0, every: int = 1, fraction: float = 1.0, seed: int = 0):
-        self.grid, self.density_fn = grid, density_fn
+    def __init__(self, grid: OccupancyGrid, *, warmup: int = 0, every: int = 1,
+                 fraction: float = 1.0, seed: int = 0, early_stop: float = 0.0,
+                 segments: int = 1, points_per_ray: int = 0):
+        self.grid = grid
         self.warmup, self.every, self.fraction, self.seed = warmup, every, fraction, seed
-        self._fns: Dict[bool, Callable] = {}
+        self.early_stop, self.segments = float(early_stop), int(segments)
+        self.points_per_ray = int(points_per_ray)
+        self._fns: Dict[Tuple[bool, DensityFn], Callable] = {}
         self._occupied: Optional[float] = None
         self.queried_points = 0  # density queries spent on refreshes in this process
 
-    # --- sampling --------------------------------------------------------------------
-    def sampling(self, field: Field, points: tf.Tensor, z_vals: tf.Tensor,
-                 deltas: tf.Tensor, viewdirs: tf.Tensor, *, early_stop: float,
-                 segments: int, noise_std: float, noise_seed: Optional[tf.Tensor],
-                 points_per_ray: int = 0) -> Pruned:
-        """The field at the pooled samples [R, P] the grid keeps: prune, or with a point
-        bound (points_per_ray > 0) prune_merged."""
-        opts = dict(early_stop=early_stop, segments=segments, noise_std=noise_std,
-                    noise_seed=noise_seed)
-        if points_per_ray > 0:
-            return prune_merged(field, self.grid, points, z_vals, deltas, viewdirs,
-                                points_per_ray=points_per_ray, **opts)
-        return prune(field, self.grid, points, z_vals, deltas, viewdirs, **opts)
-
-    def march(self, origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor,
-              far: tf.Tensor, step: float, max_per_ray: int, pool_factor: int, budget,
-              seed: Optional[tf.Tensor] = None, kernel: str = "auto"):
-        """Samples along the grid, pooled without crossing empty gaps:
-        marching.march_pooled over this grid."""
-        return marching.march_pooled(origins, directions, near, far, self.grid, step,
-                                     max_per_ray, pool_factor, budget, seed=seed,
-                                     kernel=kernel)
+    def checkpoint_objects(self) -> Dict[str, object]:
+        return {"grid": self.grid}
 
     # --- update ----------------------------------------------------------------------
-    def update(self, step: int) -> bool:
-        """Refresh the grid after step `step` when it is due; whether it was."""
+    def update(self, step: int, density_fn: DensityFn) -> bool:
+        """Refresh the grid from density_fn (sigma [N] at points [N, 3]) after step
+        `step` when it is due; whether it was."""
         if not self.due(step):
             return False
-        self.refresh(step)
+        self.refresh(step, density_fn)
         return True
 
     def due(self, step: int) -> bool:
@@ -244,25 +153,26 @@ class OccupancyEstimator:
         n = (step - self.warmup) // self.every + 1
         return n - 1 if self.warmup == 0 else n  # step 0 is never trained
 
-    def refresh(self, step: int) -> Dict[str, float]:
+    def refresh(self, step: int, density_fn: DensityFn) -> Dict[str, float]:
         """One refresh after step `step`; returns its statistics (queried_points: the
         density queries it spent, occupied_fraction)."""
         full = int(self.grid.refreshes.numpy()) == 0
-        if full not in self._fns:
+        key = (full, density_fn)
+        if key not in self._fns:
             fraction = 1.0 if full else self.fraction
-            self._fns[full] = tf.function(
-                lambda seed: self.grid.refresh(self.density_fn, seed, fraction=fraction),
+            self._fns[key] = tf.function(
+                lambda seed: self.grid.refresh(density_fn, seed, fraction=fraction),
                 autograph=False)
         seed = tf.constant([self.seed, 1_000_003 + step], tf.int64)
-        out = {k: float(v) for k, v in self._fns[full](seed).items()}
+        out = {k: float(v) for k, v in self._fns[key](seed).items()}
         self.queried_points += int(out["queried_points"])
         self._occupied = out["occupied_fraction"]
         return out
 
-    def catch_up(self, step: int) -> None:
+    def catch_up(self, step: int, density_fn: DensityFn) -> None:
         """Make the refresh a run stopped between step `step` and its refresh missed."""
         if int(self.grid.refreshes.numpy()) < self.due_count(step):
-            self.refresh(step)
+            self.refresh(step, density_fn)
 
     @property
     def occupied_fraction(self) -> float:
@@ -272,6 +182,89 @@ class OccupancyEstimator:
             self._occupied = float(self.grid.occupied_fraction())
         return self._occupied
 
-    def forget(self) -> None:
+    def restored(self) -> None:
         """After a restore: the grid's bits came from the checkpoint."""
         self._occupied = None
+
+
+class GridSampler(OccupancyEstimator):
+    """Another sampler's samples (stratified, or coarse-to-fine), pooled, of which the
+    field sees only those in occupied cells (and with early stopping only those of rays
+    not yet opaque): samples.Pruned. In training, before the grid's first refresh,
+    points_per_ray > 0 bounds the points by merging (prune_merged).
+
+    Args: inner: the sampler whose samples are pruned; the rest as OccupancyEstimator.
+    """
+
+    def __init__(self, grid: OccupancyGrid, inner: Sampler, **kwargs):
+        super().__init__(grid, **kwargs)
+        self.inner = inner
+        self.passes = inner.passes
+
+    def sample(self, rays: RayBatch, *, pool: int, jitter: Optional[tf.Tensor] = None,
+               training: bool = False) -> Pruned:
+        return self.prune(self.inner.sample(rays, pool=pool, jitter=jitter, training=training),
+                          rays, training)
+
+    def resample(self, rays: RayBatch, samples: Pruned, out: StageOutput, *, pool: int,
+                 seed: Optional[tf.Tensor] = None, training: bool = False) -> Pruned:
+        return self.prune(self.inner.resample(rays, samples.base, out, pool=pool, seed=seed,
+                                              training=training), rays, training)
+
+    def prune(self, base: Intervals, rays: RayBatch, training: bool) -> Pruned:
+        """base pooled (p = o + d mean(z) is the mean of the k points: the pooled points,
+        directly), then pruned to the grid."""
+        z, deltas = base.pooled()
+        points = rays.origins[:, None, :] + rays.directions[:, None, :] * z[..., None]
+        opts = dict(early_stop=self.early_stop, segments=self.segments)
+        if training and self.points_per_ray > 0:
+            return prune_merged(self.grid, base, points, z, deltas,
+                                points_per_ray=self.points_per_ray, **opts)
+        return prune(self.grid, base, points, z, deltas, **opts)
+
+
+class MarchingSampler(OccupancyEstimator):
+    """Samples every `step` world units along each ray, kept where the grid is occupied
+    and pooled by the field's factor without crossing empty gaps (marching.py), packed:
+    samples.Packed. points_per_ray > 0 bounds the pooled points by pooling more, as
+    while the young grid is still mostly occupied: when the K kept samples would give
+    more than R * points_per_ray points, every ray is pooled by a larger factor k m,
+    the smallest with K / (k m) <= R * points_per_ray (runs that end a group early add
+    a few more points).
+
+    Args: step: world units between samples; max_per_ray: candidates a ray at most;
+      kernel: the marcher's and compositing's ("auto", "native", "tf"); the rest as
+      OccupancyEstimator.
+    """
+
+    def __init__(self, grid: OccupancyGrid, *, step: float, max_per_ray: int,
+                 kernel: str = "auto", **kwargs):
+        super().__init__(grid, **kwargs)
+        self.step, self.max_per_ray, self.kernel = float(step), int(max_per_ray), kernel
+
+    def sample(self, rays: RayBatch, *, pool: int, jitter: Optional[tf.Tensor] = None,
+               training: bool = False) -> Packed:
+        r = rays.num_rays
+        budget = tf.maximum(r * self.points_per_ray, 1) if self.points_per_ray > 0 else 0
+        pts, kept, factor = marching.march_pooled(
+            rays.origins, rays.directions, rays.near, rays.far, self.grid, self.step,
+            self.max_per_ray, pool, budget, seed=jitter, kernel=self.kernel)
+        deltas = (pts.t_ends - pts.t_starts) * tf.gather(tf.norm(rays.directions, axis=-1),
+                                                         pts.ray_ids)
+        pieces = max(1, self.segments if self.early_stop > 0 else 1)
+        return Packed(pts, kept, factor, deltas, marching.segments_of(pts.order, pieces),
+                      pieces, self.early_stop)
+
+
+def grid_sampler(grid: OccupancyGrid, cfg, aabb, *, seed: int = 0) -> OccupancyEstimator:
+    """The grid's sampler a RenderConfig asks for: marching (--render_step != 0 and a
+    box), else --n_samples per ray (coarse-to-fine with --n_importance), pruned."""
+    schedule = dict(warmup=cfg.occ_warmup, every=cfg.occ_update_every,
+                    fraction=cfg.occ_update_fraction, seed=seed, early_stop=cfg.early_stop)
+    if cfg.marches(aabb):
+        step = marching.step_for(cfg, aabb)
+        return MarchingSampler(grid, step=step, max_per_ray=marching.max_per_ray(aabb, step),
+                               kernel=cfg.kernels, segments=cfg.segments(True),
+                               points_per_ray=cfg.budget_per_ray(True), **schedule)
+    return GridSampler(grid, from_config(cfg), segments=cfg.segments(False),
+                       points_per_ray=cfg.budget_per_ray(False), **schedule)

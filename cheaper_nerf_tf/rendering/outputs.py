@@ -27,8 +27,6 @@ class StageOutput(NamedTuple):
       pass samples from; None for the grid's packed samples (no fine pass follows).
     distortion [R]: each ray's distortion loss (rendering/regularizers.py), where the
       pass was asked for it (--distortion > 0, the final pass in training); else None.
-    interlevel [R]: each ray's interlevel loss (rendering/proposal.py), in training with
-      the proposal estimator; else None.
     """
 
     rgb: tf.Tensor
@@ -43,14 +41,16 @@ class StageOutput(NamedTuple):
     weights: Optional[tf.Tensor] = None
     z_vals: Optional[tf.Tensor] = None
     distortion: Optional[tf.Tensor] = None
-    interlevel: Optional[tf.Tensor] = None
 
 
 class RayOutputs(NamedTuple):
-    """A ray batch's passes: coarse, and fine where the run has a fine pass."""
+    """A ray batch's passes: coarse, and fine where the run has a fine pass; terms: the
+    sampler's per-ray loss terms [R] by name, in training (the proposal rounds'
+    interlevel loss), else empty."""
 
     coarse: StageOutput
     fine: Optional[StageOutput] = None
+    terms: Optional[Dict[str, tf.Tensor]] = None
 
     @property
     def final(self) -> StageOutput:
@@ -59,7 +59,8 @@ class RayOutputs(NamedTuple):
 
     def stages(self) -> Dict[str, StageOutput]:
         """{stage name: output} of the passes that ran, coarse first."""
-        return {name: out for name, out in self._asdict().items() if out is not None}
+        return {name: out for name, out in (("coarse", self.coarse), ("fine", self.fine))
+                if out is not None}
 
     def total(self, field: str) -> tf.Tensor:
         """A count summed over the passes, as int64 (e.g. total('mlp_points'))."""

@@ -20,17 +20,21 @@ schedule, slope 10), and each resampling spreads a `padding` share of its sample
 evenly over the ray, so no stretch of a ray goes unsampled for good.
 
 All of it is dense [R, n] tensors (every ray has the same counts), pure functions but
-for ProposalSampler, which holds the networks and their rounds.
+for ProposalSampler, which holds the networks and their rounds and is the run's sampler
+(samplers.py): its samples are Intervals with their edges, its loss term the
+interlevel loss.
 """
 
 from __future__ import annotations
 
-from typing import List, NamedTuple, Optional, Sequence, Tuple
+from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 import tensorflow as tf
 
 from cheaper_nerf_tf.rendering import compositing, sampling
+from cheaper_nerf_tf.rendering.samplers import Sampler
+from cheaper_nerf_tf.rendering.samples import Intervals, RayBatch
 
 ANNEAL_SLOPE = 10.0  # nerfacto's
 EPS = float(np.finfo(np.float32).eps)
@@ -139,31 +143,48 @@ class Proposals(NamedTuple):
     rounds: Tuple[Tuple[tf.Tensor, tf.Tensor], ...]
 
 
-class ProposalSampler:
-    """A run's proposal networks and their rounds.
+class ProposalSampler(Sampler):
+    """A run's proposal networks and their rounds, as a sampler (samplers.py): the
+    field's n_samples intervals a ray, with the interlevel loss as its own loss term.
 
     Args:
       nets: one density network (fields/proposal_field.py) per round.
       samples: each round's samples per ray (len(nets) of them).
+      n_samples: the field's intervals a ray (the last round's output).
       padding: resample_edges's share of even samples.
       anneal_steps: the annealing's length (0: none); step: the run's step variable,
         which the training rounds read it from.
     """
 
-    def __init__(self, nets: Sequence, samples: Sequence[int], *, padding: float,
-                 anneal_steps: int, step: Optional[tf.Variable] = None):
+    def __init__(self, nets: Sequence, samples: Sequence[int], *, n_samples: int,
+                 padding: float, anneal_steps: int, step: Optional[tf.Variable] = None):
         if len(nets) != len(samples):
             raise ValueError(f"{len(nets)} proposal networks for {len(samples)} rounds")
         self.nets, self.samples = list(nets), [int(n) for n in samples]
+        self.n_samples = int(n_samples)
         self.padding, self.anneal_steps, self.step = float(padding), int(anneal_steps), step
 
-    @property
-    def trainable_variables(self) -> List[tf.Variable]:
-        return [v for net in self.nets for v in net.trainable_variables]
+    def networks(self) -> List[Tuple[str, object]]:
+        return [(f"proposal_{i}", net) for i, net in enumerate(self.nets)]
 
-    def sample(self, origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor,
-               far: tf.Tensor, n: int, *, training: bool = False,
-               seed: Optional[tf.Tensor] = None) -> Proposals:
+    def sample(self, rays: RayBatch, *, pool: int, jitter: Optional[tf.Tensor] = None,
+               training: bool = False) -> Intervals:
+        """The field's n_samples intervals (their midpoints, pooled by `pool` in the
+        pass: k intervals a point, their deltas summed), with the rounds' histograms."""
+        props = self.propose(rays.origins, rays.directions, rays.near, rays.far,
+                             self.n_samples, training=training, seed=jitter)
+        mids, _, deltas = intervals(rays.origins, rays.directions, props.edges)
+        return Intervals(mids, deltas, pool, edges=props.edges, rounds=props.rounds)
+
+    def loss_terms(self, samples: Intervals, out) -> Dict[str, tf.Tensor]:
+        """Each ray's interlevel loss [R]: the pooled intervals' weights against every
+        round's histogram."""
+        return {"interlevel": interlevel_loss(samples.edges[:, ::samples.pool], out.weights,
+                                              samples.rounds)}
+
+    def propose(self, origins: tf.Tensor, directions: tf.Tensor, near: tf.Tensor,
+                far: tf.Tensor, n: int, *, training: bool = False,
+                seed: Optional[tf.Tensor] = None) -> Proposals:
         """The field's n intervals for rays [R] in [near, far] [R]: every round's
         network at its intervals' midpoints, each histogram resampled into the next.
         training: the histograms annealed by the run's step; seed: every round jittered

@@ -5,8 +5,9 @@
 
 A Run builds from a resolved config (setup.py: the method's defaults, the auto
 choices, the scene and its box): its method (cheaper_nerf_tf/methods) builds the
-fields, the occupancy grid and the optimizer; the Run adds the step counter and
-restores them from <run_dir>/checkpoints; it renders whole images and scores splits.
+fields, the sampler (an occupancy grid, proposal networks, or neither) and the
+optimizer; the Run adds the step counter and restores them from <run_dir>/checkpoints;
+it renders whole images and scores splits.
 The Trainer (trainer.py) is a Run that also owns an optimizer, the run folder's lock
 and the training loop.
 """
@@ -25,7 +26,6 @@ from cheaper_nerf_tf.data import Scene
 from cheaper_nerf_tf.errors import CheckpointError, UserError
 from cheaper_nerf_tf.evaluation import scoring
 from cheaper_nerf_tf.rendering import images
-from cheaper_nerf_tf.rendering.estimators import OccupancyEstimator
 from cheaper_nerf_tf.training import checkpoints, devices, precision, rundir, train_step
 from cheaper_nerf_tf.training.setup import RunSetup, resolve
 
@@ -40,21 +40,19 @@ def default_run_dir(cfg: Config) -> str:
 
 
 class FieldWeights(tf.Module):
-    """Every variable of a run's fields (and proposal networks), keyed '<stage>:<variable
-    path>' (stages coarse, fine, proposal_<round>): the checkpoint entry they are saved
-    and restored through."""
+    """Every variable of a run's fields and of its sampler's networks, keyed
+    '<stage>:<variable path>' (stages coarse, fine, and the sampler's names, such as
+    proposal_<round>): the checkpoint entry they are saved and restored through."""
 
     def __init__(self, run: "Run"):
         super().__init__(name=checkpoints.WEIGHTS)
-        nets = [("coarse", run.coarse), ("fine", run.fine)]
-        if run.proposal is not None:
-            nets += [(f"proposal_{i}", net) for i, net in enumerate(run.proposal.nets)]
+        nets = [("coarse", run.coarse), ("fine", run.fine)] + run.sampler.networks()
         self.variables_by_path = {f"{stage}:{v.path}": v for stage, net in nets
                                   if net is not None for v in net.weights}
 
 
 class Run:
-    """The scene, fields, grid and step of one run folder, and their checkpoints."""
+    """The scene, fields, sampler and step of one run folder, and their checkpoints."""
 
     def __init__(self, config: Union[Config, RunSetup], scene: Optional[Scene] = None,
                  log: Logger = print):
@@ -69,7 +67,6 @@ class Run:
         self.is_chief = devices.is_chief(self.strategy)
         self.background = tf.constant(self.scene.background, tf.float32)
         self.near, self.far = float(self.scene.near), float(self.scene.far)
-        r = self.cfg.render
         # one seed fixes the weight initialisation too (ray batches and samples are
         # stateless functions of the seed and the step)
         keras.utils.set_random_seed(self.cfg.train.seed)
@@ -79,12 +76,8 @@ class Run:
             self.fine = (self.method.build_field(self.cfg, "fine", policy, self.aabb)
                          if self.cfg.render.n_importance > 0 else None)
             self.step = tf.Variable(0, dtype=tf.int64, trainable=False, name="step")
-            self.grid = self.method.build_grid(self.cfg, self.scene, self.aabb)
-            self.proposal = self.method.build_proposal(self.cfg, self.aabb, self.step)
-        # the grid's sampling and, in training, its refresh schedule
-        self.estimator = None if self.grid is None else OccupancyEstimator(
-            self.grid, self.grid_density, warmup=r.occ_warmup, every=r.occ_update_every,
-            fraction=r.occ_update_fraction, seed=self.cfg.train.seed)
+            self.sampler = self.method.build_sampler(self.cfg, self.scene, self.aabb,
+                                                     self.step)
         self.checkpoints = self._checkpoint_store()
         self.policy = precision.PolicySwitch(self.fields, s.warm_policy,
                                              self.cfg.train.precision)
@@ -104,8 +97,7 @@ class Run:
         objects = {"step": self.step, "coarse": self.coarse}
         if self.fine is not None:
             objects["fine"] = self.fine
-        if self.grid is not None:
-            objects["grid"] = self.grid
+        objects.update(self.sampler.checkpoint_objects())  # the grid, where there is one
         return objects
 
     def _legacy_checkpoint(self) -> tf.train.Checkpoint:
@@ -130,20 +122,25 @@ class Run:
         return [f for f in (self.coarse, self.fine) if f is not None]
 
     @property
+    def grid(self):
+        """The sampler's occupancy grid, or None (the benchmark and tools read it)."""
+        return getattr(self.sampler, "grid", None)
+
+    @property
     def step_value(self) -> int:
         """The global step as a Python int (also for a MirroredVariable)."""
         return int(self.step.numpy())
 
     @property
     def trainable_variables(self):
-        """The fields' and then the proposal networks' (the train step's order)."""
+        """The fields' and then the sampler's (the train step's order)."""
         return [v for f in self.fields for v in f.trainable_variables] + \
             self.context.trainable_variables
 
     @property
     def context(self) -> train_step.RenderContext:
         return train_step.RenderContext(self.near, self.far, self.background, self.aabb,
-                                        self.estimator, self.proposal)
+                                        self.sampler)
 
     def restore(self) -> int:
         """Restore the newest readable checkpoint if there is one; returns the step."""
@@ -233,7 +230,8 @@ class Run:
 
     def grid_density(self, points: tf.Tensor) -> tf.Tensor:
         """sigma [N] at points [N, 3]: the largest over the fields (each stage is pruned
-        by the same grid, so a cell is kept where any field sees matter)."""
+        by the same grid, so a cell is kept where any field sees matter); what the
+        sampler's update refreshes from."""
         sigmas = [f.density(points) for f in self.fields]
         return sigmas[0] if len(sigmas) == 1 else tf.reduce_max(tf.stack(sigmas), 0)
 

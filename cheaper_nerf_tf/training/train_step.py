@@ -2,20 +2,21 @@
 
 tf.function is applied here only, so every other module runs eagerly in tests. Both
 take what they use explicitly: the config, the fields, a RenderContext (the scene's
-bounds and background, its box, the occupancy grid or the proposal networks), and for
-training the optimizer, the step counter and the distribution strategy.
+bounds and background, its box, the run's sampler), and for training the method (whose
+loss terms the step sums), the optimizer, the step counter and the distribution
+strategy.
 
 Both are traced without AutoGraph (autograph=False), as is the grid's refresh
 (estimators.py): the code they call is plain Python over tensors, whose one
 data-dependent branch is an explicit tf.cond, and AutoGraph's first conversion of every
-function a cheaper_hash step calls took 6.9 s of its 7.2-s first step (one core of the
-Zen 5; 0.4 s without). A Python `if` on a tensor there now fails when it is traced.
+function a cheaper_hash step calls took nearly all of its first step (docs/roofline.md).
+A Python `if` on a tensor there fails when it is traced.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Optional
+from typing import Callable, Dict, Optional
 
 import numpy as np
 import tensorflow as tf
@@ -24,9 +25,8 @@ from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.evaluation import metrics
 from cheaper_nerf_tf.methods.hooks import StepStats
 from cheaper_nerf_tf.rendering import pipeline
-from cheaper_nerf_tf.rendering.estimators import OccupancyEstimator
 from cheaper_nerf_tf.rendering.outputs import ChunkOutput, RayOutputs
-from cheaper_nerf_tf.rendering.proposal import ProposalSampler
+from cheaper_nerf_tf.rendering.samplers import Sampler
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,35 +34,34 @@ class RenderContext:
     """What rendering a run's rays needs besides the fields and the RenderConfig.
 
     near, far: the scene's ray bounds; background: [3] float32; aabb: [2, 3] the scene box
-    (None when the scene has none); estimator: the occupancy grid's (the grid methods)
-    or None; proposal: the proposal estimator's sampler (cheaper_prop) or None.
+    (None when the scene has none); sampler: the run's (rendering/samplers.py; None: the
+    config's stratified or coarse-to-fine one).
     """
 
     near: float
     far: float
     background: tf.Tensor
     aabb: Optional[np.ndarray] = None
-    estimator: Optional[OccupancyEstimator] = None
-    proposal: Optional[ProposalSampler] = None
+    sampler: Optional[Sampler] = None
 
     @property
     def trainable_variables(self) -> list:
-        """What the context itself trains (the proposal networks), beside the fields."""
-        return [] if self.proposal is None else self.proposal.trainable_variables
+        """What the sampler trains (the proposal networks), beside the fields."""
+        return [] if self.sampler is None else self.sampler.trainable_variables
 
     def render(self, coarse, fine, rays, cfg: Config, **kwargs) -> RayOutputs:
         """pipeline.render_rays of a ray batch with this context."""
         return pipeline.render_rays(coarse, fine, rays, self.near, self.far, self.background,
-                                    cfg.render, estimator=self.estimator, aabb=self.aabb,
-                                    proposal_sampler=self.proposal, **kwargs)
+                                    cfg.render, sampler=self.sampler, aabb=self.aabb, **kwargs)
 
 
-def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
+def make_train_step(cfg: Config, method, coarse, fine, optimizer, step: tf.Variable,
                     ctx: RenderContext,
                     strategy: Optional[tf.distribute.Strategy] = None) -> Callable:
     """The compiled train step: one optimizer update on one global ray batch.
 
-    Each replica renders its share of the batch and computes gradients of its loss
+    The loss is the sum of the method's loss terms (Method.losses), in their order. Each
+    replica renders its share of the batch and computes gradients of its loss
     divided by the number of replicas; the gradients are summed across replicas in
     cross-replica context (so the update is that of the global mean loss) and applied
     once, unless the loss or any gradient is non-finite: then the step is skipped
@@ -84,17 +83,11 @@ def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
                          step * replicas + replica + 1])
         with tf.GradientTape() as tape:
             rendered = ctx.render(coarse, fine, batch, cfg, seed=seed,
-                                  noise_std=cfg.model.raw_noise_std,
-                                  distortion=cfg.train.distortion > 0)
+                                  **method.train_render_options(cfg))
             out = rendered.stages()
             target = batch["rgb"]
-            losses = {s: tf.reduce_mean(tf.square(o.rgb - target)) for s, o in out.items()}
-            loss = tf.add_n(list(losses.values()))
-            if cfg.train.distortion > 0:  # mip-NeRF 360's, on the final pass
-                loss += cfg.train.distortion * tf.reduce_mean(
-                    tf.cast(rendered.final.distortion, tf.float32))
-            if rendered.final.interlevel is not None and cfg.proposal.interlevel > 0:
-                loss += cfg.proposal.interlevel * tf.reduce_mean(rendered.final.interlevel)
+            terms = method.losses(cfg, rendered, target)
+            loss = sum_terms(terms)
             scaled = loss / replicas
             if float16:
                 scaled = optimizer.scale_loss(scaled)
@@ -107,7 +100,9 @@ def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
             composited_fraction=composited / tf.maximum(points, 1.0),
             coarse_composited=f32(out["coarse"].composited),
             pool_factor=f32(out["coarse"].pool),
-            psnr={s: metrics.mse_to_psnr(v) for s, v in losses.items()},
+            psnr={s: metrics.mse_to_psnr(tf.reduce_mean(tf.square(o.rgb - target)))
+                  for s, o in out.items()},
+            losses=terms,
             live_fraction={s: f32(o.live_points) / tf.maximum(f32(o.mlp_points), 1.0)
                            for s, o in out.items()})
         return stats, grads
@@ -135,6 +130,16 @@ def make_train_step(cfg: Config, coarse, fine, optimizer, step: tf.Variable,
         return stats._replace(finite=tf.cast(finite, tf.float32))
 
     return tf.function(step_fn, reduce_retracing=True, autograph=False)
+
+
+def sum_terms(terms: Dict[str, tf.Tensor]) -> tf.Tensor:
+    """The loss: the terms added in their order (one after another, so that the sum's
+    rounding follows the order the method gives them)."""
+    values = list(terms.values())
+    total = values[0]
+    for v in values[1:]:
+        total = total + v
+    return total
 
 
 def make_chunk_renderer(cfg: Config, coarse, fine, ctx: RenderContext) -> Callable:

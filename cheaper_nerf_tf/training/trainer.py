@@ -67,8 +67,8 @@ class Trainer(Run):
     # --- state ---------------------------------------------------------------------------
     def restore(self) -> int:
         step = super().restore()
-        if step and self.estimator is not None:
-            self.estimator.forget()
+        if step:
+            self.sampler.restored()
         self.elapsed = self._recorded_elapsed(step)
         return step
 
@@ -132,13 +132,14 @@ class Trainer(Run):
             self.log(f"--fresh: moved the old checkpoints to {moved}; training from step 0")
 
     def make_train_step(self) -> Callable:
-        return train_step.make_train_step(self.cfg, self.coarse, self.fine, self.optimizer,
-                                          self.step, self.context, self.strategy)
+        return train_step.make_train_step(self.cfg, self.method, self.coarse, self.fine,
+                                          self.optimizer, self.step, self.context,
+                                          self.strategy)
 
     @property
     def grid_points(self) -> int:
-        """Density evaluations spent on grid refreshes in this process."""
-        return 0 if self.estimator is None else self.estimator.queried_points
+        """Density evaluations spent on the sampler's refreshes in this process."""
+        return self.sampler.queried_points
 
     # --- training ------------------------------------------------------------------------
     def train(self, until: Optional[int] = None,
@@ -191,10 +192,9 @@ class Trainer(Run):
                      "--max_seconds trains on)")
             return {"steps_run": 0, "seconds": 0.0, "train_seconds": 0.0}
         t_grid = time.perf_counter()
-        if self.estimator is not None:
-            # a run stopped between its step and that step's refresh: the refresh counts as
-            # training time
-            self.estimator.catch_up(start)
+        # a run stopped between its step and that step's refresh: the refresh counts as
+        # training time
+        self.sampler.catch_up(start, self.grid_density)
         train_seconds = time.perf_counter() - t_grid
         spent_before = self.elapsed  # this call's budget counts from here (catch-up included)
         self.elapsed += train_seconds
