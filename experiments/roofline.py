@@ -218,7 +218,7 @@ def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
     apply = tf.function(lambda: opt.apply(grads, variables))
     params = int(sum(np.prod(var.shape) for var in variables))
     # the call returns when the update is done: reading a variable back to wait for it
-    # (as this did before 21 Dec 2026) copied the 3.7-MB table too
+    # would copy the 3.7-MB table too
     t_adam = median_time(lambda: (apply(), opt.iterations.numpy()), repeats)
     out["adam"] = {"seconds": t_adam, "params": params}
 

@@ -43,14 +43,29 @@ def packed_cases(draw):
 def composite_run(rgb, sigma, t, deltas, ids, rays, kernel, dtype=np.float32):
     """render_packed's outputs and the gradients of one fixed loss of all four inputs."""
     args = [tf.constant(np.asarray(x, dtype)) for x in (rgb, sigma, t, deltas)]
+    outs, grads = _run(*args, tf.constant(ids, tf.int32), rays, kernel)
+    return [o.numpy() for o in outs], [g.numpy() for g in grads]
+
+
+def _run(rgb, sigma, t, deltas, ids, rays, kernel):
     with tf.GradientTape() as tape:
-        tape.watch(args)
-        o = compositing.render_packed(*args, ids, rays, tf.zeros(3, dtype), kernel=kernel)
-        loss = (tf.reduce_sum(o["rgb"] * tf.constant([1.0, -2.0, 0.5], dtype))
+        tape.watch([rgb, sigma, t, deltas])
+        o = compositing.render_packed(rgb, sigma, t, deltas, ids, rays,
+                                      tf.zeros(3, rgb.dtype), kernel=kernel)
+        loss = (tf.reduce_sum(o["rgb"] * tf.constant([1.0, -2.0, 0.5], rgb.dtype))
                 + tf.reduce_sum(o["depth"]) + tf.reduce_sum(o["acc"] ** 2)
                 + tf.reduce_sum(o["weights"] * 0.3))
-    return ([o[k].numpy() for k in ("rgb", "depth", "acc", "weights")],
-            [g.numpy() for g in tape.gradient(loss, args)])
+    return ([o[k] for k in ("rgb", "depth", "acc", "weights")],
+            tape.gradient(loss, [rgb, sigma, t, deltas]))
+
+
+_F64 = tf.TensorSpec([None], tf.float64)
+# one ray of the float64 reference, traced once (eager, the per-ray loop was most of the
+# fuzz's time)
+_one_ray = tf.function(lambda rgb, sigma, t, deltas: _run(
+    rgb, sigma, t, deltas, tf.zeros_like(sigma, tf.int32), 1, "tf"),
+    input_signature=[tf.TensorSpec([None, 3], tf.float64), _F64, _F64, _F64],
+    autograph=False)
 
 
 def per_ray_float64(rgb, sigma, t, deltas, ids, rays):
@@ -63,8 +78,9 @@ def per_ray_float64(rgb, sigma, t, deltas, ids, rays):
         sel = np.flatnonzero(ids == r)
         if not len(sel):
             continue
-        o, g = composite_run(rgb[sel], sigma[sel], t[sel], deltas[sel],
-                             np.zeros(len(sel), np.int32), 1, "tf", np.float64)
+        o, g = _one_ray(*[tf.constant(np.asarray(x[sel], np.float64))
+                          for x in (rgb, sigma, t, deltas)])
+        o, g = [x.numpy() for x in o], [x.numpy() for x in g]
         outs[0][r], outs[1][r], outs[2][r] = o[0][0], o[1][0], o[2][0]
         outs[3][sel] = o[3]
         for full, part in zip(grads, g):

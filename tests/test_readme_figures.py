@@ -1,6 +1,6 @@
 """The README's figures against the results JSON they quote, rounded as printed, so that
-the two cannot drift apart: the headline table row by row, and each figure quoted inline
-(QUOTED: the README's words around it, the folder, where the JSON holds it)."""
+the two cannot drift apart: the headline table and the paper's-trade table row by row
+(each row's link names its folder), and the figures quoted in its prose."""
 import json
 import os
 import re
@@ -12,6 +12,11 @@ from conftest import ROOT
 RESULTS = os.path.join(ROOT, "experiments", "results")
 with open(os.path.join(ROOT, "README.md")) as _f:
     README = _f.read()
+RESULTS_SECTION = README[README.index("## Results\n"):README.index("## Quick start\n")]
+# the run of each headline folder that its row quotes (lego-budget-15m-hash's cheaper_hash
+# then sampled 64 points a ray; its hash_march is the marcher, today's cheaper_hash)
+HEADLINE_RUN = {"lego-budget-15m-hash": "hash_march", "lego200-budget-15m": "cheaper_hash",
+                "fern-budget-15m": "cheaper_hash"}
 
 
 def report(folder: str) -> dict:
@@ -23,94 +28,64 @@ def run(folder: str, method: str) -> dict:
     return next(r for r in report(folder)["runs"] if r["method"] == method)
 
 
-def final(folder, method, key):
-    return lambda: run(folder, method)["final_views"][key]
-
-
-def converged(folder, method, key):
-    return lambda: report(folder)["converge"]["runs"][method]["final"][key]
-
-
 def same(printed: str, value: float) -> bool:
     """value rounded to printed's decimals reads as printed."""
     decimals = len(printed.split(".")[1]) if "." in printed else 0
     return f"{value:.{decimals}f}" == printed
 
 
-# (regex on the README with one group per figure, [the figure's value in the JSON])
+def table(header: str):
+    """The rows of the README table whose header starts with `header`: (folder of the
+    row's link, its cells)."""
+    start = RESULTS_SECTION.index(header)
+    lines = RESULTS_SECTION[start:].split("\n\n")[0].splitlines()[2:]
+    out = []
+    for line in lines:
+        folder = re.search(r"\(experiments/results/([\w.-]+)/benchmark\.md\)", line)
+        assert folder, f"a row without its results folder: {line}"
+        out.append((folder.group(1), [c.strip() for c in line.strip("|").split("|")]))
+    return out
+
+
+def test_the_headline_table_is_its_results_json():
+    rows = table("| scene, pixels (views) |")
+    assert [f for f, _ in rows] == list(HEADLINE_RUN)
+    for folder, cells in rows:
+        r, vanilla = run(folder, HEADLINE_RUN[folder]), run(folder, "vanilla")
+        views = int(re.search(r"\((\d+)\)\]", cells[0]).group(1))
+        assert views == r["final_views"]["num_images"]
+        assert cells[2].startswith(f"{report(folder)['budget_seconds'] / 60:.0f} min")
+        want = [r["final_views"][k] for k in ("psnr", "ssim", "lpips_vgg")]
+        want.append(vanilla["final_views"]["psnr"])
+        for printed, value in zip(cells[3:7], want):
+            assert same(printed, value), f"{folder}: README {printed}, the JSON {value}"
+
+
+def test_the_papers_trade_table_is_its_converge_json():
+    rows = table("| scene | PSNR, pool 1 / 4 |")
+    assert len(rows) == 3
+    for folder, cells in rows:
+        c = report(folder)["converge"]
+        pool1, pool4 = (next(v for k, v in c["runs"].items() if k.endswith(name))
+                        for name in ("vanilla_occ", "cheaper_occ"))
+        printed = re.findall(r"[\d.]+", cells[1] + " " + cells[2] + " " + cells[3])
+        want = [pool1["final"]["psnr"], pool4["final"]["psnr"], c["paper"]["psnr_lost_db"],
+                100 * c["paper"]["time_saved_99"]]
+        assert len(printed) == 4
+        for p, value in zip(printed, want):
+            assert same(p, value), f"{folder}: README {p}, the JSON {value}"
+
+
+# (regex on the README's Results with one group per figure, [the figure's value])
 QUOTED = [
-    (r"cheaper_hash \*\*([\d.]+) dB\*\*, SSIM ([\d.]+), LPIPS ([\d.]+) \(the NeRF paper",
-     [final("fern-budget-15m", "cheaper_hash", k) for k in ("psnr", "ssim", "lpips_vgg")]),
-    (r"cheaper_occ ([\d.]+), cheaper ([\d.]+), vanilla\s+([\d.]+) \(\[fern-budget-15m\]",
-     [final("fern-budget-15m", m, "psnr") for m in ("cheaper_occ", "cheaper", "vanilla")]),
-    (r"cheaper_hash \*\*([\d.]+) dB\*\* \(SSIM ([\d.]+)\), cheaper_occ ([\d.]+), cheaper "
-     r"([\d.]+),\s+vanilla ([\d.]+) \(\[lego200-budget-15m\]",
-     [final("lego200-budget-15m", "cheaper_hash", "psnr"),
-      final("lego200-budget-15m", "cheaper_hash", "ssim")]
-     + [final("lego200-budget-15m", m, "psnr") for m in ("cheaper_occ", "cheaper", "vanilla")]),
-    (r"([\d.]+) dB after 5\s+minutes on 2 cores \(\[lego-hash-5m-native\]",
-     [final("lego-hash-5m-native", "cheaper_hash", "psnr")]),
-    (r"lego_100 ([\d.]+) -> ([\d.]+) s a step \(1.97-2.66x over the VM's spells\), fern "
-     r"([\d.]+) -> ([\d.]+) \(\[lego-hash-600-march\]",
-     [lambda f=f: run(f, "cheaper_hash")["seconds_per_step"]
-      for f in ("lego-hash-600-ad7eac2-2", "lego-hash-600-march", "fern-hash-300-ad7eac2-2",
-                "fern-hash-300-march")]),
-    (r"both passes ends at ([\d.]+) dB against\s+vanilla's ([\d.]+) and the control's ([\d.]+)",
-     [final("lego-hierarchical-budget-47m", m, "psnr")
-      for m in ("h_cheaper", "h_vanilla", "h_equal_cost")]),
-]
-for _scene, _folder in (("lego_100", "lego-converge"), ("embedded", "embedded-converge")):
-    QUOTED.append((
-        rf"\| \[{_scene}\]\(experiments/results/{_folder}/benchmark.md\) \| (\d+) \| (\d+) / "
-        r"(\d+) \| ([\d.]+) / ([\d.]+) \| ([\d.]+) / ([\d.]+) \| ([\d.]+) dB \| (\d+)% \|",
-        [lambda f=_folder: report(f)["budget_seconds"],
-         lambda f=_folder: report(f)["converge"]["runs"]["vanilla_occ"]["steps"],
-         lambda f=_folder: report(f)["converge"]["runs"]["cheaper_occ"]["steps"],
-         converged(_folder, "vanilla_occ", "psnr"), converged(_folder, "cheaper_occ", "psnr"),
-         converged(_folder, "vanilla_occ", "ssim"), converged(_folder, "cheaper_occ", "ssim"),
-         lambda f=_folder: report(f)["converge"]["paper"]["psnr_lost_db"],
-         lambda f=_folder: 100 * report(f)["converge"]["paper"]["time_saved_99"]]))
-_TWO = "lego-hierarchical-converge-3h"
-QUOTED += [
-    (r"\| \[lego_100, NeRF's two passes\]\(experiments/results/" + _TWO + r"/benchmark.md\) \| "
-     r"(\d+) \| (\d+) / (\d+) \| ([\d.]+) / ([\d.]+) \| ([\d.]+) / ([\d.]+) \| (-?[\d.]+) dB "
-     r"\| (\d+)% \|",
-     [lambda: report(_TWO)["config"]["eval_times"][-1],
-      lambda: report(_TWO)["converge"]["runs"]["h_vanilla_occ"]["steps"],
-      lambda: report(_TWO)["converge"]["runs"]["h_cheaper_occ"]["steps"],
-      converged(_TWO, "h_vanilla_occ", "psnr"), converged(_TWO, "h_cheaper_occ", "psnr"),
-      converged(_TWO, "h_vanilla_occ", "ssim"), converged(_TWO, "h_cheaper_occ", "ssim"),
-      lambda: report(_TWO)["converge"]["paper"]["psnr_lost_db"],
-      lambda: 100 * report(_TWO)["converge"]["paper"]["time_saved_99"]]),
-    (r"pooled on both passes ends\s+([\d.]+) dB below pool 1 \(([\d.]+) against ([\d.]+)\)\s+"
-     r"for (\d+)% less\s+time",
-     [lambda: report(_TWO)["converge"]["paper"]["psnr_lost_db"],
-      converged(_TWO, "h_cheaper_occ", "psnr"), converged(_TWO, "h_vanilla_occ", "psnr"),
-      lambda: 100 * report(_TWO)["converge"]["paper"]["time_saved_99"]]),
+    (r"short of NeRF by ([\d.]+) dB in 15 minutes",
+     [lambda: 26.17 - run("fern-budget-15m", "cheaper_hash")["final_views"]["psnr"]]),
 ]
 
 
 @pytest.mark.parametrize("pattern,values", QUOTED, ids=[q[0][:40] for q in QUOTED])
 def test_each_quoted_figure_is_its_results_folder_rounded(pattern, values):
-    m = re.search(pattern, README)
+    m = re.search(pattern, RESULTS_SECTION)
     assert m, f"the README no longer says {pattern!r}: update QUOTED with it"
     for printed, value in zip(m.groups(), values):
         assert same(printed, value()), f"README {printed}, the JSON {value()} ({pattern[:60]})"
-
-
-def test_the_headline_table_is_its_benchmark_json():
-    link = re.search(r"\[lego-budget-15m-hash\]\(experiments/results/(lego-budget-15m-hash)/",
-                     README)
-    assert link
-    runs = report(link.group(1))["runs"]
-    start = README.index("| method | steps in 900 s |")
-    rows = [line for line in README[start:].split("\n\n")[0].splitlines()[2:]]
-    assert len(rows) == len(runs)
-    for line, r in zip(rows, runs):
-        cells = [c.strip().strip("*") for c in line.strip("|").split("|")]
-        at_300 = next(s for s in r["scored"] if s["at_seconds"] == 300.0)
-        want = [r["steps"], r["seconds_per_step"], r["mlp_points_per_step"], at_300["psnr"],
-                r["final_views"]["psnr"], r["final_views"]["ssim"],
-                r["final_views"]["lpips_vgg"]]
-        for printed, value in zip(cells[1:8], want):
-            assert same(printed, value), f"{cells[0]}: README {printed}, the JSON {value}"

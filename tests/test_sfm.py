@@ -272,7 +272,7 @@ def test_runs_over_seeds_are_one_row_with_seed_0_and_the_spread():
 
 @pytest.mark.slow
 # alone: beside the 800x800 drums test under make test-heavy's -n 2 the all-core poses
-# moved by 1% of the spread, near the 1.5% this test allows them (18 Dec 2026)
+# moved by 1% of the spread, near the 1.5% this test allows them
 @pytest.mark.heavy
 @pytest.mark.alone
 def test_a_run_is_repeatable_on_one_thread_and_close_on_all_cores_and_the_seed_draws_it(

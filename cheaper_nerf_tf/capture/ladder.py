@@ -83,7 +83,7 @@ def options(rung: Rung, long_side: int = MAX_FEATURE_IMAGE_SIZE, seed: int = 0,
     moved over 1.56-2.75% of the spread in 30 runs). On more threads the poses still
     move a little: blurred fern's all-core run matched the one-thread run bit for bit
     here, and missed it by 0.24% of the spread on the CI machine and by 1% beside
-    another heavy job (18 Dec 2026), so only the one-thread run is bitwise (the cause
+    another heavy job, so only the one-thread run is bitwise (the cause
     inside pycolmap is not pinned down). The mapper's threads split its
     larger bundle adjustments, whose sums then vary: lego's 100 renders gave 5055 and
     5057 points in three runs on both cores, three identical runs on one, in the same

@@ -25,8 +25,8 @@ of the table (measured on the 2-core CPU: 160 against 6 ms a step for a 2^15 tab
 
 On a CPU the encoding runs in C++ instead (HashEncoding's kernel "native",
 cheaper_nerf_tf/native): a C++ op cannot run inside an XLA program, and beside it the
-MLPs ran faster as TensorFlow's own ops (oneDNN) than under XLA (one core of the Xeon,
-16384 points: 19.7 against 24.1 ms forward and backward) and now run as one fused C++
+MLPs ran faster as TensorFlow's own ops (oneDNN) than under XLA (16384 points: 18% less
+time forward and backward; docs/hash-field.md) and now run as one fused C++
 op each way (native.mlp; mlp_kernel), so that query is unpadded and the table's
 gradient is the encoding op's dense scatter-add.
 """

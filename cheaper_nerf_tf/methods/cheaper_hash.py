@@ -45,8 +45,7 @@ class CheaperHash(CheaperOcc):
     (it learns the coarse shape sooner, and its unpruned steps are 5x dearer than
     pruned ones), the grid-following marcher (--render_step=-1, better than 64 samples
     per ray) in one piece per ray (its points are cheap enough that each piece's call
-    costs more than early stopping saves: 0.047 against 0.049 s a step on lego_100, one
-    core of the Xeon, for 10% more points)."""
+    costs more than early stopping saves: 4% of a lego_100 step, for 10% more points)."""
 
     name = "cheaper_hash"
     defaults = {"pool_factor": 1, "occ_warmup": 64, "render_step": -1.0, "march_segments": 1,
@@ -82,9 +81,10 @@ class CheaperHash(CheaperOcc):
         return optimizers.loss_scaled(cfg, optimizers.kernels_only(opt, variables))
 
     def fixed_precision(self, cfg: Config) -> Optional[Tuple[str, str]]:
-        """float32: bfloat16 products (the fused MLP op, --precision=mixed_bfloat16) were
-        measured 2-8% faster a step on a Zen 5 but not at equal quality (embedded scene,
-        3 minutes: -0.41 dB; lego_100, 5 minutes: +0.12; docs/roofline.md)."""
+        """float32: bfloat16 products (the fused MLP op, --precision=mixed_bfloat16, where
+        the CPU has AVX512-BF16) were measured 2-8% faster a step but not at equal
+        quality (embedded scene, 3 minutes: -0.41 dB; lego_100, 5 minutes: +0.12;
+        docs/precision.md)."""
         return "float32", ("the hash field: bfloat16 (its fused MLP op) is not measured to "
                            "keep the quality at equal time")
 

@@ -65,9 +65,9 @@ class FusedAdam(keras.optimizers.Adam):
     """Keras's Adam with each variable's update one fused op: TensorFlow's
     ResourceApplyAdam, the same formula (lr_t = lr sqrt(1 - b2^t) / (1 - b1^t);
     m += (g - m)(1 - b1); v += (g^2 - v)(1 - b2); x -= lr_t m / (sqrt(v) + eps)) in one
-    pass over the variable instead of about ten ops of as many passes. For the hash
-    table's 0.9 M entries: 4.5 ms a step on one core of the Xeon, and the step's largest
-    elementwise cost after the field. Weight decay (applied before update_step) and the
+    pass over the variable instead of about ten ops of as many passes: for the hash
+    table's 0.9 M entries, less than half the time (docs/roofline.md), and the step's
+    largest elementwise cost after the field. Weight decay (applied before update_step) and the
     slots are Keras's own, so checkpoints do not change. Under a strategy with several
     replicas, and with amsgrad, it is Keras's Adam.
     """

@@ -8,9 +8,9 @@
 //   FieldHeadGrad(d_raw [N], d_color_in [N, G + 16]) -> d_out [N, 1 + G]
 //     = [d_raw, d_color_in[:, :G]]; the view directions get no gradient (they are data).
 //
-// In TensorFlow ops the same step was a split, 16 products stacked and transposed, a
-// concat and their gradients: 1.1 ms of a 19-ms lego_100 cheaper_hash step on a Zen 5
-// core, for 31 floats a point.
+// In TensorFlow ops the same step is a split, 16 products stacked and transposed, a
+// concat and their gradients: four times this op's time in a lego_100 cheaper_hash step
+// (docs/roofline.md), for 31 floats a point.
 
 #include <algorithm>
 #include <cstdint>

@@ -4,8 +4,8 @@
 //   1. CornersOf: every point's 8 corner rows and trilinear weights, as arrays over the
 //      block's points (structure of arrays), in one straight-line loop the compiler turns
 //      into vector code (AVX2 under the build's x86-64-v3, NEON on aarch64). An AVX-512
-//      build of the same loop measured no faster on the Zen 5, so nothing is chosen at
-//      run time here;
+//      build of the same loop measured no faster on an AVX-512 CPU, so nothing is chosen
+//      at run time here;
 //   2. Gather / Scatter: the rows read and summed into the features (forward), or the
 //      features' gradient added into the rows (backward), point by point.
 //
@@ -149,8 +149,8 @@ inline void CornersOf(const float* x, const float* y, const float* z, int n, con
 
 // Points ahead whose rows the forward prefetches: in training the table comes from L3
 // (Adam has just rewritten all of it), and a point's 8 rows are 8 cache misses the loop
-// would wait for. 16-32 measured best on the Zen 5 (a lego_100 step's points, the table
-// rewritten between calls: 1.2-1.3x over none); 4 was slower than none. The backward
+// would wait for. 16-32 measured best (a lego_100 step's points, the table rewritten
+// between calls: 1.2-1.3x over none; docs/roofline.md); 4 was slower than none. The backward
 // needs none: each level's gradient rows are zeroed just before they are added into.
 constexpr int kPrefetch = 16;
 

@@ -58,8 +58,8 @@ def cpu_bf16() -> Optional[str]:
 
 def describe() -> str:
     """A one-line description of the compute devices, for configs and benchmarks: on a
-    CPU its model, cores and bfloat16 unit, since the same figure differs by 5x between
-    the project's machines (an AMX Xeon and an AVX2-only EPYC)."""
+    CPU its model, cores and bfloat16 unit, since the same figure differs by several
+    times between the CPU kinds the project runs on (docs/roofline.md)."""
     gpus = tf.config.list_physical_devices("GPU")
     if gpus:
         names = []

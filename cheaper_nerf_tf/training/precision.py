@@ -1,13 +1,11 @@
 """--precision=auto: mixed_bfloat16 where the chip has bfloat16 units and the MLP's work
 per step is large enough for them to pay, float32 otherwise.
 
-Measured on a 2-core Xeon with AMX (TensorFlow 2.21 CPU), seconds per train step of the
-full 8x256 MLP, float32 against mixed_bfloat16: vanilla lego (65k MLP points per step)
-1.299 / 0.755; the grid-following sampler (14.2k) 0.485 / 0.405; cheaper_occ after its
-grid prunes (3.6k) 0.130 / 0.153; cheaper_occ on the embedded scene at 8x128 (1.7k)
-0.025 / 0.070. Below some thousands of points a step is a chain of small matmuls whose
-casts and launches bfloat16 does not speed up: the crossover lies between 3.6k and 14k,
-and MIN_POINTS sits in that gap. The embedding and compositing stay in float32 under
+Below some thousands of MLP points a step is a chain of small matmuls whose casts and
+launches bfloat16 does not speed up: on a CPU with AMX, vanilla lego's 65k points a step
+ran 1.7x faster in mixed_bfloat16 and cheaper_occ's 3.6k after its grid prunes 1.2x
+slower, so the crossover lies between 3.6k and 14k points and MIN_POINTS sits in that
+gap (docs/precision.md has the figures and the machine). The embedding and compositing stay in float32 under
 either policy (fields/nerf.py, rendering/compositing.py).
 """
 

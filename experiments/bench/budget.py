@@ -254,8 +254,8 @@ def empty_psnr(scene, positions) -> float:
 
 
 def composited_fraction(record: dict) -> float:
-    """A round's or a run's samples composited per MLP point (records written before
-    18 Dec 2026 name it kept_fraction)."""
+    """A round's or a run's samples composited per MLP point (older records name it
+    kept_fraction)."""
     return record.get("composited_fraction", record.get("kept_fraction", 1.0))
 
 
