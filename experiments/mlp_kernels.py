@@ -88,7 +88,7 @@ def main(argv):
                 fn().numpy()
                 out.append(time.perf_counter() - t0)
     gc.enable()
-    model = devices.cpu_info()[0]
+    model = devices.cpu_kind()
     cmd = commands.command("experiments.mlp_kernels", sys.argv[1:])
     rows = {name: {"kernel": runs[name][0],
                    "forward_ms": [1e3 * min(times[name][0]), 1e3 * float(np.median(times[name][0]))],

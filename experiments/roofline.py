@@ -306,7 +306,7 @@ def markdown(results: List[Dict], c: Dict[str, float], cmd: str, model: str) -> 
 def main(argv):
     from cheaper_nerf_tf.training import devices
 
-    model = devices.cpu_info()[0]
+    model = devices.cpu_kind()
     print(f"CPU: {model}", flush=True)
     c = ceilings(FLAGS.repeats)
     print(json.dumps(c), flush=True)

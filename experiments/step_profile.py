@@ -63,7 +63,7 @@ def profile(root: str) -> dict:
 def main(argv):
     from cheaper_nerf_tf.training import devices
 
-    model = devices.cpu_info()[0]
+    model = devices.cpu_kind()
     with tempfile.TemporaryDirectory(prefix="step-profile-") as root:
         result = profile(root)
     cmd = commands.command("experiments.step_profile", sys.argv[1:])

@@ -117,12 +117,29 @@ def test_the_cpu_model_is_the_one_lscpu_shows():
     assert devices.cpu_info()[0] == model
 
 
-@pytest.mark.parametrize("flags, unit", [(["avx2", "fma"], "no bfloat16 unit"),
-                                         (["avx512_bf16", "amx_bf16"], "AMX-BF16")])
-def test_the_device_line_names_the_cpu_and_its_bfloat16_unit(monkeypatch, flags, unit):
+@pytest.mark.parametrize("flags, isa, unit", [
+    (["sse2", "avx2", "fma"], "AVX2+FMA", "no bfloat16 unit"),
+    (["avx2", "fma", "avx512f", "avx512_bf16"], "AVX-512", "AVX512-BF16"),
+    (["avx512f", "avx512_bf16", "amx_bf16"], "AVX-512", "AMX-BF16")])
+def test_the_device_line_names_the_cpu_its_isa_and_its_bfloat16_unit(monkeypatch, flags, isa,
+                                                                     unit):
+    """The model name alone does not tell an AVX2-only EPYC from an AVX-512 one: the line
+    carries the family and model numbers and the widest vector ISA too."""
     monkeypatch.setattr(devices, "cpu_info", lambda: ("AMD EPYC 7B13", flags))
+    monkeypatch.setattr(devices, "cpu_family", lambda: "family 25 model 1")
     monkeypatch.setattr(devices.tf.config, "list_physical_devices", lambda kind=None: [])
-    assert devices.describe() == f"CPU (AMD EPYC 7B13, {os.cpu_count()} cores, {unit})"
+    assert devices.describe() == (f"CPU (AMD EPYC 7B13, family 25 model 1, {isa}, "
+                                  f"{os.cpu_count()} cores, {unit})")
+    assert devices.cpu_kind() == f"AMD EPYC 7B13, family 25 model 1, {isa}, {unit}"
+
+
+def test_this_cpus_family_is_read_as_lscpu_shows_it():
+    out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+    fields = {ln.split(":", 1)[0].strip(): ln.split(":", 1)[1].strip()
+              for ln in out.splitlines() if ":" in ln}
+    if "CPU family" not in fields or "Model" not in fields:
+        pytest.skip("lscpu shows no family here")
+    assert devices.cpu_family() == f"family {fields['CPU family']} model {fields['Model']}"
 
 
 def test_auto_is_resolved_logged_and_written_to_config_json(tiny_embedded, tmp_path,

@@ -1,7 +1,7 @@
 """Older runs' recorded settings as those runs used them.
 
 A run's config.json holds what it resolved, in the layout of the version that wrote it.
-fold_record gives such a record today's layout and the meaning it had, so an old run
+fold_record gives such a record the present layout and the meaning it had, so an old run
 resumes, evaluates and renders as it trained:
   - before the methods owned their defaults, cheaper_hash kept its own copies of three
     render settings, and vanilla's pool factor was implied;
@@ -51,7 +51,7 @@ def one_learning_rate(train: Dict, method: str) -> Dict:
 
 
 def fold_record(record: Dict) -> Dict:
-    """A recorded config dict (sections data, model, render, train, ...) in today's
+    """A recorded config dict (sections data, model, render, train, ...) in the present
     layout; other keys pass through. Idempotent."""
     out = dict(record)
     render = one_method_settings(dict(out.get("render") or {}))

@@ -48,6 +48,47 @@ def cpu_info() -> Tuple[str, List[str]]:
     return model or platform.processor() or platform.machine(), flags
 
 
+def cpu_family() -> str:
+    """'family F model M' as /proc/cpuinfo gives them ('' where it does not): two chips
+    of different generations sold under one model name differ there."""
+    family = model = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key == "cpu family" and not family:
+                    family = value.strip()
+                elif key == "model" and not model:
+                    model = value.strip()
+                if family and model:
+                    break
+    except OSError:
+        pass
+    return f"family {family} model {model}" if family and model else ""
+
+
+def cpu_isa(flags: Optional[List[str]] = None) -> str:
+    """The widest vector instruction set the CPU reports: 'AVX-512', 'AVX2+FMA', 'AVX2',
+    'SSE' (x86) or 'NEON'/'ASIMD' (ARM); '' where there are no flags to read."""
+    flags = set(cpu_info()[1] if flags is None else flags)
+    if "avx512f" in flags:
+        return "AVX-512"
+    if "avx2" in flags:
+        return "AVX2+FMA" if "fma" in flags else "AVX2"
+    if "asimd" in flags or "neon" in flags:
+        return "NEON"
+    return "SSE" if "sse2" in flags else ""
+
+
+def cpu_kind() -> str:
+    """The CPU as a figure must name it: '<model name>, family F model M, <vector ISA>,
+    <bfloat16 unit or 'no bfloat16 unit'>'."""
+    model, flags = cpu_info()
+    parts = [model, cpu_family(), cpu_isa(flags), cpu_bf16() or "no bfloat16 unit"]
+    return ", ".join(p for p in parts if p)
+
+
 def cpu_bf16() -> Optional[str]:
     """'AMX-BF16' or 'AVX512-BF16' when the CPU has it, else None."""
     flags = cpu_info()[1]
@@ -67,9 +108,10 @@ def describe() -> str:
             details = tf.config.experimental.get_device_details(g)
             names.append(details.get("device_name", g.name))
         return f"{len(gpus)} GPU: {', '.join(names)}"
-    model, _ = cpu_info()
+    model, flags = cpu_info()
     unit = cpu_bf16() or "no bfloat16 unit"
-    return f"CPU ({model}, {os.cpu_count()} cores, {unit})"
+    known = ", ".join(p for p in (cpu_family(), cpu_isa(flags)) if p)
+    return f"CPU ({model}, {known + ', ' if known else ''}{os.cpu_count()} cores, {unit})"
 
 
 def make_strategy(name: str) -> tf.distribute.Strategy:

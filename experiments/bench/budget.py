@@ -154,7 +154,7 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
             # the stop is derived from the curve: a rule that has since become stricter
             # lets the run go on
             log(f"[{m}] was stopped as converged by an older rule; its curve is not flat "
-                "by today's, so it trains on")
+                "by the present one, so it trains on")
             run["stop"] = None
     for i, t_end in enumerate(times):
         order = trained[i % len(trained):] + trained[:i % len(trained)]
@@ -260,7 +260,7 @@ def composited_fraction(record: dict) -> float:
 
 
 def summarize(run: Dict, trainer) -> Dict:
-    """A run's entry in benchmark.json (today's schema plus converged and stop)."""
+    """A run's entry in benchmark.json (the present schema plus converged and stop)."""
     rounds = [r for r in run["rounds"] if r["steps"] > 0]
     steps = max(sum(r["steps"] for r in rounds), 1)
     # the first round holds the tracing of the step: the median is over the later ones;
