@@ -23,7 +23,7 @@ import os
 import sys
 import tempfile
 import time
-from typing import Callable, Dict, List
+from typing import Any, Callable, Dict, List, NamedTuple
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
@@ -104,23 +104,49 @@ def trained(kernel: str, root: str):
 
 def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
     """Seconds of each part of one step (alone, on the step's own inputs) and its work."""
+    inputs = step_inputs(trainer, repeats)
+    out: Dict[str, Dict[str, float]] = {"march": inputs.march}
+    feats = time_encoding(trainer.coarse, inputs, repeats, out)
+    time_mlps(trainer.coarse, feats, inputs, repeats, out)
+    time_composite(trainer, inputs, repeats, out)
+    time_update(trainer, inputs, repeats, out)
+    return out
+
+
+class StepInputs(NamedTuple):
+    """One training batch and the samples its step evaluates: batch (the ray batch),
+    r (rays), d [R, 3], samples (the pooled marching.Packed), pts [K, 3] and views
+    [K, 3] (the field's inputs), march (the marcher's row: seconds and work)."""
+
+    batch: dict
+    r: Any
+    d: Any
+    samples: Any
+    pts: Any
+    views: Any
+    march: Dict[str, float]
+
+
+def step_inputs(trainer, repeats: int) -> StepInputs:
+    """The next training batch of the run, marched over its grid as the step marches it
+    (timed: the march row, the median of repeats calls)."""
     import tensorflow as tf
 
     from cheaper_nerf_tf.data import batching
-    from cheaper_nerf_tf.rendering import compositing, marching, rays
+    from cheaper_nerf_tf.rendering import marching, rays
 
-    cfg, field, grid = trainer.cfg, trainer.coarse, trainer.grid
-    ctx = trainer.context
+    cfg, grid, ctx = trainer.cfg, trainer.grid, trainer.context
     batch = next(iter(batching.train_dataset(trainer._batcher_for, trainer.strategy,
                                              cfg.train.batch_size, trainer.step_value,
                                              trainer.step_value + 1)))
     o, d, v = batch["origins"], batch["directions"], batch["viewdirs"]
     r = tf.shape(o)[0]
     near, far = rays.clip_to_box(o, d, tf.fill([r], ctx.near), tf.fill([r], ctx.far),
-                                      ctx.aabb)
+                                 ctx.aabb)
     step = marching.step_for(cfg.render, ctx.aabb)
     per_ray = marching.max_per_ray(ctx.aabb, step)
     seed = tf.constant([0, 7], tf.int64)
+
     def fields_of(packed):
         return {f.name: getattr(packed, f.name) for f in dataclasses.fields(packed)}
 
@@ -134,16 +160,20 @@ def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
     budget = cfg.train.batch_size * cfg.render.budget_per_ray(True)
     factor = max(1, -(-kept // budget)) if budget else 1
     samples = marching.pool(samples, factor)
-    pts, views = samples.points, tf.gather(v, samples.ray_ids)
-    k = int(samples.size)
     candidates = int(tf.reduce_sum(tf.minimum(tf.cast(tf.math.ceil(
         tf.maximum(far - near, 0) / (step / tf.norm(d, axis=-1))), tf.int32), per_ray)))
-    out: Dict[str, Dict[str, float]] = {}
-    out["march"] = {"seconds": median_time(lambda: march()["points"].numpy(), repeats),
-                    "candidates": candidates, "samples": kept, "pool": factor}
+    row = {"seconds": median_time(lambda: march()["points"].numpy(), repeats),
+           "candidates": candidates, "samples": kept, "pool": factor}
+    return StepInputs(batch, r, d, samples, samples.points, tf.gather(v, samples.ray_ids),
+                      row)
 
-    enc = field.encoding
-    u = tf.clip_by_value(field._unit(pts), 0.0, 1.0)
+
+def time_encoding(field, inputs: StepInputs, repeats: int, out: Dict) -> Any:
+    """The encoding's rows (forward, backward) as the step runs it; its features."""
+    import tensorflow as tf
+
+    enc, k = field.encoding, int(inputs.samples.size)
+    u = tf.clip_by_value(field._unit(inputs.pts), 0.0, 1.0)
     g_feat = tf.random.stateless_normal([k, enc.output_dim], [1, 2])
     if enc.kernel == "native":
         fwd = tf.function(lambda: enc.lookup(u))
@@ -158,8 +188,15 @@ def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
             return tf.convert_to_tensor(tape.gradient(total, enc.table))
     out["encoding_fwd"] = {"seconds": median_time(lambda: fwd().numpy(), repeats), "points": k}
     out["encoding_bwd"] = {"seconds": median_time(lambda: bwd().numpy(), repeats), "points": k}
+    return fwd()
 
-    feats = fwd()
+
+def time_mlps(field, feats, inputs: StepInputs, repeats: int, out: Dict) -> None:
+    """The MLPs' rows: forward, forward with every gradient, and with the C++ encoding
+    the other ways to run them (the Keras layers, bfloat16 products) in this process."""
+    import tensorflow as tf
+
+    k, views = int(inputs.samples.size), inputs.views
     d_rgb, d_raw = tf.ones([k, 3]), tf.ones([k])
     mlp_variables = [w for layer in field.density_net + field.color_net
                      for w in layer.trainable_variables]
@@ -181,23 +218,32 @@ def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
                       "kernel": field.mlp_kernel}
     out["mlp_fwd_bwd"] = {"seconds": median_time(lambda: vjp().numpy(), repeats),
                           "points": k}
-    if enc.kernel == "native":  # the other ways to run them, in this process
-        for name, policy, layers_only in [("mlp_fwd_bwd_layers", "float32", True),
-                                          ("mlp_fwd_bwd_bf16", "mixed_bfloat16", False),
-                                          ("mlp_fwd_bwd_layers_bf16", "mixed_bfloat16", True)]:
-            before = field.dtype_policy.name
-            field.set_mlp_policy(policy)
-            field.layers_only = layers_only
-            kind = field.mlp_kernel
-            other = tf.function(mlp_vjp)  # traced under this policy and kernel
-            out[name] = {"seconds": median_time(lambda o=other: o().numpy(), repeats),
-                         "points": k, "kernel": kind}
-            field.set_mlp_policy(before)
-            field.layers_only = False
+    if field.encoding.kernel != "native":
+        return
+    for name, policy, layers_only in [("mlp_fwd_bwd_layers", "float32", True),
+                                      ("mlp_fwd_bwd_bf16", "mixed_bfloat16", False),
+                                      ("mlp_fwd_bwd_layers_bf16", "mixed_bfloat16", True)]:
+        before = field.dtype_policy.name
+        field.set_mlp_policy(policy)
+        field.layers_only = layers_only
+        kind = field.mlp_kernel
+        other = tf.function(mlp_vjp)  # traced under this policy and kernel
+        out[name] = {"seconds": median_time(lambda o=other: o().numpy(), repeats),
+                     "points": k, "kernel": kind}
+        field.set_mlp_policy(before)
+        field.layers_only = False
 
+
+def time_composite(trainer, inputs: StepInputs, repeats: int, out: Dict) -> None:
+    """Packed compositing forward and backward on the step's samples."""
+    import tensorflow as tf
+
+    from cheaper_nerf_tf.rendering import compositing
+
+    samples, k = inputs.samples, int(inputs.samples.size)
     rgb = tf.random.stateless_uniform([k, 3], [3, 4])
     sigma = tf.random.stateless_uniform([k], [5, 6]) * 50
-    deltas = (samples.t_ends - samples.t_starts) * tf.gather(tf.norm(d, axis=-1),
+    deltas = (samples.t_ends - samples.t_starts) * tf.gather(tf.norm(inputs.d, axis=-1),
                                                              samples.ray_ids)
 
     @tf.function
@@ -205,12 +251,19 @@ def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
         with tf.GradientTape() as tape:
             tape.watch([rgb, sigma])
             res = compositing.render_packed(rgb, sigma, samples.t_points, deltas,
-                                            samples.ray_ids, r, ctx.background,
-                                            kernel=cfg.render.kernels)
+                                            samples.ray_ids, inputs.r,
+                                            trainer.context.background,
+                                            kernel=trainer.cfg.render.kernels)
             total = tf.reduce_sum(res["rgb"])
         return tape.gradient(total, [rgb, sigma])
     out["composite_fwd_bwd"] = {"seconds": median_time(lambda: composite()[0].numpy(),
                                                        repeats), "samples": k}
+
+
+def time_update(trainer, inputs: StepInputs, repeats: int, out: Dict) -> None:
+    """Adam's update of every variable, the grid refresh's share of a step, and the
+    compiled step itself."""
+    import tensorflow as tf
 
     opt, variables = trainer.optimizer, trainer.trainable_variables
     grads = [tf.random.stateless_normal(var.shape, [7, i]) * 1e-6
@@ -221,17 +274,14 @@ def parts(trainer, repeats: int) -> Dict[str, Dict[str, float]]:
     # would copy the 3.7-MB table too
     t_adam = median_time(lambda: (apply(), opt.iterations.numpy()), repeats)
     out["adam"] = {"seconds": t_adam, "params": params}
-
     sched = trainer.sampler
     t_grid = median_time(lambda: sched.refresh(trainer.step_value, trainer.grid_density),
                          max(repeats // 3, 3))
-    out["grid_refresh_per_step"] = {"seconds": t_grid / cfg.render.occ_update_every,
-                                    "points": sched.fraction * 2 * grid.num_cells}
-
+    out["grid_refresh_per_step"] = {"seconds": t_grid / trainer.cfg.render.occ_update_every,
+                                    "points": sched.fraction * 2 * trainer.grid.num_cells}
     step_fn = trainer._train_step
-    out["train_step"] = {"seconds": median_time(lambda: step_fn(batch).loss.numpy(),
+    out["train_step"] = {"seconds": median_time(lambda: step_fn(inputs.batch).loss.numpy(),
                                                 repeats)}
-    return out
 
 
 # --- the table -------------------------------------------------------------------------------

@@ -72,7 +72,16 @@ def broken_field_head_inputs_are_refused() -> None:
     for name, out, viewdirs in cases:
         refused("field_head", name, lambda o=out, v=viewdirs: native.field_head(o, v))
     grad = native._ops().field_head_grad
-    for name, d_raw, d_color in [("d_raw", tf.zeros([5, 1]), tf.zeros([5, 31])),
-                                 ("d_color_in", tf.zeros([5]), tf.zeros([4, 31])),
-                                 ("d_color_in", tf.zeros([5]), tf.zeros([5, 15]))]:
-        refused("field_head's gradient", name, lambda r=d_raw, c=d_color: grad(r, c))
+    out = tf.zeros([5, 16])  # G = 15: d_raw [5], d_color_in [5, 31]
+    for name, o, d_raw, d_color in [("d_raw", out, tf.zeros([5, 1]), tf.zeros([5, 31])),
+                                    ("d_raw", out, tf.zeros([4]), tf.zeros([5, 31])),
+                                    ("d_color_in", out, tf.zeros([5]), tf.zeros([4, 31])),
+                                    ("d_color_in", out, tf.zeros([5]), tf.zeros([5, 15])),
+                                    # a width the forward did not give: d_out would not
+                                    # fit out
+                                    ("d_color_in", out, tf.zeros([5]), tf.zeros([5, 32])),
+                                    ("out", tf.zeros([5]), tf.zeros([5]), tf.zeros([5, 31])),
+                                    ("out", tf.zeros([5, 0]), tf.zeros([5]),
+                                     tf.zeros([5, 16]))]:
+        refused("field_head's gradient", name,
+                lambda o=o, r=d_raw, c=d_color: grad(o, r, c))

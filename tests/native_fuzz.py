@@ -10,9 +10,11 @@ arbitrary layouts the op accepts. Each case is printed before it runs, so that t
 line of a crashed run names it. Exit 0: every case held. $FUZZ_EXAMPLES: cases per
 hypothesis search (default 100).
 
-    OP: encode | encode_grad | march | composite | mlp | field_head | threads (writes one fixed case's outputs of every
-    op to the .npz given after it, with the intra-op thread count after that, for the
-    one-thread against all-thread comparison)
+    OP: encode | encode_grad | march | composite | mlp | field_head | edges (every op's
+    counts near int32's limit, int64 inputs and upstream gradients' shapes:
+    tests/fuzz_edges.py) | threads (writes one fixed case's outputs of every op to the
+    .npz given after it, with the intra-op thread count after that, for the one-thread
+    against all-thread comparison)
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from fuzz_compositing import (  # noqa: E402
     composite_run,
     fuzz_composite,
 )
+from fuzz_edges import edges_are_refused  # noqa: E402
 from fuzz_field_head import broken_field_head_inputs_are_refused, fuzz_field_head  # noqa: E402
 from fuzz_mlp import broken_mlp_inputs_are_refused, fuzz_mlp, mlp_run  # noqa: E402
 from hypothesis import HealthCheck, given, settings  # noqa: E402
@@ -363,6 +366,8 @@ def main(argv) -> int:
     elif op == "field_head":
         broken_field_head_inputs_are_refused()
         fuzz_field_head()
+    elif op == "edges":  # every op: counts near int32's limit, int64 inputs, upstream shapes
+        edges_are_refused()
     else:
         raise SystemExit(f"unknown op {op!r}")
     print("all cases held", flush=True)

@@ -22,7 +22,9 @@ from conftest import FERN, ROOT, SHARED_DATA, shared_scene
 
 LEGO_200 = os.path.join(SHARED_DATA, "nerf_synthetic", "lego_200")
 ALL = os.environ.get("CHEAPER_NERF_FULLSIZE") == "1"
-METHODS = ["vanilla", "cheaper", "cheaper_occ", "cheaper_hash"] if ALL else ["vanilla"]
+# make train SCENE=drums's own method (its flagfile names none: the Makefile's
+# cheaper_hash); vanilla's 8x256 network at 800x800 took 19 minutes of the AVX2 EPYC here
+METHODS = ["vanilla", "cheaper", "cheaper_occ", "cheaper_hash"] if ALL else ["cheaper_hash"]
 PEAK_LIMIT_GB = 3.0
 
 

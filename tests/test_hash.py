@@ -209,8 +209,11 @@ def test_the_density_gradient_is_truncated_and_finite_for_huge_logits():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kernels", ["tf", pytest.param("native", marks=pytest.mark.skipif(
-    not native.available(), reason="the C++ ops are unavailable"))])
+# the TF path's run is over 20 s on one core of the slowest CPU kind met: heavy
+@pytest.mark.parametrize("kernels", [
+    pytest.param("tf", marks=pytest.mark.heavy),
+    pytest.param("native", marks=pytest.mark.skipif(not native.available(),
+                                                    reason="the C++ ops are unavailable"))])
 def test_cheaper_hash_trains_resumes_and_renders(tiny_embedded, tmp_path, kernels):
     from cheaper_nerf_tf.config import Config, DataConfig, HashConfig, RenderConfig, TrainConfig
     from cheaper_nerf_tf.training.run import load_run

@@ -90,6 +90,7 @@ def test_vanilla_pools_neither_pass_whatever_the_flags():
 
 
 @pytest.mark.slow
+@pytest.mark.heavy  # over 20 s on one core of the slowest CPU kind met (AVX2-only EPYC)
 def test_the_study_resumes_its_runs_and_extends_to_more_steps(tmp_path):
     from experiments.bench import steps
     from experiments.bench.configs import HIERARCHICAL, Settings

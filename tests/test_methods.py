@@ -201,3 +201,19 @@ def test_a_new_sampler_and_a_loss_term_train_and_are_logged_by_name(tiny_embedde
             text = open(os.path.join(training, name)).read()
             for term in ("interlevel", "distortion", "rgb_coarse"):
                 assert term not in text, f"training/{name} names the loss term {term}"
+
+
+def test_a_methods_training_is_a_function_of_its_seed():
+    """experiments/fingerprint.py, the check a refactor keeps every method bit-identical
+    by, reads the same digests twice in one process (a marcher and a proposal run)."""
+    import tempfile
+
+    from cheaper_nerf_tf.data import procedural
+    from experiments.fingerprint import fingerprint
+
+    root = tempfile.mkdtemp()
+    procedural.write_scene(os.path.join(root, "scene"), size=16, n_train=6, n_val=2, n_test=2)
+    for case in ("hash_march", "prop"):
+        first, again = (fingerprint(case, os.path.join(root, "scene"), os.path.join(root, r), 4)
+                        for r in ("a", "b"))
+        assert first == again and len(first["losses"]) == 4

@@ -24,8 +24,11 @@ def run_worker(*args, env=None, timeout=600):
 
 
 @needs_native
-@pytest.mark.parametrize("op", ["encode", "encode_grad", "march", "composite", "mlp",
-                                "field_head"])
+# march's fuzz (its TF reference marches every candidate) is over 20 s on one core of
+# the slowest CPU kind met: the heavy tier runs it
+@pytest.mark.parametrize("op", ["encode", "encode_grad",
+                                pytest.param("march", marks=pytest.mark.heavy), "composite",
+                                "mlp", "field_head", "edges"])
 def test_the_op_refuses_bad_input_or_equals_its_reference(op):
     done, last = run_worker(op)
     assert done.returncode == 0, (

@@ -241,6 +241,7 @@ def test_a_lock_left_by_a_killed_process_is_taken_over_with_a_message(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy  # over 20 s on one core of the slowest CPU kind met (AVX2-only EPYC)
 def test_a_second_trainer_exits_2_and_evaluation_needs_no_lock(tiny_embedded, tmp_path):
     run = tmp_path / "run"
     quiet_trainer(tiny_embedded, run, max_steps=1).train()

@@ -112,6 +112,7 @@ def test_pose_errors_align_orientations_and_find_the_one_bad_camera():
 
 
 @pytest.mark.slow
+@pytest.mark.heavy  # over 20 s on one core of the slowest CPU kind met (AVX2-only EPYC)
 def test_fern_poses_match_the_published_ones(tmp_path):
     """20 photos, no poses given: about 30 s of SfM on 2 cores (25.7 s measured)."""
     fern = shared_scene(FERN)
@@ -192,6 +193,7 @@ def test_photos_with_an_exif_rotation_are_turned_upright(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy  # over 20 s on one core of the slowest CPU kind met (AVX2-only EPYC)
 def test_photos_that_do_not_register_are_named_and_the_rest_kept(tmp_path):
     """fern plus 4 photos of noise: 20 of 24 register (above the floor of 12, below 90%)."""
     fern = shared_scene(FERN)

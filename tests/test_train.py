@@ -47,6 +47,7 @@ def test_two_step_smoke_training_writes_events_and_checkpoints_and_resumes(
 
 
 @pytest.mark.slow
+@pytest.mark.heavy  # over 20 s on one core of the slowest CPU kind met (AVX2-only EPYC)
 def test_resumed_run_equals_uninterrupted_run(tiny_embedded, tmp_path):
     """A killed run loses nothing but the steps since its checkpoint: same weights."""
     straight = Trainer(tiny_config(tiny_embedded, tmp_path / "a", max_steps=4,
@@ -194,6 +195,7 @@ def test_a_scenes_method_flagfile_sets_that_method_alone():
 
 
 @pytest.mark.slow
+@pytest.mark.heavy  # over 20 s on one core of the slowest CPU kind met (AVX2-only EPYC)
 def test_train_entry_point_trains_resumes_and_reports(tmp_path):
     """`make train` in miniature: the absl entry point with the embedded flagfile."""
     import subprocess

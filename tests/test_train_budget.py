@@ -42,6 +42,7 @@ def budget_trainer(data_dir, run_dir, seconds, log):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy  # over 20 s on one core of the slowest CPU kind met (AVX2-only EPYC)
 def test_a_budget_run_stops_on_time_checkpointed_and_resumes_with_what_is_left(
         tiny_embedded, tmp_path):
     lines = []
@@ -78,6 +79,7 @@ def test_a_budget_run_stops_on_time_checkpointed_and_resumes_with_what_is_left(
 
 
 @pytest.mark.slow
+@pytest.mark.heavy  # over 20 s on one core of the slowest CPU kind met (AVX2-only EPYC)
 def test_make_train_budget_is_the_entry_points_budget(tmp_path):
     cmd = [sys.executable, "-m", "cheaper_nerf_tf.cli.train",
            "--flagfile=experiments/configs/embedded.flags", "--method=cheaper",
@@ -101,6 +103,7 @@ def test_make_train_budget_is_the_entry_points_budget(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy  # over 20 s on one core of the slowest CPU kind met (AVX2-only EPYC)
 def test_a_run_without_a_time_record_takes_a_budget_and_back(tiny_embedded, tmp_path):
     """Checkpoints hold no budget state: a step-run's checkpoint restores under a budget
     (its time counted from then, said once) and a budget run's under a step count."""

@@ -104,6 +104,7 @@ def test_a_taken_port_is_one_line_naming_it_and_the_flag(trained):
             Viewer(run, "127.0.0.1", port).start()
 
 
+@pytest.mark.heavy  # over 20 s on one core of the slowest CPU kind met (AVX2-only EPYC)
 def test_make_view_without_a_checkpoint_says_so_and_exits_2(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "cheaper_nerf_tf.cli.view",
                            f"--run_dir={tmp_path / 'none'}", "--procedural_size=16",

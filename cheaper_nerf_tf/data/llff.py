@@ -108,59 +108,14 @@ def load_llff(root: str, *, factor: int = 8, llffhold: int = 8, do_spherify: boo
     require_dir(root, "scene folder",
                 "download it as data/README.md says, or point --data_dir / DATA_DIR at it")
     pb_path = os.path.join(root, "poses_bounds.npy")
-    require_file(pb_path, "poses_bounds.npy", "an LLFF scene folder holds poses_bounds.npy "
-                 "and images_<factor>/")
-    try:
-        # never pickle: an object array in a downloaded file could run code on load
-        arr = np.load(pb_path, allow_pickle=False)
-    except Exception as e:
-        raise DataError(f"cannot read {pb_path} as a numeric .npy array "
-                        f"({first_line(e)}): re-create it (imgs2poses) or re-download") from None
-    if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":
-        raise DataError(f"{pb_path} holds {getattr(arr, 'dtype', type(arr))} values; "
-                        "expected real numbers (float32/float64)")
-    if arr.ndim != 2 or arr.shape[1] != 17 or arr.shape[0] < 1:
-        raise DataError(f"{pb_path} has shape {arr.shape}; expected [N, 17] (a 3x5 pose "
-                        "matrix and 2 depth bounds per image)")
-    arr = arr.astype(np.float64)
-    bad = np.where(~np.all(np.isfinite(arr), axis=1))[0]
-    if len(bad):
-        raise DataError(f"{pb_path} holds NaN or Inf in row(s) {bad[:5].tolist()}: every "
-                        "pose and bound must be finite")
-    img_dir = os.path.join(root, f"images_{factor}" if factor > 1 else "images")
-    require_dir(img_dir, "image folder", f"this scene needs {os.path.basename(img_dir)}/ "
-                "(set --llff_factor to a folder that exists)")
-    files = sorted(f for f in os.listdir(img_dir) if f.lower().endswith(IMAGE_EXTS))
-    if len(files) != arr.shape[0]:
-        raise DataError(f"{img_dir} has {len(files)} images but {pb_path} has {arr.shape[0]} "
-                        "poses: they must match one to one")
-    paths = [os.path.join(img_dir, f) for f in files]
-    h, w = check_sizes(paths)  # headers only: the pixels are read on first use
-
-    def read(i: int) -> np.ndarray:
-        # LLFF scenes composite over black; an opaque alpha channel changes nothing
-        return composite(read_image(paths[i]), 0.0, paths[i])
-
-    images = ImageSet(len(paths), h, w, read)
-
-    poses = arr[:, :15].reshape(-1, 3, 5).astype(np.float64)
-    bounds = arr[:, 15:].astype(np.float64)
-    if not np.all(np.isfinite(bounds)) or bounds.min() <= 0:
-        raise DataError(f"{pb_path} has non-positive or non-finite depth bounds "
-                        f"(min {bounds.min():.3g}): bounds must be > 0")
-    full_w, full_focal = poses[0, 1, 4], poses[0, 2, 4]
-    if not (full_w > 0 and full_focal > 0):
-        raise DataError(f"{pb_path} gives image width {full_w:.4g} and focal {full_focal:.4g} "
-                        "(column 5 of the first pose, rows 2 and 3): both must be > 0")
-    focal = float(full_focal * w / full_w)
-    rot = np.concatenate([poses[:, :, 1:2], -poses[:, :, 0:1], poses[:, :, 2:4]], axis=2)
-    scale = 1.0 / (bounds.min() * bd_factor)
-    rot[:, :, 3] *= scale
-    bounds = bounds * scale
+    arr = read_poses_bounds(pb_path)
+    images = _image_set(root, factor, arr.shape[0], pb_path)
+    _, h, w, _ = images.shape
+    poses, bounds, focal = _llff_cameras(arr, w, pb_path, bd_factor)
     if do_spherify:
-        poses34, bounds, render_poses = spherify(rot, bounds)
+        poses34, bounds, render_poses = spherify(poses, bounds)
     else:
-        poses34 = recenter(rot)
+        poses34 = recenter(poses)
         render_poses = spiral_path(poses34, bounds)
     if not (np.all(np.isfinite(poses34)) and np.all(np.isfinite(bounds))
             and np.all(np.isfinite(render_poses))):
@@ -185,3 +140,69 @@ def load_llff(root: str, *, factor: int = 8, llffhold: int = 8, do_spherify: boo
                  background=np.zeros(3, np.float32),
                  name=name or os.path.basename(os.path.normpath(root)), ndc=use_ndc,
                  render_poses=render_poses.astype(np.float32), aabb=aabb)
+
+
+def read_poses_bounds(pb_path: str) -> np.ndarray:
+    """poses_bounds.npy as float64 [N, 17], checked: one line naming the file and the
+    fix where it is missing, not numeric, of another shape or not finite."""
+    require_file(pb_path, "poses_bounds.npy", "an LLFF scene folder holds poses_bounds.npy "
+                 "and images_<factor>/")
+    try:
+        # never pickle: an object array in a downloaded file could run code on load
+        arr = np.load(pb_path, allow_pickle=False)
+    except Exception as e:
+        raise DataError(f"cannot read {pb_path} as a numeric .npy array "
+                        f"({first_line(e)}): re-create it (imgs2poses) or re-download") from None
+    if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":
+        raise DataError(f"{pb_path} holds {getattr(arr, 'dtype', type(arr))} values; "
+                        "expected real numbers (float32/float64)")
+    if arr.ndim != 2 or arr.shape[1] != 17 or arr.shape[0] < 1:
+        raise DataError(f"{pb_path} has shape {arr.shape}; expected [N, 17] (a 3x5 pose "
+                        "matrix and 2 depth bounds per image)")
+    arr = arr.astype(np.float64)
+    bad = np.where(~np.all(np.isfinite(arr), axis=1))[0]
+    if len(bad):
+        raise DataError(f"{pb_path} holds NaN or Inf in row(s) {bad[:5].tolist()}: every "
+                        "pose and bound must be finite")
+    return arr
+
+
+def _image_set(root: str, factor: int, count: int, pb_path: str) -> ImageSet:
+    """The scene's images_<factor>/ (images/ at factor 1), one per pose, their sizes read
+    from the headers (the pixels on first use, composited over black)."""
+    img_dir = os.path.join(root, f"images_{factor}" if factor > 1 else "images")
+    require_dir(img_dir, "image folder", f"this scene needs {os.path.basename(img_dir)}/ "
+                "(set --llff_factor to a folder that exists)")
+    files = sorted(f for f in os.listdir(img_dir) if f.lower().endswith(IMAGE_EXTS))
+    if len(files) != count:
+        raise DataError(f"{img_dir} has {len(files)} images but {pb_path} has {count} "
+                        "poses: they must match one to one")
+    paths = [os.path.join(img_dir, f) for f in files]
+    h, w = check_sizes(paths)  # headers only: the pixels are read on first use
+
+    def read(i: int) -> np.ndarray:
+        # LLFF scenes composite over black; an opaque alpha channel changes nothing
+        return composite(read_image(paths[i]), 0.0, paths[i])
+
+    return ImageSet(len(paths), h, w, read)
+
+
+def _llff_cameras(arr: np.ndarray, width: int, pb_path: str, bd_factor: float):
+    """The cameras of poses_bounds rows [N, 17] for images `width` pixels wide: poses
+    [N, 3, 4] with [right, up, back] rotation columns (LLFF's are [down, right, back]),
+    scaled with the bounds [N, 2] so the nearest bound is 1 / bd_factor, and the focal
+    length at that width."""
+    poses = arr[:, :15].reshape(-1, 3, 5).astype(np.float64)
+    bounds = arr[:, 15:].astype(np.float64)
+    if not np.all(np.isfinite(bounds)) or bounds.min() <= 0:
+        raise DataError(f"{pb_path} has non-positive or non-finite depth bounds "
+                        f"(min {bounds.min():.3g}): bounds must be > 0")
+    full_w, full_focal = poses[0, 1, 4], poses[0, 2, 4]
+    if not (full_w > 0 and full_focal > 0):
+        raise DataError(f"{pb_path} gives image width {full_w:.4g} and focal {full_focal:.4g} "
+                        "(column 5 of the first pose, rows 2 and 3): both must be > 0")
+    focal = float(full_focal * width / full_w)
+    rot = np.concatenate([poses[:, :, 1:2], -poses[:, :, 0:1], poses[:, :, 2:4]], axis=2)
+    scale = 1.0 / (bounds.min() * bd_factor)
+    rot[:, :, 3] *= scale
+    return rot, bounds * scale, focal

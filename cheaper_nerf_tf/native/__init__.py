@@ -34,8 +34,10 @@ $CHEAPER_NERF_NATIVE_DIR, where set, holds the libraries instead of this folder 
 read-only install; the tests' forced failures).
 
 Each op checks the rank, shape and dtype of its inputs and the range of its attributes
-before it reads them, with InvalidArgument naming the input (fuzzed by
-tests/test_native_fuzz.py).
+(counts that size an output among them) before it reads them, with InvalidArgument
+naming the input; the wrappers check int64 inputs before narrowing them to int32, and
+every registered gradient its upstream gradients' shapes (fuzzed by
+tests/test_native_fuzz.py, tests/fuzz_edges.py among its cases).
 """
 
 from __future__ import annotations
@@ -213,6 +215,30 @@ def resolve(choice: str) -> str:
     return choice
 
 
+INT32 = (-2 ** 31, 2 ** 31 - 1)
+
+
+def int32_input(x, name: str) -> tf.Tensor:
+    """x as the int32 tensor an op takes, checked before the cast narrows it: an integer
+    dtype past int32's range is refused (InvalidArgumentError naming the input, also
+    inside a tf.function), never wrapped onto other values; a non-integer dtype is a
+    TypeError (a cast would truncate it)."""
+    x = tf.convert_to_tensor(x)
+    if x.dtype == tf.int32:
+        return x
+    if not x.dtype.is_integer:
+        raise TypeError(f"{name} must be an integer tensor, got {x.dtype.name}")
+    lo, hi = (tf.constant(v, x.dtype) if x.dtype.min <= v <= x.dtype.max else None
+              for v in INT32)
+    checks = [tf.debugging.assert_greater_equal(x, lo, message=f"{name} is below int32's "
+                                                "range")] if lo is not None else []
+    if hi is not None:
+        checks.append(tf.debugging.assert_less_equal(
+            x, hi, message=f"{name} is past int32's range (2^31 - 1)"))
+    with tf.control_dependencies(checks):
+        return tf.cast(x, tf.int32)
+
+
 # --- the hash encoding ----------------------------------------------------------------------
 
 def encode(points: tf.Tensor, table: tf.Tensor, resolutions: Sequence[int],
@@ -237,7 +263,20 @@ def _hash_encode_grad(op, d_features):
     rows = op.inputs[1].shape[0]
     if rows is None:
         raise ValueError("HashEncode's gradient needs the table's row count")
-    return [None, encode_grad(op.inputs[0], d_features, rows=rows, **attrs)]
+    # HashEncodeGrad sees the points, not the table: d_features [N, L F'] of another F'
+    # would give a gradient [rows, F'] that does not fit the table
+    features = op.outputs[0]
+    if d_features.shape.is_fully_defined() and features.shape.is_fully_defined():
+        if d_features.shape != features.shape:
+            raise ValueError(f"HashEncode's gradient: d_features has shape {d_features.shape}"
+                             f", the features {features.shape}")
+        checks = []
+    else:
+        checks = [tf.debugging.assert_equal(
+            tf.shape(d_features), tf.shape(features),
+            message="HashEncode's gradient: d_features must have the features' shape")]
+    with tf.control_dependencies(checks):
+        return [None, encode_grad(op.inputs[0], d_features, rows=rows, **attrs)]
 
 
 # --- marching -------------------------------------------------------------------------------
@@ -250,10 +289,11 @@ def march(origins, directions, near, far, dt, count, occupied, lower, upper, cel
     int32 are each ray's step and candidate count; seed None puts every point at its
     interval's middle; pool 1 with budget 0 gives the kept samples unpooled."""
     jitter = seed is not None
-    seed = tf.zeros([2], tf.int64) if seed is None else tf.cast(seed, tf.int64)
-    return _ops().march(origins, directions, near, far, dt, count, occupied, lower, upper,
-                        cell_size, seed, tf.cast(pool, tf.int32), tf.cast(budget, tf.int32),
-                        resolution=int(resolution), jitter=jitter)
+    seed = tf.zeros([2], tf.int64) if seed is None else tf.cast(seed, tf.int64)  # widened
+    return _ops().march(origins, directions, near, far, dt, int32_input(count, "count"),
+                        occupied, lower, upper, cell_size, seed, int32_input(pool, "pool"),
+                        int32_input(budget, "budget"), resolution=int(resolution),
+                        jitter=jitter)
 
 
 # --- compositing ----------------------------------------------------------------------------
@@ -268,8 +308,8 @@ def composite(rgb, sigma, t, deltas, ray_ids, num_rays):
         if x.dtype != tf.float32:
             raise TypeError(f"composite: {name} must be float32, got {x.dtype.name} (the "
                             "TF path, compositing.render_packed, takes float64)")
-    return _ops().composite_packed(*floats.values(), tf.cast(ray_ids, tf.int32),
-                                   tf.cast(num_rays, tf.int32))
+    return _ops().composite_packed(*floats.values(), int32_input(ray_ids, "ray_ids"),
+                                   int32_input(num_rays, "num_rays"))
 
 
 @tf.RegisterGradient("CompositePacked")
@@ -343,4 +383,4 @@ def field_head(out, viewdirs):
 def _field_head_grad(op, d_raw, d_color_in):
     d_raw = tf.zeros_like(op.outputs[0]) if d_raw is None else d_raw
     d_color_in = tf.zeros_like(op.outputs[1]) if d_color_in is None else d_color_in
-    return [_ops().field_head_grad(d_raw, d_color_in), None]
+    return [_ops().field_head_grad(op.inputs[0], d_raw, d_color_in), None]

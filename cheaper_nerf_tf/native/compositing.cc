@@ -10,7 +10,8 @@
 //     -> d_rgb [K, 3], d_sigma [K], d_t [K], d_deltas [K]
 //
 // Each ray's samples are contiguous and in order (ray_ids sorted, in [0, R)), as the
-// TF path assumes; the op refuses any other order instead of compositing it wrongly.
+// TF path assumes; the op refuses any other order instead of compositing it wrongly, and
+// a num_rays past kMaxRays before anything is sized by it.
 // Per sample, as compositing.py: tau = min(min(delta > 0 ? sigma : 0, SIGMA_MAX) delta,
 // TAU_MAX) in float32, alpha = -expm1(-tau) and T = exp(-sum_{j<i} tau_j) in float64
 // (each ray's running sum, where the TF path differences two global sums), then cast;
@@ -34,6 +35,10 @@ namespace {
 
 constexpr float kTauMax = 1e4f;      // compositing.TAU_MAX
 constexpr float kSigmaMax = 1e30f;   // compositing.SIGMA_MAX
+// The most rays a call composites: its outputs are [num_rays, 3] and [num_rays] whatever
+// the samples, so num_rays is a count refused before anything is sized by it (an 8K
+// frame has 2^25 pixels)
+constexpr int32_t kMaxRays = int32_t{1} << 27;
 
 // The packed samples both ops read (inputs 0-5), checked.
 struct Packed {
@@ -56,7 +61,9 @@ absl::Status CheckPacked(OpKernelContext* ctx, std::vector<int64_t>* starts) {
   }
   TF_RETURN_IF_ERROR(ExpectShape(ctx->input(5), "num_rays", {}));
   const int32_t rays = ctx->input(5).scalar<int32_t>()();
-  if (rays < 0) return InvalidArgument("num_rays = ", rays, " must be >= 0");
+  if (rays < 0 || rays > kMaxRays) {
+    return InvalidArgument("num_rays = ", rays, " must lie in [0, ", kMaxRays, "]");
+  }
   const int32_t* ids = ctx->input(4).flat<int32_t>().data();
   for (int64_t i = 0; i < k; ++i) {
     if (ids[i] < 0 || ids[i] >= rays) {
@@ -68,9 +75,9 @@ absl::Status CheckPacked(OpKernelContext* ctx, std::vector<int64_t>* starts) {
                              "ray_ids[", i, "] = ", ids[i], " follows ", ids[i - 1]);
     }
   }
-  starts->assign(rays + 1, k);
+  starts->assign(static_cast<size_t>(rays) + 1, k);
   int64_t pos = 0;
-  for (int32_t r = 0; r <= rays; ++r) {
+  for (int64_t r = 0; r <= rays; ++r) {
     while (pos < k && ids[pos] < r) ++pos;
     (*starts)[r] = pos;
   }
@@ -135,8 +142,7 @@ class CompositePackedOp : public OpKernel {
     OP_REQUIRES_OK(ctx, Output(ctx, 1, TensorShape({rays}), &depth));
     OP_REQUIRES_OK(ctx, Output(ctx, 2, TensorShape({rays}), &acc));
     OP_REQUIRES_OK(ctx, Output(ctx, 3, TensorShape({p.k}), &w));
-    auto* workers = ctx->device()->tensorflow_cpu_worker_threads();
-    tensorflow::Shard(NumThreads(ctx), workers->workers, rays, 200,
+    ParallelFor(ctx, rays, 200,
                       [&](int64_t begin, int64_t end) {
       for (int64_t r = begin; r < end; ++r) {
         double excl = 0.0;
@@ -186,8 +192,7 @@ class CompositePackedGradOp : public OpKernel {
     const float* g_depth = ctx->input(7).flat<float>().data();
     const float* g_acc = ctx->input(8).flat<float>().data();
     const float* g_w = ctx->input(9).flat<float>().data();
-    auto* workers = ctx->device()->tensorflow_cpu_worker_threads();
-    tensorflow::Shard(NumThreads(ctx), workers->workers, rays, 400,
+    ParallelFor(ctx, rays, 400,
                       [&](int64_t begin, int64_t end) {
       for (int64_t r = begin; r < end; ++r) {
         const int64_t s = starts[r], e = starts[r + 1];

@@ -5,8 +5,10 @@
 //     real spherical harmonics of degree <= 3 of fields/hash_encoding.py's
 //     spherical_harmonics, computed with its float32 operations in its order (the
 //     library is built with -ffp-contract=off), so both give the same bits.
-//   FieldHeadGrad(d_raw [N], d_color_in [N, G + 16]) -> d_out [N, 1 + G]
+//   FieldHeadGrad(out [N, 1 + G], d_raw [N], d_color_in [N, G + 16]) -> d_out [N, 1 + G]
 //     = [d_raw, d_color_in[:, :G]]; the view directions get no gradient (they are data).
+//     out is the forward's input, read for its shape only: the upstream gradients must
+//     have the forward outputs' shapes, or d_out would not fit out.
 //
 // In TensorFlow ops the same step is a split, 16 products stacked and transposed, a
 // concat and their gradients: four times this op's time in a lego_100 cheaper_hash step
@@ -76,8 +78,7 @@ class FieldHeadOp : public OpKernel {
     const float* d = viewdirs.flat<float>().data();
     float* r = raw->flat<float>().data();
     float* c = color->flat<float>().data();
-    auto* workers = ctx->device()->tensorflow_cpu_worker_threads();
-    tensorflow::Shard(NumThreads(ctx), workers->workers, n, 40 * (geo + kSH),
+    ParallelFor(ctx, n, 40 * (geo + kSH),
                       [&](int64_t begin, int64_t end) {
       for (int64_t i = begin; i < end; ++i) {
         const float* row = o + i * width;
@@ -95,24 +96,22 @@ class FieldHeadGradOp : public OpKernel {
   explicit FieldHeadGradOp(OpKernelConstruction* ctx) : OpKernel(ctx) {}
 
   void Compute(OpKernelContext* ctx) override {
-    const Tensor& d_raw = ctx->input(0);
-    const Tensor& d_color = ctx->input(1);
-    OP_REQUIRES_OK(ctx, ExpectShape(d_raw, "d_raw", {-1}));
-    const int64_t n = d_raw.dim_size(0);
-    OP_REQUIRES_OK(ctx, ExpectShape(d_color, "d_color_in", {n, -1}));
-    const int64_t cols = d_color.dim_size(1);
-    OP_REQUIRES(ctx, cols >= kSH,
+    const Tensor& out = ctx->input(0);
+    const Tensor& d_raw = ctx->input(1);
+    const Tensor& d_color = ctx->input(2);
+    OP_REQUIRES_OK(ctx, ExpectShape(out, "out", {-1, -1}));
+    OP_REQUIRES(ctx, out.dim_size(1) >= 1,
                 tensorflow::errors::InvalidArgument(
-                    "d_color_in needs the 16 harmonics' columns after the geometry "
-                    "features, got ", d_color.shape().DebugString()));
-    const int64_t geo = cols - kSH;
+                    "out needs the density's column, got ", out.shape().DebugString()));
+    const int64_t n = out.dim_size(0), geo = out.dim_size(1) - 1, cols = geo + kSH;
+    OP_REQUIRES_OK(ctx, ExpectShape(d_raw, "d_raw", {n}));
+    OP_REQUIRES_OK(ctx, ExpectShape(d_color, "d_color_in", {n, cols}));
     Tensor* d_out = nullptr;
     OP_REQUIRES_OK(ctx, ctx->allocate_output(0, TensorShape({n, geo + 1}), &d_out));
     const float* dr = d_raw.flat<float>().data();
     const float* dc = d_color.flat<float>().data();
     float* g = d_out->flat<float>().data();
-    auto* workers = ctx->device()->tensorflow_cpu_worker_threads();
-    tensorflow::Shard(NumThreads(ctx), workers->workers, n, 8 * (geo + 1),
+    ParallelFor(ctx, n, 8 * (geo + 1),
                       [&](int64_t begin, int64_t end) {
       for (int64_t i = begin; i < end; ++i) {
         g[i * (geo + 1)] = dr[i];
@@ -142,16 +141,16 @@ REGISTER_OP("FieldHead")
     });
 
 REGISTER_OP("FieldHeadGrad")
+    .Input("out: float")
     .Input("d_raw: float")
     .Input("d_color_in: float")
     .Output("d_out: float")
     .SetShapeFn([](shape_inference::InferenceContext* c) {
-      shape_inference::ShapeHandle d_raw, d_color;
-      TF_RETURN_IF_ERROR(c->WithRank(c->input(0), 1, &d_raw));
-      TF_RETURN_IF_ERROR(c->WithRank(c->input(1), 2, &d_color));
-      shape_inference::DimensionHandle width;
-      TF_RETURN_IF_ERROR(c->Subtract(c->Dim(d_color, 1), kSH - 1, &width));
-      c->set_output(0, c->Matrix(c->Dim(d_raw, 0), width));
+      shape_inference::ShapeHandle out, d_raw, d_color;
+      TF_RETURN_IF_ERROR(c->WithRank(c->input(0), 2, &out));
+      TF_RETURN_IF_ERROR(c->WithRank(c->input(1), 1, &d_raw));
+      TF_RETURN_IF_ERROR(c->WithRank(c->input(2), 2, &d_color));
+      c->set_output(0, out);
       return absl::OkStatus();
     });
 

@@ -15,7 +15,9 @@
 //
 // Every input and attribute is checked before memory is touched (ReadLevels, Compute):
 // levels in order and disjoint (the backward pass writes them from separate threads),
-// hashed sizes powers of 2, the table (or `rows`) holding every level.
+// hashed sizes powers of 2, the table (or `rows`) holding every level; the backward's
+// `rows`, which sizes its output, at most kMaxGradFloats floats with F before anything
+// is allocated.
 //
 // Why level-major loops: one level's table (2^15 x 2 floats = 256 KiB) stays in the L2
 // cache while a block of points is looked up in it. The backward pass is parallel over
@@ -43,6 +45,11 @@ using hash::ScalarCorners;
 // (N + 1)^3, representable).
 constexpr int64_t kMaxRes = int64_t{1} << 20;
 constexpr int64_t kMaxRows = int64_t{1} << 40;
+// The largest table gradient the backward allocates (4 GiB of floats): `rows` is an
+// attribute, not the size of a tensor that exists, so a count near any integer's limit
+// must be refused rather than allocated and zeroed (a table of 16 levels of 2^19 rows
+// and 8 features is 2^26 floats)
+constexpr int64_t kMaxGradFloats = int64_t{1} << 30;
 
 // The levels from the op's attributes, checked: InvalidArgument names the attribute.
 void ReadLevels(OpKernelConstruction* ctx, std::vector<Level>* levels) {
@@ -160,8 +167,7 @@ class HashEncodeOp : public OpKernel {
       }
     };
     const int64_t blocks = (n + kBlock - 1) / kBlock;
-    tensorflow::Shard(NumThreads(ctx), ctx->device()->tensorflow_cpu_worker_threads()->workers,
-                      blocks, kBlock * num_levels * 100, work);
+    ParallelFor(ctx, blocks, kBlock * num_levels * 100, work);
   }
 
  private:
@@ -174,6 +180,9 @@ class HashEncodeGradOp : public OpKernel {
       : OpKernel(ctx) {
     ReadLevels(ctx, &levels_);
     OP_REQUIRES_OK(ctx, ctx->GetAttr("rows", &rows_));
+    OP_REQUIRES(ctx, rows_ >= 0 && rows_ <= kMaxGradFloats,
+                tensorflow::errors::InvalidArgument("rows = ", rows_, " must lie in [0, ",
+                                                    kMaxGradFloats, "]"));
   }
 
   // d[rows of lv] += the corners' weights times g[i * width + k] for every point i < n;
@@ -218,6 +227,11 @@ class HashEncodeGradOp : public OpKernel {
                 tensorflow::errors::InvalidArgument("rows = ", rows_, " is fewer than the ",
                                                     used, " rows the levels address"));
     const int64_t n = points.dim_size(0), f = grad.dim_size(1) / num_levels;
+    // f is a dimension of d_features, which may hold no element (N = 0) at any width
+    OP_REQUIRES(ctx, f <= kMaxGradFloats && rows_ * f <= kMaxGradFloats,  // both <= 2^30
+                tensorflow::errors::InvalidArgument(
+                    "rows x F = ", rows_, " x ", f, " must be at most ", kMaxGradFloats,
+                    " floats"));
     Tensor* out = nullptr;
     OP_REQUIRES_OK(ctx, ctx->allocate_output(0, TensorShape({rows_, f}), &out));
     const float* p = points.flat<float>().data();
@@ -249,8 +263,7 @@ class HashEncodeGradOp : public OpKernel {
         }
       }
     };
-    tensorflow::Shard(NumThreads(ctx), ctx->device()->tensorflow_cpu_worker_threads()->workers,
-                      num_levels, std::max<int64_t>(n, 1) * 100, work);
+    ParallelFor(ctx, num_levels, std::max<int64_t>(n, 1) * 100, work);
   }
 
  private:

@@ -99,30 +99,13 @@ struct Walk {
       return;  // no samples, as the TF path keeps none (march())
     const double step = dt[r], t_first = near[r];
     const double t_end = std::min<double>(far[r], t_first + n * step);
-    int ijk[3], dir[3];
-    double t_max[3], t_delta[3];
-    bool outside = false;
-    for (int a = 0; a < 3; ++a) {
-      const double x = orr[a] + static_cast<double>(drr[a]) * t_first;
-      outside |= x < lo[a] - 1e-3 * cell[a] || x > hi[a] + 1e-3 * cell[a];
-      const double c = std::floor((x - lo[a]) / cell[a]);
-      ijk[a] = static_cast<int>(std::min(std::max(c, 0.0), static_cast<double>(res - 1)));
-      dir[a] = drr[a] > 0.0f ? 1 : (drr[a] < 0.0f ? -1 : 0);
-      if (dir[a] == 0) {
-        t_max[a] = t_delta[a] = HUGE_VAL;
-      } else {
-        const double face =
-            lo[a] + (ijk[a] + (dir[a] > 0 ? 1 : 0)) * static_cast<double>(cell[a]);
-        t_max[a] = (face - orr[a]) / drr[a];
-        t_delta[a] = cell[a] / std::fabs(static_cast<double>(drr[a]));
-      }
-    }
-    if (outside) {  // rays not clipped to the box: every candidate
+    Cells cells;
+    if (!Enter(r, t_first, &cells)) {  // rays not clipped to the box: every candidate
       TryRange(r, 0, n - 1, fn);
       return;
     }
     int32_t next = 0;  // the first candidate not yet tried
-    auto try_span = [&](double ta, double tb) {
+    WalkCells(cells, t_first, t_end, [&](double ta, double tb) {
       // clamped as doubles to [next, n - 1] before the cast: always representable
       const int32_t i0 = static_cast<int32_t>(std::min<double>(
           n, std::max<double>(next, std::floor((ta - t_first) / step) - 1.0)));
@@ -130,11 +113,49 @@ struct Walk {
           -1.0, std::min<double>(n - 1, std::ceil((tb - t_first) / step) + 1.0)));
       TryRange(r, i0, i1, fn);
       next = std::max(next, i1 + 1);
-    };
+    });
+  }
+
+  // Where a ray's walk starts (Amanatides & Woo): its cell, each axis's direction, the
+  // parameter of the next face on each axis and the parameter across one cell.
+  struct Cells {
+    int ijk[3], dir[3];
+    double t_max[3], t_delta[3];
+  };
+
+  // Ray r's Cells at parameter t_first; false where the point lies outside the box (by
+  // more than a thousandth of a cell).
+  bool Enter(int64_t r, double t_first, Cells* c) const {
+    const float* orr = o + 3 * r;
+    const float* drr = d + 3 * r;
+    bool outside = false;
+    for (int a = 0; a < 3; ++a) {
+      const double x = orr[a] + static_cast<double>(drr[a]) * t_first;
+      outside |= x < lo[a] - 1e-3 * cell[a] || x > hi[a] + 1e-3 * cell[a];
+      const double at = std::floor((x - lo[a]) / cell[a]);
+      c->ijk[a] = static_cast<int>(std::min(std::max(at, 0.0), static_cast<double>(res - 1)));
+      c->dir[a] = drr[a] > 0.0f ? 1 : (drr[a] < 0.0f ? -1 : 0);
+      if (c->dir[a] == 0) {
+        c->t_max[a] = c->t_delta[a] = HUGE_VAL;
+      } else {
+        const double face =
+            lo[a] + (c->ijk[a] + (c->dir[a] > 0 ? 1 : 0)) * static_cast<double>(cell[a]);
+        c->t_max[a] = (face - orr[a]) / drr[a];
+        c->t_delta[a] = cell[a] / std::fabs(static_cast<double>(drr[a]));
+      }
+    }
+    return !outside;
+  }
+
+  // The cells from `cells` on, until t_end or the box's side: span(ta, tb) for each run
+  // of occupied cells the ray crosses in [ta, tb].
+  template <typename Span>
+  void WalkCells(const Cells& cells, double t_first, double t_end, Span&& span) const {
     // the walk in scalars: with the cell and its faces in arrays indexed by the axis,
     // each step waited on the stores of the step before (40% of a trained grid's march)
-    double tx = t_max[0], ty = t_max[1], tz = t_max[2];
-    int x = ijk[0], y = ijk[1], z = ijk[2];
+    double tx = cells.t_max[0], ty = cells.t_max[1], tz = cells.t_max[2];
+    int x = cells.ijk[0], y = cells.ijk[1], z = cells.ijk[2];
+    const int* dir = cells.dir;
     int64_t c = (static_cast<int64_t>(x) * res + y) * res + z;
     const int64_t step_x = int64_t{dir[0]} * res * res, step_y = int64_t{dir[1]} * res;
     const int64_t step_z = dir[2];
@@ -146,7 +167,7 @@ struct Walk {
         if (filled) {
           span_start = t_in;
         } else {
-          try_span(span_start, t_in);
+          span(span_start, t_in);
         }
         in_span = filled;
       }
@@ -156,23 +177,23 @@ struct Walk {
         x += dir[0];
         c += step_x;
         t_in = tx;
-        tx += t_delta[0];
+        tx += cells.t_delta[0];
         if (x < 0 || x >= res) break;
       } else if (!(tx < ty) && ty < tz) {
         y += dir[1];
         c += step_y;
         t_in = ty;
-        ty += t_delta[1];
+        ty += cells.t_delta[1];
         if (y < 0 || y >= res) break;
       } else {
         z += dir[2];
         c += step_z;
         t_in = tz;
-        tz += t_delta[2];
+        tz += cells.t_delta[2];
         if (z < 0 || z >= res) break;
       }
     }
-    if (in_span) try_span(span_start, t_end);
+    if (in_span) span(span_start, t_end);
   }
 };
 

@@ -98,26 +98,9 @@ class MarchOp : public OpKernel {
 
   void Compute(OpKernelContext* ctx) override {
     OP_REQUIRES_OK(ctx, CheckInputs(ctx));
-    const Tensor& o_t = ctx->input(0);
-    const int64_t rays = o_t.dim_size(0);
-    const float* o = o_t.flat<float>().data();
-    const float* d = ctx->input(1).flat<float>().data();
-    const float* near = ctx->input(2).flat<float>().data();
-    const float* far = ctx->input(3).flat<float>().data();
-    const float* dt = ctx->input(4).flat<float>().data();
-    const int32_t* count = ctx->input(5).flat<int32_t>().data();
-    const bool* occ = ctx->input(6).flat<bool>().data();
-    const float* lo = ctx->input(7).flat<float>().data();
-    const float* hi = ctx->input(8).flat<float>().data();
-    const float* cell = ctx->input(9).flat<float>().data();
-    const int64_t* seed = ctx->input(10).flat<int64_t>().data();
-    const uint64_t key = SplitMix(static_cast<uint64_t>(seed[0]) * 0x100000001B3ull ^
-                                  static_cast<uint64_t>(seed[1]));
-    const int res = res_;
-    const bool jitter = jitter_;
-
-    const Walk walk{o, d, near, far, dt, count, occ, lo, hi, cell, res, jitter, key};
-
+    const Walk walk = WalkOf(ctx);
+    const int64_t pool = ctx->input(11).scalar<int32_t>()();
+    const int64_t budget = ctx->input(12).scalar<int32_t>()();
     // One walk of each ray. Without a budget the factor is pool, known before the walk,
     // and each ray's kept samples are pooled as they are found, so the unpooled samples
     // are never written (a full view's tens of millions). With a budget the count of kept
@@ -125,14 +108,43 @@ class MarchOp : public OpKernel {
     // march() does) and a second pass over them pools. Each shard (a contiguous range of
     // rays) fills its own buffer; the buffers, in ray order, are then copied into the
     // outputs.
-    auto* workers = ctx->device()->tensorflow_cpu_worker_threads();
-    const int64_t pool = ctx->input(11).scalar<int32_t>()();
-    const int64_t budget = ctx->input(12).scalar<int32_t>()();
     std::map<int64_t, Buffer> shards;  // by first ray
     std::map<int64_t, Found> found;    // by first ray (with a budget)
+    WalkRays(ctx, walk, pool, budget, &shards, &found);
+    int64_t samples = 0;
+    for (const auto& kv : shards) samples += kv.second.samples;
+    for (const auto& kv : found) samples += kv.second.size();
+    OP_REQUIRES(ctx, samples <= INT32_MAX,
+                tensorflow::errors::InvalidArgument(samples, " kept samples: more than 2^31 - 1;"
+                                                    " march fewer rays at a time"));
+    // marching.march_pooled's factor: k, or k m with m = ceil(K / (k budget)) >= 1
+    const int64_t factor = std::min<int64_t>(
+        INT32_MAX, budget > 0 ? pool * std::max<int64_t>(1, (samples + pool * budget - 1) /
+                                                              (pool * budget))
+                              : pool);
+    if (budget > 0) PoolFound(ctx, found, walk.count, factor, &shards);
+    WriteGroups(ctx, shards, samples, factor);
+  }
+
+ private:
+  // The walk over the op's inputs (CheckInputs has accepted them).
+  Walk WalkOf(OpKernelContext* ctx) const {
+    const int64_t* seed = ctx->input(10).flat<int64_t>().data();
+    const uint64_t key = SplitMix(static_cast<uint64_t>(seed[0]) * 0x100000001B3ull ^
+                                  static_cast<uint64_t>(seed[1]));
+    auto floats = [ctx](int i) { return ctx->input(i).flat<float>().data(); };
+    return Walk{floats(0), floats(1), floats(2), floats(3), floats(4),
+                ctx->input(5).flat<int32_t>().data(), ctx->input(6).flat<bool>().data(),
+                floats(7), floats(8), floats(9), res_, jitter_, key};
+  }
+
+  // Every ray walked once, in parallel over rays: pooled by `pool` as found into
+  // shards, or with a budget (> 0) kept unpooled into found.
+  static void WalkRays(OpKernelContext* ctx, const Walk& walk, int64_t pool, int64_t budget,
+                       std::map<int64_t, Buffer>* shards, std::map<int64_t, Found>* found) {
+    const int32_t* count = walk.count;
     tensorflow::mutex mu;
-    tensorflow::Shard(NumThreads(ctx), workers->workers, rays, 4000,
-                      [&](int64_t begin, int64_t end) {
+    ParallelFor(ctx, ctx->input(0).dim_size(0), 4000, [&](int64_t begin, int64_t end) {
       Buffer b;
       Found f;
       if (budget > 0) {  // room for every candidate, up to 2^20 samples (then it grows)
@@ -158,55 +170,52 @@ class MarchOp : public OpKernel {
       }
       tensorflow::mutex_lock lock(mu);
       if (budget > 0) {
-        found.emplace(begin, std::move(f));
+        found->emplace(begin, std::move(f));
       } else {
-        shards.emplace(begin, std::move(b));
+        shards->emplace(begin, std::move(b));
       }
     });
-    int64_t samples = 0;
-    for (const auto& kv : shards) samples += kv.second.samples;
-    for (const auto& kv : found) samples += kv.second.size();
-    OP_REQUIRES(ctx, samples <= INT32_MAX,
-                tensorflow::errors::InvalidArgument(samples, " kept samples: more than 2^31 - 1;"
-                                                    " march fewer rays at a time"));
-    // marching.march_pooled's factor: k, or k m with m = ceil(K / (k budget)) >= 1
-    const int64_t factor = std::min<int64_t>(
-        INT32_MAX, budget > 0 ? pool * std::max<int64_t>(1, (samples + pool * budget - 1) /
-                                                              (pool * budget))
-                              : pool);
-    if (budget > 0) {
-      std::vector<std::pair<int64_t, const Found*>> ordered;
-      for (const auto& kv : found) ordered.emplace_back(kv.first, &kv.second);
-      tensorflow::Shard(NumThreads(ctx), workers->workers,
-                        static_cast<int64_t>(ordered.size()), 100000,
-            [&](int64_t begin, int64_t end) {
-              for (int64_t j = begin; j < end; ++j) {
-                const int64_t first = ordered[j].first;
-                const Found& f = *ordered[j].second;
-                Buffer b;  // about a group per factor samples, and a few a ray more
-                b.Reserve(f.size() / factor + 2 * static_cast<int64_t>(f.ends.size()));
-                int64_t s = 0;
-                for (size_t k = 0; k < f.ends.size(); ++k) {
-                  const int64_t r = first + static_cast<int64_t>(k);
-                  Pooler group(&b, factor, static_cast<int32_t>(r), count[r]);
-                  for (; s < f.ends[k]; ++s) {
-                    const Found::Sample& x = f[s];
-                    group.Add(x.i, x.t0, x.t1, x.tp, x.p);
-                  }
-                  group.Close();
-                }
-                tensorflow::mutex_lock lock(mu);
-                shards.emplace(first, std::move(b));
-              }
-            });
-    }
+  }
+
+  // The kept samples of each shard in found pooled by `factor` into shards.
+  static void PoolFound(OpKernelContext* ctx, const std::map<int64_t, Found>& found,
+                        const int32_t* count, int64_t factor,
+                        std::map<int64_t, Buffer>* shards) {
+    std::vector<std::pair<int64_t, const Found*>> ordered;
+    for (const auto& kv : found) ordered.emplace_back(kv.first, &kv.second);
+    tensorflow::mutex mu;
+    ParallelFor(ctx, static_cast<int64_t>(ordered.size()), 100000,
+                [&](int64_t begin, int64_t end) {
+      for (int64_t j = begin; j < end; ++j) {
+        const int64_t first = ordered[j].first;
+        const Found& f = *ordered[j].second;
+        Buffer b;  // about a group per factor samples, and a few a ray more
+        b.Reserve(f.size() / factor + 2 * static_cast<int64_t>(f.ends.size()));
+        int64_t s = 0;
+        for (size_t k = 0; k < f.ends.size(); ++k) {
+          const int64_t r = first + static_cast<int64_t>(k);
+          Pooler group(&b, factor, static_cast<int32_t>(r), count[r]);
+          for (; s < f.ends[k]; ++s) {
+            const Found::Sample& x = f[s];
+            group.Add(x.i, x.t0, x.t1, x.tp, x.p);
+          }
+          group.Close();
+        }
+        tensorflow::mutex_lock lock(mu);
+        shards->emplace(first, std::move(b));
+      }
+    });
+  }
+
+  // The shards' groups, in ray order, as the op's outputs, with the counts.
+  static void WriteGroups(OpKernelContext* ctx, const std::map<int64_t, Buffer>& shards,
+                          int64_t samples, int64_t factor) {
     int64_t total = 0;
     std::vector<std::pair<int64_t, const Buffer*>> parts;  // (output offset, buffer)
     for (const auto& kv : shards) {
       parts.emplace_back(total, &kv.second);
       total += static_cast<int64_t>(kv.second.ray.size());
     }
-
     Tensor* out[9];
     for (int j = 0; j < 9; ++j) {
       TensorShape shape = j == 4 ? TensorShape({total, 3})
@@ -229,7 +238,6 @@ class MarchOp : public OpKernel {
     }
   }
 
- private:
   int res_ = 1;
   bool jitter_ = false;
 };

@@ -173,19 +173,16 @@ class FusedMLPOp : public OpKernel {
     float* ys = y->flat<float>().data();
     float* hs = hidden->flat<float>().data();
     const int64_t blocks = (n + kBlock - 1) / kBlock;
-    auto* workers = ctx->device()->tensorflow_cpu_worker_threads();
 #if defined(CHEAPER_NERF_X86) && defined(__GNUC__)
     if (kernels_.bf16) {
       const bf16::Packed packed = bf16::Pack(net);
-      tensorflow::Shard(NumThreads(ctx), workers->workers, blocks, 50000,
-                        [&](int64_t begin, int64_t end) {
+      ParallelFor(ctx, blocks, 50000, [&](int64_t begin, int64_t end) {
         bf16::ForwardBlocks(net, packed, xs, n, begin, end, ys);
       });
       return;
     }
 #endif
-    tensorflow::Shard(NumThreads(ctx), workers->workers, blocks, 100000,
-                      [&](int64_t begin, int64_t end) {
+    ParallelFor(ctx, blocks, 100000, [&](int64_t begin, int64_t end) {
       Scratch s(net);
       for (int64_t blk = begin; blk < end; ++blk) {
         const int64_t r0 = blk * kBlock;
@@ -210,6 +207,27 @@ class FusedMLPOp : public OpKernel {
   Kernels kernels_{};
 };
 
+// Where a chunk's weight-gradient partials live: every layer's dW [pad_i, pad_i+1] then
+// db [pad_i+1], padded, one such run of floats per chunk of points.
+struct ChunkLayout {
+  std::vector<size_t> w_at, b_at;  // each layer's offset in a chunk's run
+  size_t per_chunk = 0;            // floats in a chunk's run
+  int64_t chunks = 1, blocks = 0, blocks_per_chunk = 0;
+
+  ChunkLayout(const Net& net, int64_t n) {
+    for (int i = 0; i < net.layers(); ++i) {
+      w_at.push_back(per_chunk);
+      per_chunk += static_cast<size_t>(net.pad[i]) * net.pad[i + 1];
+      b_at.push_back(per_chunk);
+      per_chunk += net.pad[i + 1];
+    }
+    // a fixed split of N whatever the thread count, so one thread and many sum alike
+    chunks = std::max<int64_t>(1, std::min<int64_t>(kMaxChunks, (n + kChunk - 1) / kChunk));
+    blocks = (n + kBlock - 1) / kBlock;
+    blocks_per_chunk = (blocks + chunks - 1) / chunks;
+  }
+};
+
 class FusedMLPGradOp : public OpKernel {
  public:
   explicit FusedMLPGradOp(OpKernelConstruction* ctx) : OpKernel(ctx) {
@@ -227,96 +245,104 @@ class FusedMLPGradOp : public OpKernel {
     const Tensor& hidden = ctx->input(first_dy + 1);
     OP_REQUIRES_OK(ctx, ExpectShape(dy, "dy", {n, net.dims[layers]}));
     OP_REQUIRES_OK(ctx, ExpectHidden(hidden, n, h));
-    const bool kept = hidden.dim_size(0) == n && n > 0 && layers > 1;
-
     Tensor* dx = nullptr;
     OP_REQUIRES_OK(ctx, ctx->allocate_output(0, TensorShape({n, net.dims[0]}), &dx));
-    tensorflow::OpOutputList d_weights, d_biases;
-    OP_REQUIRES_OK(ctx, ctx->output_list("d_weights", &d_weights));
-    OP_REQUIRES_OK(ctx, ctx->output_list("d_biases", &d_biases));
 
-    // per chunk: every layer's dW [D_i, pad_i+1] ... and db [pad_i+1], padded
-    std::vector<size_t> w_at, b_at;
-    size_t per_chunk = 0;
-    for (int i = 0; i < layers; ++i) {
-      w_at.push_back(per_chunk);
-      per_chunk += static_cast<size_t>(net.pad[i]) * net.pad[i + 1];
-      b_at.push_back(per_chunk);
-      per_chunk += net.pad[i + 1];
-    }
-    const int64_t chunks = std::max<int64_t>(
-        1, std::min<int64_t>(kMaxChunks, (n + kChunk - 1) / kChunk));
-    const int64_t blocks = (n + kBlock - 1) / kBlock;
-    const int64_t blocks_per_chunk = (blocks + chunks - 1) / chunks;
-    std::vector<float> partial(per_chunk * chunks, 0.0f);
-
-    const float* xs = x.flat<float>().data();
-    const float* dys = dy.flat<float>().data();
-    const float* hs = hidden.flat<float>().data();
-    float* dxs = dx->flat<float>().data();
-    auto* workers = ctx->device()->tensorflow_cpu_worker_threads();
+    const ChunkLayout layout(net, n);
+    std::vector<float> partial(layout.per_chunk * layout.chunks, 0.0f);
+    const Rows rows{x.flat<float>().data(), dy.flat<float>().data(),
+                    hidden.flat<float>().data(), dx->flat<float>().data(), n,
+                    hidden.dim_size(0) == n && n > 0 && layers > 1};
 #if defined(CHEAPER_NERF_X86) && defined(__GNUC__)
     const bf16::Packed packed = kernels_.bf16 ? bf16::Pack(net) : bf16::Packed();
+#else
+    const int packed = 0;
 #endif
-    tensorflow::Shard(NumThreads(ctx), workers->workers, chunks, 1000000,
-                      [&](int64_t begin, int64_t end) {
+    ParallelFor(ctx, layout.chunks, 1000000, [&](int64_t begin, int64_t end) {
       Scratch s(net);
-      std::vector<float*> dw(layers), db(layers);
       for (int64_t c = begin; c < end; ++c) {
-        float* mine = partial.data() + c * per_chunk;
-        for (int i = 0; i < layers; ++i) {
-          dw[i] = mine + w_at[i];
-          db[i] = mine + b_at[i];
-        }
-        const int64_t first = c * blocks_per_chunk;
-        const int64_t last = std::min(blocks, (c + 1) * blocks_per_chunk);
-#if defined(CHEAPER_NERF_X86) && defined(__GNUC__)
-        if (kernels_.bf16) {  // the activations computed again, in bfloat16
-          bf16::BackwardBlocks(net, packed, xs, dys, n, first, last, dxs, dw.data(), db.data());
-          continue;
-        }
-#endif
-        for (int64_t blk = first; blk < last; ++blk) {
-          const int64_t r0 = blk * kBlock;
-          const int rows = static_cast<int>(std::min<int64_t>(kBlock, n - r0));
-          const int d0 = net.dims[0], dl = net.dims[layers];
-          kernels_.copy_in(xs + r0 * d0, d0, d0, rows, s.act[0], net.pad[0]);
-          if (kept) {
-            for (int i = 1, col = 0; i < layers; col += net.dims[i], ++i) {
-              kernels_.copy_in(hs + r0 * h + col, h, net.dims[i], rows, s.act[i], net.pad[i]);
-            }
-          } else {
-            kernels_.forward(net, s.act[0], net.pad[0], s.act.data(), layers - 1);
-          }
-          kernels_.copy_in(dys + r0 * dl, dl, dl, rows, s.dz, net.pad[layers]);
-          kernels_.backward(net, s.act.data(), rows, s.dz, s.dh, s.dx, dw.data(), db.data());
-          kernels_.copy_out(s.dx, net.pad[0], rows, dxs + r0 * d0, d0, d0);
-        }
+        BackwardChunk(net, layout, rows, packed, c, &s, partial.data() + c * layout.per_chunk);
       }
     });
+    OP_REQUIRES_OK(ctx, SumChunks(ctx, net, layout, partial));
+  }
 
-    // the chunks' partial sums, in chunk order, unpadded into the outputs
+ private:
+  // The rows the backward reads and writes: x [N, D0], dy [N, D_L], hidden [N, H] (when
+  // kept), dx [N, D0].
+  struct Rows {
+    const float *x, *dy, *hidden;
+    float* dx;
+    int64_t n;
+    bool kept;  // the forward kept the hidden activations
+  };
+
+  // Chunk c's blocks of points: dx written where its rows are, the weights' gradients
+  // summed into the chunk's own partials (ChunkLayout).
+  template <typename PackedNet>
+  void BackwardChunk(const Net& net, const ChunkLayout& layout, const Rows& rows,
+                     const PackedNet& packed, int64_t c, Scratch* s, float* mine) const {
+    const int layers = net.layers(), h = net.hidden();
+    std::vector<float*> dw(layers), db(layers);
     for (int i = 0; i < layers; ++i) {
+      dw[i] = mine + layout.w_at[i];
+      db[i] = mine + layout.b_at[i];
+    }
+    const int64_t first = c * layout.blocks_per_chunk;
+    const int64_t last = std::min(layout.blocks, (c + 1) * layout.blocks_per_chunk);
+#if defined(CHEAPER_NERF_X86) && defined(__GNUC__)
+    if (kernels_.bf16) {  // the activations computed again, in bfloat16
+      bf16::BackwardBlocks(net, packed, rows.x, rows.dy, rows.n, first, last, rows.dx,
+                           dw.data(), db.data());
+      return;
+    }
+#endif
+    const int d0 = net.dims[0], dl = net.dims[layers];
+    for (int64_t blk = first; blk < last; ++blk) {
+      const int64_t r0 = blk * kBlock;
+      const int m = static_cast<int>(std::min<int64_t>(kBlock, rows.n - r0));
+      kernels_.copy_in(rows.x + r0 * d0, d0, d0, m, s->act[0], net.pad[0]);
+      if (rows.kept) {
+        for (int i = 1, col = 0; i < layers; col += net.dims[i], ++i) {
+          kernels_.copy_in(rows.hidden + r0 * h + col, h, net.dims[i], m, s->act[i],
+                           net.pad[i]);
+        }
+      } else {
+        kernels_.forward(net, s->act[0], net.pad[0], s->act.data(), layers - 1);
+      }
+      kernels_.copy_in(rows.dy + r0 * dl, dl, dl, m, s->dz, net.pad[layers]);
+      kernels_.backward(net, s->act.data(), m, s->dz, s->dh, s->dx, dw.data(), db.data());
+      kernels_.copy_out(s->dx, net.pad[0], m, rows.dx + r0 * d0, d0, d0);
+    }
+  }
+
+  // The chunks' partial sums, in chunk order, unpadded into d_weights and d_biases.
+  static absl::Status SumChunks(OpKernelContext* ctx, const Net& net,
+                                const ChunkLayout& layout, const std::vector<float>& partial) {
+    tensorflow::OpOutputList d_weights, d_biases;
+    TF_RETURN_IF_ERROR(ctx->output_list("d_weights", &d_weights));
+    TF_RETURN_IF_ERROR(ctx->output_list("d_biases", &d_biases));
+    for (int i = 0; i < net.layers(); ++i) {
       const int din = net.dims[i], dout = net.dims[i + 1], pout = net.pad[i + 1];
       Tensor *gw = nullptr, *gb = nullptr;
-      OP_REQUIRES_OK(ctx, d_weights.allocate(i, TensorShape({din, dout}), &gw));
-      OP_REQUIRES_OK(ctx, d_biases.allocate(i, TensorShape({dout}), &gb));
+      TF_RETURN_IF_ERROR(d_weights.allocate(i, TensorShape({din, dout}), &gw));
+      TF_RETURN_IF_ERROR(d_biases.allocate(i, TensorShape({dout}), &gb));
       float* w = gw->flat<float>().data();
       float* b = gb->flat<float>().data();
       std::fill(w, w + static_cast<size_t>(din) * dout, 0.0f);
       std::fill(b, b + dout, 0.0f);
-      for (int64_t c = 0; c < chunks; ++c) {
-        const float* pw = partial.data() + c * per_chunk + w_at[i];
-        const float* pb = partial.data() + c * per_chunk + b_at[i];
+      for (int64_t c = 0; c < layout.chunks; ++c) {
+        const float* pw = partial.data() + c * layout.per_chunk + layout.w_at[i];
+        const float* pb = partial.data() + c * layout.per_chunk + layout.b_at[i];
         for (int k = 0; k < din; ++k) {
           for (int j = 0; j < dout; ++j) w[k * dout + j] += pw[k * pout + j];
         }
         for (int j = 0; j < dout; ++j) b[j] += pb[j];
       }
     }
+    return absl::OkStatus();
   }
 
- private:
   Kernels kernels_{};
 };
 

@@ -1,4 +1,4 @@
-// What both C++ op files use from TensorFlow (included by hash_encoding.cc, marching.cc).
+// What the C++ op files use from TensorFlow (included by each op's .cc).
 #ifndef CHEAPER_NERF_TF_NATIVE_TF_OP_H_
 #define CHEAPER_NERF_TF_NATIVE_TF_OP_H_
 
@@ -6,6 +6,7 @@
 #include <cstdint>
 #include <initializer_list>
 #include <string>
+#include <utility>
 
 #include "tensorflow/core/framework/op.h"
 #include "tensorflow/core/framework/op_kernel.h"
@@ -24,6 +25,17 @@ namespace shape_inference = tensorflow::shape_inference;
 // The op's CPU threads (TensorFlow's intra-op pool).
 inline int NumThreads(OpKernelContext* ctx) {
   return ctx->device()->tensorflow_cpu_worker_threads()->num_threads;
+}
+
+// work(begin, end) over [0, total) on the op's CPU threads, in shards TensorFlow sizes
+// from cost_per_unit (about the cycles one unit takes): tensorflow::Shard on the
+// intra-op pool.
+template <typename Work>
+inline void ParallelFor(OpKernelContext* ctx, int64_t total, int64_t cost_per_unit,
+                        Work&& work) {
+  auto* workers = ctx->device()->tensorflow_cpu_worker_threads();
+  tensorflow::Shard(workers->num_threads, workers->workers, total, cost_per_unit,
+                    std::forward<Work>(work));
 }
 
 // An op is a trust boundary: every input is checked before its memory is read.

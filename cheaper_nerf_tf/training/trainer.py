@@ -13,6 +13,7 @@ in them, so that checkpoints of older runs restore unchanged; a time budget
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -179,6 +180,30 @@ class Trainer(Run):
         self._train_step, self._step_warm = self.make_train_step(), self.policy.warm
 
     def _train(self, until: Optional[int], max_seconds: Optional[float]) -> Dict[str, float]:
+        call = self._begin(until, max_seconds)
+        if call is None:
+            return {"steps_run": 0, "seconds": 0.0, "train_seconds": 0.0}
+        if self._writer is None:
+            self._writer = (tf.summary.create_file_writer(self.run_dir) if self.is_chief
+                            else tf.summary.create_noop_writer())
+        first_time = len(self.step_times)
+        t_begin = time.perf_counter()
+        progress = self._run_steps(call, self._writer)
+        self._writer.flush()
+        stats = dict(progress.stats)
+        counted = len(self.step_times) - first_time
+        if counted:
+            stats.update(mean_mlp_points=call.points_sum / counted,
+                         mean_composited_fraction=call.fraction_sum / counted)
+        stats.update(steps_run=self.step_value - call.start, train_seconds=call.train_seconds,
+                     seconds=time.perf_counter() - t_begin, grid_points=self.grid_points,
+                     **self.health.counters())
+        return stats
+
+    def _begin(self, until: Optional[int], max_seconds: Optional[float]) -> Optional["_Call"]:
+        """A call's start: --fresh, the restore, the sampler's catch-up (training time),
+        the config written, the budget's share; None (said why) where nothing is left to
+        train."""
         t = self.cfg.train
         end = t.max_steps if until is None else min(until, t.max_steps)
         if t.fresh and not self._fresh_done:
@@ -190,18 +215,18 @@ class Trainer(Run):
             self.log(f"the time budget of {budget:.0f} s is spent ({self.elapsed:.0f} s of "
                      f"training by step {start}): nothing to train (a larger --budget or "
                      "--max_seconds trains on)")
-            return {"steps_run": 0, "seconds": 0.0, "train_seconds": 0.0}
+            return None
         t_grid = time.perf_counter()
         # a run stopped between its step and that step's refresh: the refresh counts as
         # training time
         self.sampler.catch_up(start, self.grid_density)
-        train_seconds = time.perf_counter() - t_grid
+        caught_up = time.perf_counter() - t_grid
         spent_before = self.elapsed  # this call's budget counts from here (catch-up included)
-        self.elapsed += train_seconds
+        self.elapsed += caught_up
         self.write_config()
         if start >= end:
             self.log(f"already at step {start} >= {end}: nothing to train")
-            return {"steps_run": 0, "seconds": 0.0, "train_seconds": 0.0}
+            return None
         if budget > 0:
             left = budget - spent_before
             max_seconds = left if max_seconds is None else min(max_seconds, left)
@@ -211,22 +236,21 @@ class Trainer(Run):
             self._announced = True
             self.log(f"{self.scene.summary()}; method {self.cfg.render.method}; "
                      f"{devices.describe()}")
+        return _Call(start, end, max_seconds, caught_up)
+
+    def _run_steps(self, call: "_Call", writer) -> hooks.Progress:
+        """The loop of one call: a step, its in-step hooks (training time), then, after a
+        finite step, the others; a checkpoint on Ctrl-C. Returns the progress hook."""
+        budget = self.cfg.train.max_seconds
         dataset = batching.train_dataset(self._batcher_for, self.strategy,
-                                         t.batch_size, start, end)
+                                         self.cfg.train.batch_size, call.start, call.end)
         # under auto, cheaper_occ's unpruned warm-up steps may run in bfloat16 (precision.py)
-        warm = self.policy.warm_policy is not None and start < self.cfg.render.occ_warmup
-        if self._writer is None:
-            self._writer = (tf.summary.create_file_writer(self.run_dir) if self.is_chief
-                            else tf.summary.create_noop_writer())
-        writer = self._writer
+        warm = self.policy.warm_policy is not None and call.start < self.cfg.render.occ_warmup
         loop_hooks, progress, saver = self._hooks(writer)
         in_step = [h for h in loop_hooks if h.in_step]
         after = [h for h in loop_hooks if not h.in_step]
         info: Optional[hooks.StepInfo] = None
         bad_run = 0
-        points_sum = fraction_sum = 0.0  # over this call's steps (len(step_times) counts them)
-        first_time = len(self.step_times)
-        t_begin = time.perf_counter()
         batches = iter(dataset)
         with checkpoints.SaveOnInterrupt(self.save, lambda: self.step_value,
                                          self.log), self.policy.using(warm):
@@ -241,13 +265,14 @@ class Trainer(Run):
                 if self.budget_lr is not None:  # the decay follows the budget's time
                     self.budget_lr.fraction.assign(self.elapsed / budget)
                 stats = self._train_step(batch).to_floats()
-                info = hooks.StepInfo(self.step_value, stats, end, finite=stats.finite >= 1)
-                points_sum += stats.mlp_points
-                fraction_sum += stats.composited_fraction
+                info = hooks.StepInfo(self.step_value, stats, call.end,
+                                      finite=stats.finite >= 1)
+                call.points_sum += stats.mlp_points
+                call.fraction_sum += stats.composited_fraction
                 for h in in_step:  # part of the step's cost
                     h.after_step(info)
                 dt = time.perf_counter() - t0
-                train_seconds += dt
+                call.train_seconds += dt
                 self.elapsed += dt
                 self.step_times.append(dt)
                 progress.count()
@@ -256,9 +281,8 @@ class Trainer(Run):
                                                    self.run_dir)
                     continue
                 bad_run = 0
-                info.time_up = max_seconds is not None and train_seconds >= max_seconds
-                info.seconds_left = (None if max_seconds is None
-                                     else max(max_seconds - train_seconds, 0))
+                info.time_up = call.time_up()
+                info.seconds_left = call.seconds_left()
                 for h in after:
                     h.after_step(info)
                 if info.time_up:
@@ -266,16 +290,7 @@ class Trainer(Run):
             saver.last_finite = bad_run == 0
             for h in loop_hooks:
                 h.end(info)
-        writer.flush()
-        stats = dict(progress.stats)
-        counted = len(self.step_times) - first_time
-        if counted:
-            stats.update(mean_mlp_points=points_sum / counted,
-                         mean_composited_fraction=fraction_sum / counted)
-        stats.update(steps_run=self.step_value - start, train_seconds=train_seconds,
-                     seconds=time.perf_counter() - t_begin, grid_points=self.grid_points,
-                     **self.health.counters())
-        return stats
+        return progress
 
     def _batcher_for(self, batch_size: int) -> batching.RayBatcher:
         """The training-ray batcher of batch_size rays (cached: it holds the images)."""
@@ -302,3 +317,24 @@ class Trainer(Run):
         scalars.update(seconds_per_step=sec_per_step, lr=lr)
         self.rays_per_second = t.batch_size / sec_per_step
         return scalars
+
+
+@dataclasses.dataclass
+class _Call:
+    """One train() call's steps: from start to end, within max_seconds of training
+    (None: no limit); train_seconds so far (the catch-up's, then each step's), and the
+    sums of its steps' MLP points and composited fractions."""
+
+    start: int
+    end: int
+    max_seconds: Optional[float]
+    train_seconds: float
+    points_sum: float = 0.0
+    fraction_sum: float = 0.0
+
+    def time_up(self) -> bool:
+        return self.max_seconds is not None and self.train_seconds >= self.max_seconds
+
+    def seconds_left(self) -> Optional[float]:
+        return (None if self.max_seconds is None
+                else max(self.max_seconds - self.train_seconds, 0))

@@ -116,26 +116,7 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
     from cheaper_nerf_tf.training.trainer import Trainer
 
     os.makedirs(run_root, exist_ok=True)
-    settings = {"scene": s.scene, "data_dir": s.data_dir, "eval_images": s.eval_images,
-                "seed": s.seed, "precision": s.precision, "extra": list(s.extra),
-                "quick": s.quick, "converge_db": converge_db}
-    if s.eval_ratio > 0:  # an open-ended schedule: the budget may grow between runs
-        first = 1.0 if s.quick else SERIES_FIRST  # --quick: seconds, not minutes
-        times = series_times(s.budget_seconds, s.eval_ratio, first)
-        settings.update(eval_series=[first, s.eval_ratio], eval_stride=s.eval_stride)
-    else:
-        times = eval_times(s.budget_seconds, n_evals)
-        settings.update(budget_seconds=s.budget_seconds, eval_times=times)
-        if s.eval_stride:
-            settings["eval_stride"] = s.eval_stride
-    if s.schedule != "constant":  # absent for the constant rate: older run roots resume
-        settings["schedule"] = s.schedule
-    if s.final_stride:
-        settings["final_stride"] = s.final_stride
-    if s.score_at:
-        settings["score_at"] = list(s.score_at)
-    if s.variants:
-        settings["variants"] = [[label, base, list(f)] for label, base, f in s.variants]
+    settings, times = budget_settings(s, n_evals, converge_db)
     progress = Progress(run_root, settings, methods, log, owned=[shard] if shard else None)
     trained = [shard] if shard else methods
     times = progress.settings.get("eval_times", times)  # a grown budget keeps the old ones
@@ -176,24 +157,7 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
                 # at the budget's end is scored there all the same (it has no other state)
                 run["done"].append(i)
                 continue
-            res = trainer.evaluate("test", indices=eval_pos, write=False, nets=("vgg",))
-            np.save(os.path.join(trainer.run_dir, "last_view.npy"), res["images"][0])
-            mlp = run["rounds"][-1]["mlp_points"] if run["rounds"] else float("nan")
-            run["curve"].append({"step": run["step"], "seconds": run["train_seconds"],
-                                 "psnr": res["psnr"], "ssim": res["ssim"],
-                                 "lpips_vgg": res["lpips_vgg"], "mlp_points": mlp})
-            run["eval_rounds"].append(i)
-            if t_end in s.score_at:
-                score_views(trainer, run, t_end, eval_positions(n_test, 0, s.final_stride or 8),
-                            log)
-            run["done"].append(i)
-            log(f"[{m}] {run['train_seconds']:.1f} s training, step {run['step']}: "
-                f"test PSNR {res['psnr']:.2f}, SSIM {res['ssim']:.4f}, "
-                f"LPIPS {res['lpips_vgg']:.4f}")
-            if has_converged(run["curve"], converge_db):
-                run["stop"] = "converged"
-                log(f"[{m}] converged: under {converge_db} dB gained over the last "
-                    "quarter of its training time")
+            evaluate_round(trainer, run, m, i, t_end, s, eval_pos, n_test, converge_db, log)
             progress.save()
     for m in trained:
         progress.runs[m]["stop"] = progress.runs[m]["stop"] or "budget"
@@ -208,6 +172,58 @@ def compare_budget(s: Settings, run_root: str, methods: List[str], n_evals: int,
             "eval_times": times, "images": images,
             "target": first.images[first.splits["test"][eval_pos[0]]],
             "config": {m: trainers[m].cfg.to_dict() for m in methods}}
+
+
+def budget_settings(s: Settings, n_evals: int, converge_db: float):
+    """What a budget study's run root records of its settings (a resume must match them),
+    and its evaluation times in seconds of training."""
+    settings = {"scene": s.scene, "data_dir": s.data_dir, "eval_images": s.eval_images,
+                "seed": s.seed, "precision": s.precision, "extra": list(s.extra),
+                "quick": s.quick, "converge_db": converge_db}
+    if s.eval_ratio > 0:  # an open-ended schedule: the budget may grow between runs
+        first = 1.0 if s.quick else SERIES_FIRST  # --quick: seconds, not minutes
+        times = series_times(s.budget_seconds, s.eval_ratio, first)
+        settings.update(eval_series=[first, s.eval_ratio], eval_stride=s.eval_stride)
+    else:
+        times = eval_times(s.budget_seconds, n_evals)
+        settings.update(budget_seconds=s.budget_seconds, eval_times=times)
+        if s.eval_stride:
+            settings["eval_stride"] = s.eval_stride
+    if s.schedule != "constant":  # absent for the constant rate: older run roots resume
+        settings["schedule"] = s.schedule
+    if s.final_stride:
+        settings["final_stride"] = s.final_stride
+    if s.score_at:
+        settings["score_at"] = list(s.score_at)
+    if s.variants:
+        settings["variants"] = [[label, base, list(f)] for label, base, f in s.variants]
+    return settings, times
+
+
+def evaluate_round(trainer, run: Dict, m: str, i: int, t_end: float, s: Settings,
+                   eval_pos: List[int], n_test: int, converge_db: float,
+                   log: Callable) -> None:
+    """Round i's evaluation of method m's run at t_end seconds: a point of its curve on
+    the test views at eval_pos (its last view kept for the report), every final_stride-th
+    view scored where t_end is one of --score_at, and the converged stop where its curve
+    has flattened."""
+    res = trainer.evaluate("test", indices=eval_pos, write=False, nets=("vgg",))
+    np.save(os.path.join(trainer.run_dir, "last_view.npy"), res["images"][0])
+    mlp = run["rounds"][-1]["mlp_points"] if run["rounds"] else float("nan")
+    run["curve"].append({"step": run["step"], "seconds": run["train_seconds"],
+                         "psnr": res["psnr"], "ssim": res["ssim"],
+                         "lpips_vgg": res["lpips_vgg"], "mlp_points": mlp})
+    run["eval_rounds"].append(i)
+    if t_end in s.score_at:
+        score_views(trainer, run, t_end, eval_positions(n_test, 0, s.final_stride or 8), log)
+    run["done"].append(i)
+    log(f"[{m}] {run['train_seconds']:.1f} s training, step {run['step']}: "
+        f"test PSNR {res['psnr']:.2f}, SSIM {res['ssim']:.4f}, "
+        f"LPIPS {res['lpips_vgg']:.4f}")
+    if has_converged(run["curve"], converge_db):
+        run["stop"] = "converged"
+        log(f"[{m}] converged: under {converge_db} dB gained over the last "
+            "quarter of its training time")
 
 
 def scored(trainer, run: Dict, positions: List[int], log: Optional[Callable] = None) -> Dict:
