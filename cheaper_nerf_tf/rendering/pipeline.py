@@ -25,6 +25,12 @@ from cheaper_nerf_tf.rendering.rays import clip_to_box
 from cheaper_nerf_tf.rendering.samples import Noise, RayBatch
 
 
+def query_points(field: Field, points: tf.Tensor, viewdirs: tf.Tensor, **noise):
+    """The field at flat, already pooled points [N, 3] with view directions [N, 3]
+    -> rgb [N, 3], sigma [N] (field.query; the mesh export's colours)."""
+    return field.query(points, viewdirs, **noise)
+
+
 def render_pass(field: Field, rays: RayBatch, samples, background: tf.Tensor, *,
                 use_mask: bool, threshold: float = 0.0, kernel: str = "auto",
                 noise: Noise = Noise(), distortion: bool = False) -> StageOutput:

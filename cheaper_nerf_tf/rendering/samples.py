@@ -178,7 +178,7 @@ class Pruned:
     [R, P]: the pooled samples (a merged group's mean z in all its columns, its summed
     delta in its first); where [N, 2] int64 (ray, column) of the evaluated points;
     points [N, 3]; point_deltas [N]; segment [N] int32: the piece of its ray a point
-    belongs to (early stopping, estimators.query_in_segments); pieces: how many;
+    belongs to (early stopping, query_in_segments); pieces: how many;
     early_stop: the transmittance below which later pieces are skipped; merge [] int32:
     columns merged per group (1: plain pruning).
     """
