@@ -84,17 +84,25 @@ def test_make_train_drums_at_800(drums_800, tmp_path, method):
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, out[-3000:]
     assert "800x800" in out and "step 20/20" in out
-    # scoring at full size would take too long here: the views for a person are a preview
-    # at 200x200 on a CPU, with a line per view and no PSNR (a preview is not a score)
-    assert re.search(r"rendering \d+ test views \(a preview, not a score\) at 200x200 "
-                     r"\(\d+ rays", out), out[-2000:]
-    assert re.search(r"test preview 1/\d+: ", out), out[-2000:]
-    assert "held-out test views: PSNR" not in out and "make eval prints the PSNR" in out
-    views = sorted(os.listdir(run_dir / "final_views"))
-    assert "000_rgb.png" in views
     from PIL import Image
 
-    assert Image.open(run_dir / "final_views" / "000_rgb.png").size == (200, 200)
+    views = sorted(os.listdir(run_dir / "final_views"))
+    assert "000_rgb.png" in views
+    if method == "cheaper_hash" and not ALL:
+        # one 800x800 view in well under make train's 120-s allowance (29 s on the AVX2
+        # EPYC): scored at full size, make eval's figure
+        assert re.search(r"held-out test views: PSNR [\d.]+ dB, SSIM [\d.]+ over 1 views "
+                         r"at full size \(800x800\)", out), out[-2000:]
+        assert Image.open(run_dir / "final_views" / "000_rgb.png").size == (800, 800)
+    else:
+        # scoring at full size would take too long here: the views for a person are a
+        # preview at 200x200 on a CPU, a line per view and no PSNR (a preview is not a
+        # score)
+        assert re.search(r"rendering \d+ test views \(a preview, not a score\) at 200x200 "
+                         r"\(\d+ rays", out), out[-2000:]
+        assert re.search(r"test preview 1/\d+: ", out), out[-2000:]
+        assert "held-out test views: PSNR" not in out and "make eval prints the PSNR" in out
+        assert Image.open(run_dir / "final_views" / "000_rgb.png").size == (200, 200)
     print(f"\n{method}: make train at 800x800, 20 steps: {wall:.0f} s wall, peak RSS "
           f"{peak:.2f} GB")
     assert peak < PEAK_LIMIT_GB, f"peak RSS {peak:.2f} GB"
