@@ -263,18 +263,20 @@ def _hash_encode_grad(op, d_features):
     rows = op.inputs[1].shape[0]
     if rows is None:
         raise ValueError("HashEncode's gradient needs the table's row count")
-    # HashEncodeGrad sees the points, not the table: d_features [N, L F'] of another F'
-    # would give a gradient [rows, F'] that does not fit the table
-    features = op.outputs[0]
-    if d_features.shape.is_fully_defined() and features.shape.is_fully_defined():
-        if d_features.shape != features.shape:
+    # HashEncodeGrad checks d_features' rows against the points, but it sees no table: a
+    # width L F' of another F' would give a gradient [rows, F'] that does not fit it. The
+    # width is static wherever the table is (the train step's included), so the check
+    # costs the step nothing; only an unknown width is checked when the step runs
+    want, got = op.outputs[0].shape[-1], d_features.shape[-1]
+    checks = []
+    if want is not None and got is not None:
+        if want != got:
             raise ValueError(f"HashEncode's gradient: d_features has shape {d_features.shape}"
-                             f", the features {features.shape}")
-        checks = []
+                             f", the features {op.outputs[0].shape}")
     else:
         checks = [tf.debugging.assert_equal(
-            tf.shape(d_features), tf.shape(features),
-            message="HashEncode's gradient: d_features must have the features' shape")]
+            tf.shape(d_features)[-1], tf.shape(op.outputs[0])[-1],
+            message="HashEncode's gradient: d_features must have the features' width")]
     with tf.control_dependencies(checks):
         return [None, encode_grad(op.inputs[0], d_features, rows=rows, **attrs)]
 

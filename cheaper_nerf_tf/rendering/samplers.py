@@ -20,15 +20,14 @@ MarchingSampler (estimators.py: the occupancy grid), ProposalSampler (proposal.p
 
 from __future__ import annotations
 
-from typing import Callable, Dict, List, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import tensorflow as tf
 
 from cheaper_nerf_tf.rendering import compositing, sampling
+from cheaper_nerf_tf.rendering.occupancy import DensityFn
 from cheaper_nerf_tf.rendering.outputs import StageOutput
 from cheaper_nerf_tf.rendering.samples import Intervals, RayBatch
-
-DensityFn = Callable[[tf.Tensor], tf.Tensor]
 
 
 class Sampler:

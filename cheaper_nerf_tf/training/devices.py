@@ -85,13 +85,14 @@ def cpu_kind() -> str:
     """The CPU as a figure must name it: '<model name>, family F model M, <vector ISA>,
     <bfloat16 unit or 'no bfloat16 unit'>'."""
     model, flags = cpu_info()
-    parts = [model, cpu_family(), cpu_isa(flags), cpu_bf16() or "no bfloat16 unit"]
+    parts = [model, cpu_family(), cpu_isa(flags), cpu_bf16(flags) or "no bfloat16 unit"]
     return ", ".join(p for p in parts if p)
 
 
-def cpu_bf16() -> Optional[str]:
-    """'AMX-BF16' or 'AVX512-BF16' when the CPU has it, else None."""
-    flags = cpu_info()[1]
+def cpu_bf16(flags: Optional[List[str]] = None) -> Optional[str]:
+    """'AMX-BF16' or 'AVX512-BF16' when the CPU has it (flags: cpu_info's, read when not
+    given), else None."""
+    flags = cpu_info()[1] if flags is None else flags
     if "amx_bf16" in flags:
         return "AMX-BF16"
     return "AVX512-BF16" if "avx512_bf16" in flags else None
@@ -109,7 +110,7 @@ def describe() -> str:
             names.append(details.get("device_name", g.name))
         return f"{len(gpus)} GPU: {', '.join(names)}"
     model, flags = cpu_info()
-    unit = cpu_bf16() or "no bfloat16 unit"
+    unit = cpu_bf16(flags) or "no bfloat16 unit"
     known = ", ".join(p for p in (cpu_family(), cpu_isa(flags)) if p)
     return f"CPU ({model}, {known + ', ' if known else ''}{os.cpu_count()} cores, {unit})"
 
