@@ -28,7 +28,10 @@ from cheaper_nerf_tf.errors import ConfigError
 RAY_CLIPS = ("auto", "aabb", "none")
 PRECISIONS = ("auto", "float32", "mixed_bfloat16", "mixed_float16")
 DENSITY_ACTIVATIONS = ("relu", "softplus")
-DATASET_TYPES = ("auto", "blender", "llff", "procedural")
+DATASET_TYPES = ("auto", "blender", "llff", "transforms", "colmap", "procedural")
+SCENE_KINDS = ("auto", "forward", "360", "object")  # data/scene_kind.py
+CONTRACTIONS = ("auto", "none", "linf", "l2")  # rendering/contraction.py
+SPACINGS = ("auto", "linear", "piecewise")  # rendering/proposal.py
 STRATEGIES = ("default", "mirrored", "multi_worker")
 KERNELS = ("auto", "native", "tf")
 
@@ -40,7 +43,13 @@ class DataConfig:
     data_dir: str = setting("", "Scene folder; default data/<layout>/<scene> "
                             "(data.default_data_dir).")
     dataset_type: str = setting("auto", "Scene layout; auto guesses from the name or the "
-                                "folder.", choices=DATASET_TYPES)
+                                "folder (transforms: Instant-NGP's or nerfstudio's "
+                                "transforms.json; colmap: sparse/0 beside images/).",
+                                choices=DATASET_TYPES)
+    scene_kind: str = setting("auto", "What the cameras see: forward (NDC where the layout "
+                              "has depth bounds), 360 (unbounded: contracted space), object "
+                              "(a box); auto: from the cameras, printed "
+                              "(data/scene_kind.py).", choices=SCENE_KINDS)
     white_bkgd: bool = setting(True, "Blender: composite over white (else black); LLFF "
                                "scenes have no alpha.")
     downscale: int = setting(1, "Blender: area-downscale factor (2 = the original half_res).",
@@ -74,8 +83,9 @@ class ModelConfig:
                                  shapes="always")
     density_activation: str = setting("relu", "Activation giving sigma >= 0.",
                                       choices=DENSITY_ACTIVATIONS)
-    raw_noise_std: float = setting(0.0, "Noise on density logits in training.",
-                                   range="[0, 1000]")
+    raw_noise_std: Optional[float] = setting(
+        None, "Noise on density logits in training (default: the scene kind's: 1 for a "
+        "forward-facing scene, the reference's LLFF setting, else 0).", range="[0, 1000]")
     @property
     def fine_depth(self) -> int:
         return self.netdepth_fine or self.netdepth
@@ -112,10 +122,10 @@ class HashConfig:
 class ProposalConfig:
     """The proposal estimator (rendering/proposal.py; cheaper_prop): small density fields
     that sample each ray in rounds; shape group 'proposal'."""
-    prop_samples: Tuple[int, ...] = setting((64,), "Proposal rounds: samples per ray of "
-                                            "each round's network, first to last (the "
-                                            "field then takes --n_samples).",
-                                            shapes="proposal")
+    prop_samples: Optional[Tuple[int, ...]] = setting(
+        None, "Proposal rounds: samples per ray of each round's network, first to last (the "
+        "field then takes --n_samples; default: the scene kind's: 64, and 128,64 for a "
+        "360 scene).", shapes="proposal")
     prop_levels: int = setting(5, "Proposal networks: hash levels.", range="[1, 32]",
                                shapes="proposal")
     prop_log2_size: int = setting(15, "Proposal networks: log2 of the table entries per "
@@ -161,7 +171,14 @@ class RenderConfig:
     mask_threshold: float = setting(0.0, "Cheaper-NeRF: drop samples with sigma <= threshold "
                                     "before compositing.", range="[0, 1e6]")
     ray_clip: str = setting("auto", "Clip rays to the scene box (auto: the method's, where "
-                            "its occupancy grid covers the box).", choices=RAY_CLIPS)
+                            "its occupancy grid covers the box; never on a 360 scene).",
+                            choices=RAY_CLIPS)
+    contraction: str = setting("auto", "Hash fields: contract points before the box "
+                               "(rendering/contraction.py; auto: linf on a 360 scene, else "
+                               "none).", choices=CONTRACTIONS)
+    spacing: str = setting("auto", "Proposal sampling: linear in t, or piecewise (nerfacto's: "
+                           "linear to 1, then in disparity; auto: piecewise on a 360 scene).",
+                           choices=SPACINGS)
     aabb: Tuple[float, ...] = setting((), "Scene box xmin,ymin,zmin,xmax,ymax,zmax (default: "
                                       "the scene's own).")
     occ_resolution: int = setting(64, "Grid methods: grid cells per axis.", range="[1, 512]",
@@ -261,11 +278,12 @@ class TrainConfig:
                                  "learning rate then decays by the elapsed fraction f of the "
                                  "budget, lr = lrate * 0.1 ** (f / 2.5): at the end 0.4x, as "
                                  "the step decay ends over --max_steps.", range="[0, 1e9]")
-    distortion: float = setting(0.0, "Weight of mip-NeRF 360's distortion loss on the "
-                                "final pass's weights, added to the photometric loss "
-                                "(rendering/regularizers.py; in the rays' own parameter, "
-                                "so NDC and Blender scenes want different weights; 0: off).",
-                                range="[0, 1e6]")
+    distortion: Optional[float] = setting(
+        None, "Weight of mip-NeRF 360's distortion loss on the final pass's weights, added "
+        "to the photometric loss (rendering/regularizers.py; in the rays' own parameter, or "
+        "the piecewise spacing's s, so scene kinds want different weights; 0: off; "
+        "default: the scene kind's: 0.002 on a 360 scene, nerfacto's, else 0).",
+        range="[0, 1e6]")
     precrop_iters: int = setting(0, "Steps trained on centre crops.", range="[0, inf)")
     precrop_frac: float = setting(0.5, "Centre-crop fraction.", range="(0, 1]")
     log_every: int = setting(50, "Steps between progress lines and summaries.",
@@ -357,8 +375,9 @@ class Config:
                               f"steps, but --max_seconds={self.train.max_seconds:g} decays the "
                               "learning rate by the elapsed fraction of the budget: leave "
                               "--lrate_decay_steps at 0")
-        if any(not 1 <= n <= 8192 for n in self.proposal.prop_samples) or not \
-                self.proposal.prop_samples:
+        if self.proposal.prop_samples is not None and (any(
+                not 1 <= n <= 8192 for n in self.proposal.prop_samples)
+                or not self.proposal.prop_samples):
             raise ConfigError(f"--prop_samples={','.join(map(str, self.proposal.prop_samples))}"
                               ": give one or more samples-per-ray counts, each in [1, 8192]")
         h = self.hash

@@ -6,6 +6,7 @@ import json
 import math
 import os
 import tempfile
+import types
 
 import imageio.v3 as iio
 import numpy as np
@@ -262,11 +263,13 @@ def test_every_setting_is_declared_once_with_its_help_and_every_flag_has_a_setti
 def test_the_resume_check_covers_exactly_the_settings_that_shape_variables():
     """checkpoints.settings_mismatch reads config.setting's `shapes`: changing any such
     setting is named, changing any other is not."""
+    from cheaper_nerf_tf.methods import kinds
     from cheaper_nerf_tf.training.checkpoints import settings_mismatch
 
-    base = methods.resolve(config_lib.Config().replace(
+    base = methods.resolve(kinds.kind_defaults(config_lib.Config().replace(
         render={"method": "cheaper_occ", "n_importance": 8},
-        model={"netdepth_fine": 4, "netwidth_fine": 64}, train={"precision": "mixed_float16"}))
+        model={"netdepth_fine": 4, "netwidth_fine": 64}, train={"precision": "mixed_float16"}),
+        types.SimpleNamespace(kind="object", name="a box")))
     # a group's settings shape only the runs of a method that has the part
     group_base = {"hash": base.replace(render={"method": "cheaper_hash", "n_importance": 0}),
                   "proposal": base.replace(render={"method": "cheaper_prop",

@@ -148,12 +148,15 @@ def test_fern_poses_match_the_published_ones(tmp_path):
     # the written scene loads like fern and trains (make train SCENE=custom)
     out = tmp_path / "myfern"
     sfm.write_llff(res, photos, str(out), factor=4, log=lambda s: None)
-    assert sorted(os.listdir(out)) == ["images", "images_4", "poses_bounds.npy"]
+    assert sorted(os.listdir(out)) == ["images", "images_4", "poses_bounds.npy", "scene.flags"]
+    flags_text = open(out / "scene.flags").read()
+    assert "--scene_kind=forward" in flags_text and "--llff_factor=4" in flags_text
     from cheaper_nerf_tf.cli.flags import config_from_flagfile
     from cheaper_nerf_tf.training.trainer import Trainer
 
     cfg = config_from_flagfile("experiments/configs/custom.flags", [
-        f"--data_dir={out}", "--llff_factor=4", "--max_steps=2", f"--run_dir={tmp_path / 'run'}",
+        f"--flagfile={out / 'scene.flags'}", f"--data_dir={out}", "--max_steps=2",
+        f"--run_dir={tmp_path / 'run'}",
         "--netdepth=2", "--netwidth=16", "--multires=4", "--batch_size=64", "--image_every=0"])
     trainer = Trainer(cfg, log=lambda s: None)
     assert trainer.scene.width == 126 and trainer.scene.ndc

@@ -30,7 +30,7 @@ import os
 import shutil
 import tempfile
 import time
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -312,6 +312,7 @@ def write_llff(res: SfMResult, folder: str, out: str, factor: int,
                         "OUT") from None
     try:
         np.save(os.path.join(tmp, "poses_bounds.npy"), llff_poses_bounds(res))
+        kind, why = write_scene_flags(res, tmp, factor)
         os.makedirs(os.path.join(tmp, "images"))
         small = os.path.join(tmp, f"images_{factor}") if factor > 1 else None
         if small:
@@ -332,7 +333,27 @@ def write_llff(res: SfMResult, folder: str, out: str, factor: int,
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return {"out": out, "images": os.path.join(out, "images"),
-            "downscaled": os.path.join(out, f"images_{factor}") if factor > 1 else ""}
+            "downscaled": os.path.join(out, f"images_{factor}") if factor > 1 else "",
+            "kind": kind, "why": why}
+
+
+SCENE_FLAGS = "scene.flags"
+
+
+def write_scene_flags(res: SfMResult, out: str, factor: int) -> Tuple[str, str]:
+    """<out>/scene.flags: the scene kind the cameras show (data/scene_kind.py) and the
+    image folder written, which make train reads after the scene's own flagfile.
+    Returns (kind, why)."""
+    from cheaper_nerf_tf.data import scene_kind
+
+    opengl = res.c2w.copy()
+    opengl[:, :3, 1:3] *= -1.0  # OpenCV's y down, z forward -> OpenGL's y up, z back
+    kind, why = scene_kind.classify(opengl)
+    lines = ["# written by make poses (cheaper_nerf_tf/capture/sfm.py); make train reads it",
+             f"# the cameras: {why}", f"--scene_kind={kind}", f"--llff_factor={factor}"]
+    with open(os.path.join(out, SCENE_FLAGS), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    return kind, why
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray):

@@ -82,8 +82,8 @@ def _define(section, f, flag_values: flags.FlagValues) -> None:
         flags.DEFINE_enum(f.name, f.default, list(f.metadata["choices"]), help_text,
                           flag_values=flag_values)
     elif kind == "list":
-        flags.DEFINE_list(f.name, [str(x) for x in f.default], help_text,
-                          flag_values=flag_values)
+        flags.DEFINE_list(f.name, None if f.default is None else [str(x) for x in f.default],
+                          help_text, flag_values=flag_values)
     else:
         getattr(flags, f"DEFINE_{kind}")(f.name, f.default, help_text, flag_values=flag_values)
 
@@ -91,7 +91,7 @@ def _define(section, f, flag_values: flags.FlagValues) -> None:
 def _value(section, field, value):
     """A parsed flag's value as the setting's type (lists become tuples of numbers)."""
     hint = _hint(section, field)
-    if typing.get_origin(hint) is not tuple:
+    if typing.get_origin(hint) is not tuple or value is None:
         return value
     item = typing.get_args(hint)[0]
     try:

@@ -2,7 +2,10 @@
 
     python -m cheaper_nerf_tf.cli.poses --images=path/to/photos \
         --out=data/nerf_llff_data/<name>
-    make train SCENE=custom DATA_DIR=data/nerf_llff_data/<name> ARGS=--llff_factor=<F>
+    make train SCENE=custom DATA_DIR=data/nerf_llff_data/<name>
+
+The folder's scene.flags records the scene kind the cameras show and the image folder
+written; make train reads it after the scene's flagfile.
 """
 
 import os
@@ -39,7 +42,7 @@ def main(argv):
                           seed=f.seed, threads=f.threads)
         factor = f.factor or auto_factor(res.width)
         # res.source: the photos as registered (turned upright where EXIF said so)
-        sfm.write_llff(res, res.source, out, factor, log=cli.log)
+        wrote = sfm.write_llff(res, res.source, out, factor, log=cli.log)
     cli.log(f"registered {len(res.names)} of {len(res.names) + len(res.unregistered)} photos "
             f"in {res.seconds:.0f} s ({res.num_points} points, mean reprojection error "
             f"{res.reprojection_error:.2f} px, focal {res.focal:.1f} px at "
@@ -48,10 +51,11 @@ def main(argv):
         total = len(res.names) + len(res.unregistered)
         cli.log(f"left out (not registered): {', '.join(res.unregistered)}; the scene covers "
                 f"{len(res.names)} of the {total} views")
-    flag = "" if factor == 8 else f" ARGS=--llff_factor={factor}"
     folders = "images/" + (f", images_{factor}/" if factor > 1 else " (at full size)")
-    cli.log(f"wrote {out} (poses_bounds.npy, {folders}); train with: "
-            f"make train SCENE=custom DATA_DIR={out}{flag}")
+    cli.log(f"scene kind: {wrote['kind']} ({wrote['why']}); {sfm.SCENE_FLAGS} records it and "
+            f"the image folder")
+    cli.log(f"wrote {out} (poses_bounds.npy, {folders}, {sfm.SCENE_FLAGS}); train with: "
+            f"make train SCENE=custom DATA_DIR={out}")
 
 
 def run():

@@ -5,22 +5,25 @@ from __future__ import annotations
 import os
 
 from cheaper_nerf_tf.config import DataConfig
+from cheaper_nerf_tf.data import colmap
 from cheaper_nerf_tf.data.base import Scene
 from cheaper_nerf_tf.data.blender import load_blender
 from cheaper_nerf_tf.data.llff import load_llff
+from cheaper_nerf_tf.data.transforms import is_transforms_dir, load_transforms
 from cheaper_nerf_tf.errors import DataError
 
 BLENDER_SCENES = ("chair", "drums", "ficus", "hotdog", "lego", "materials", "mic", "ship")
 LLFF_SCENES = ("fern", "flower", "fortress", "horns", "leaves", "orchids", "room", "trex")
 EMBEDDED = "embedded"
 
-__all__ = ["Scene", "load_scene", "load_blender", "load_llff", "default_data_dir",
+__all__ = ["Scene", "load_scene", "load_blender", "load_llff", "load_transforms",
+           "default_data_dir",
            "resolve_dataset_type", "BLENDER_SCENES", "LLFF_SCENES", "EMBEDDED"]
 
 
 def resolve_dataset_type(cfg: DataConfig) -> str:
-    """'blender', 'llff' or 'procedural': from --dataset_type, else from the scene name,
-    else from the files in --data_dir."""
+    """'blender', 'llff', 'transforms', 'colmap' or 'procedural': from --dataset_type, else
+    from the scene name, else from the files in --data_dir."""
     if cfg.dataset_type != "auto":
         return cfg.dataset_type
     if cfg.scene == EMBEDDED:
@@ -34,9 +37,18 @@ def resolve_dataset_type(cfg: DataConfig) -> str:
             return "blender"
         if os.path.isfile(os.path.join(cfg.data_dir, "poses_bounds.npy")):
             return "llff"
+        if is_transforms_dir(cfg.data_dir):
+            return "transforms"
+        if colmap.model_dir(cfg.data_dir):
+            return "colmap"
+        if os.path.isdir(cfg.data_dir):
+            raise DataError(f"{cfg.data_dir} holds none of transforms_train.json (Blender), "
+                            "poses_bounds.npy (LLFF), transforms.json (Instant-NGP, "
+                            "nerfstudio) or sparse/0/ (COLMAP): pose the photos first (make "
+                            "poses IMAGES=...)")
     known = ", ".join((EMBEDDED,) + BLENDER_SCENES + LLFF_SCENES)
     raise DataError(f"unknown scene '{cfg.scene}': use one of {known}, or give --data_dir "
-                    "of a Blender or LLFF scene folder (and --dataset_type)")
+                    "of a scene folder (Blender, LLFF, transforms.json or COLMAP)")
 
 
 def default_data_dir(cfg: DataConfig) -> str:
@@ -44,14 +56,27 @@ def default_data_dir(cfg: DataConfig) -> str:
     kind = resolve_dataset_type(cfg)
     if kind == "procedural":
         return os.path.join("data", f"{EMBEDDED}_{cfg.procedural_size}")
+    if kind in ("transforms", "colmap"):
+        raise DataError(f"--dataset_type={kind} needs --data_dir (DATA_DIR=) of the "
+                        "capture folder")
     layout = "nerf_synthetic" if kind == "blender" else "nerf_llff_data"
     return os.path.join("data", layout, cfg.scene)
 
 
-def load_scene(cfg: DataConfig) -> Scene:
-    """Load (or, for the embedded scene, generate and load) the configured scene."""
+def load_scene(cfg: DataConfig, log=print) -> Scene:
+    """Load (or, for the embedded scene, generate and load) the configured scene; log:
+    where a loader says the scene kind it found (data/scene_kind.py)."""
     kind = resolve_dataset_type(cfg)
     root = cfg.data_dir or default_data_dir(cfg)
+    if kind in ("blender", "procedural") and cfg.scene_kind not in ("auto", "object"):
+        raise DataError(f"--scene_kind={cfg.scene_kind}: a {kind} scene is an object in a "
+                        "box (leave --scene_kind=auto)")
+    if kind == "transforms":
+        return load_transforms(root, kind=cfg.scene_kind, llffhold=cfg.llffhold,
+                               white_bkgd=cfg.white_bkgd, name=cfg.scene, log=log)
+    if kind == "colmap":
+        return colmap.load_colmap(root, kind=cfg.scene_kind, llffhold=cfg.llffhold,
+                                  name=cfg.scene, log=log)
     if kind == "procedural":
         from cheaper_nerf_tf.data import procedural
 
@@ -64,4 +89,5 @@ def load_scene(cfg: DataConfig) -> Scene:
         return load_blender(root, white_bkgd=cfg.white_bkgd, downscale=cfg.downscale,
                             testskip=cfg.testskip, name=cfg.scene)
     return load_llff(root, factor=cfg.llff_factor, llffhold=cfg.llffhold,
-                     do_spherify=cfg.spherify, ndc=cfg.ndc, name=cfg.scene)
+                     do_spherify=cfg.spherify, ndc=cfg.ndc, name=cfg.scene,
+                     kind=cfg.scene_kind, log=log)

@@ -8,6 +8,7 @@ from typing import Dict, Optional, Union
 
 import numpy as np
 
+from cheaper_nerf_tf.data.cameras import Intrinsics
 from cheaper_nerf_tf.data.images import ImageSet
 from cheaper_nerf_tf.errors import DataError, first_line
 
@@ -30,7 +31,12 @@ class Scene:
       name: the scene name, for logs.
       ndc: rays are mapped to normalized device coordinates (forward-facing LLFF).
       render_poses: [M, 4, 4] a camera path for videos (orbit or spiral), if known.
-      aabb: [2, 3] a world-space box that holds the scene's content, if known.
+      aabb: [2, 3] a world-space box that holds the scene's content, if known (a 360
+        scene's: the cube its cameras are in, which its contraction leaves as it is).
+      kind: 'object', 'forward' or '360' (data/scene_kind.py).
+      intrinsics: the camera's model (data/cameras.py) where it is not NeRF's centred
+        pinhole of `focal` (a real capture's principal point, two focal lengths, lens
+        distortion); None: the pinhole.
     """
 
     images: Union[ImageSet, np.ndarray]
@@ -46,6 +52,17 @@ class Scene:
     ndc: bool = False
     render_poses: Optional[np.ndarray] = None
     aabb: Optional[np.ndarray] = None
+    kind: str = "object"
+    intrinsics: Optional[Intrinsics] = None
+
+    def directions(self) -> Optional[np.ndarray]:
+        """[H, W, 3] float32 camera-space ray directions (OpenGL axes, z = -1) through
+        every pixel centre where the camera is not the centred pinhole; None where it is
+        (rays.camera_directions computes those)."""
+        intr = self.intrinsics
+        if intr is None or intr.is_centred_pinhole():
+            return None
+        return intr.directions()
 
     def downscaled(self, factor: int) -> "Scene":
         """The same cameras at 1/factor of the size (focal scaled alike, as NeRF's half_res
@@ -63,13 +80,16 @@ class Scene:
 
             return resize(img, (h, w), anti_aliasing=True).astype(np.float32)
 
+        intr = None if self.intrinsics is None else self.intrinsics.resized(w, h)
         return dataclasses.replace(self, images=ImageSet(len(src), h, w, read), height=h,
-                                   width=w, focal=self.focal * w / self.width)
+                                   width=w, focal=self.focal * w / self.width,
+                                   intrinsics=intr)
 
     def summary(self) -> str:
         counts = ", ".join(f"{k} {len(v)}" for k, v in self.splits.items())
         return (f"{self.name}: {self.height}x{self.width}, focal {self.focal:.2f}, "
-                f"near {self.near:.3g} far {self.far:.3g}{' (NDC)' if self.ndc else ''}, {counts}")
+                f"near {self.near:.3g} far {self.far:.3g}{' (NDC)' if self.ndc else ''}, "
+                f"{self.kind}, {counts}")
 
 
 def require_dir(path: str, what: str, fix: str) -> None:

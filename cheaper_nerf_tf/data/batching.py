@@ -40,12 +40,14 @@ class RayBatcher:
     Pixels are drawn uniformly over all training images (with replacement); during the
     first `precrop_iters` steps only from the central `precrop_frac` of each image.
     `images` are [N, H, W, 3], uint8 (the batch divides by 255) or float32 in [0, 1], or
-    a data.images.Split.
+    a data.images.Split; `directions` [H, W, 3] the camera's ray of each pixel where it is
+    not the centred pinhole of `focal` (Scene.directions).
     """
 
     def __init__(self, images: np.ndarray, poses: np.ndarray, focal: float, *,
                  batch_size: int, seed: int, precrop_iters: int = 0,
-                 precrop_frac: float = 0.5, ndc_near: Optional[float] = None):
+                 precrop_frac: float = 0.5, ndc_near: Optional[float] = None,
+                 directions: Optional[np.ndarray] = None):
         self.images = device_pixels(images)  # [N*H*W, 3]
         self.poses = tf.constant(poses[:, :3, :4], tf.float32)
         self.n, self.h, self.w = images.shape[:3]
@@ -54,6 +56,9 @@ class RayBatcher:
         self.seed = int(seed)
         self.precrop_iters = int(precrop_iters)
         self.ndc_near = ndc_near
+        # a real lens's ray of every pixel (Scene.directions), looked up per batch
+        self.table = None if directions is None else tf.constant(
+            np.asarray(directions, np.float32).reshape(-1, 3))
         dh = max(1, int(self.h // 2 * precrop_frac))
         dw = max(1, int(self.w // 2 * precrop_frac))
         self.crop = (self.h // 2 - dh, self.h // 2 + dh, self.w // 2 - dw, self.w // 2 + dw)
@@ -80,7 +85,7 @@ class RayBatcher:
         col = tf.minimum(tf.cast(lo_c + u[:, 2] * (hi_c - lo_c), tf.int64), self.w - 1)
         flat = (img * self.h + row) * self.w + col
         origins, dirs = rays_from_pixels(col, row, tf.gather(self.poses, img), self.h, self.w,
-                                         self.focal)
+                                         self.focal, self.table)
         viewdirs = tf.math.l2_normalize(dirs, axis=-1)
         if self.ndc_near is not None:
             origins, dirs = ndc_rays(self.h, self.w, self.focal, self.ndc_near, origins, dirs)
@@ -118,7 +123,7 @@ def scene_batcher(scene, train_cfg, batch_size: int) -> RayBatcher:
     return RayBatcher(images, scene.poses[idx], scene.focal, batch_size=batch_size,
                       seed=train_cfg.seed, precrop_iters=train_cfg.precrop_iters,
                       precrop_frac=train_cfg.precrop_frac,
-                      ndc_near=1.0 if scene.ndc else None)
+                      ndc_near=1.0 if scene.ndc else None, directions=scene.directions())
 
 
 TRAIN_KEYS = ("origins", "directions", "viewdirs", "rgb")

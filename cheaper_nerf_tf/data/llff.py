@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 
+from cheaper_nerf_tf.data import scene_kind
 from cheaper_nerf_tf.data.base import (
     Scene,
     composite,
@@ -92,7 +93,8 @@ def spiral_path(poses: np.ndarray, bounds: np.ndarray, n_frames: int = 120, n_ro
 
 
 def load_llff(root: str, *, factor: int = 8, llffhold: int = 8, do_spherify: bool = False,
-              ndc: bool = True, bd_factor: float = 0.75, name: str = "") -> Scene:
+              ndc: bool = True, bd_factor: float = 0.75, name: str = "", kind: str = "auto",
+              log=print) -> Scene:
     """Load an LLFF scene.
 
     Steps, as in the NeRF reference: LLFF's [down, right, back] rotation columns become
@@ -100,6 +102,11 @@ def load_llff(root: str, *, factor: int = 8, llffhold: int = 8, do_spherify: boo
     poses are recentred on their average (or spherified); every llffhold-th image is the
     test (and val) split. The focal length in poses_bounds.npy is for the full-size
     images; it is scaled by the width of the images actually read.
+
+    kind (data/scene_kind.py; 'auto': from the cameras): a forward-facing scene is
+    recentred (NDC with ndc, or spherified with do_spherify, the reference's options);
+    a 360 one (or an object) is normalised as scene_kind.normalise says, without NDC,
+    and the depth bounds are not used.
 
     Returns:
       A Scene; with ndc, near/far are 0/1 in NDC (rays are mapped by rays.ndc_rays with
@@ -112,6 +119,12 @@ def load_llff(root: str, *, factor: int = 8, llffhold: int = 8, do_spherify: boo
     images = _image_set(root, factor, arr.shape[0], pb_path)
     _, h, w, _ = images.shape
     poses, bounds, focal = _llff_cameras(arr, w, pb_path, bd_factor)
+    found, why = scene_kind.classify(poses)
+    chosen = found if kind == "auto" else kind
+    if not do_spherify:  # the reference's spherify keeps its own meaning: a box to give
+        log(scene_kind.describe(kind, found, why))
+    if chosen != "forward" and not do_spherify:
+        return _normalised_scene(root, images, poses, focal, llffhold, name, chosen)
     if do_spherify:
         poses34, bounds, render_poses = spherify(poses, bounds)
     else:
@@ -139,7 +152,31 @@ def load_llff(root: str, *, factor: int = 8, llffhold: int = 8, do_spherify: boo
                  splits={"train": train, "val": test, "test": test},
                  background=np.zeros(3, np.float32),
                  name=name or os.path.basename(os.path.normpath(root)), ndc=use_ndc,
-                 render_poses=render_poses.astype(np.float32), aabb=aabb)
+                 render_poses=render_poses.astype(np.float32), aabb=aabb,
+                 kind="forward" if use_ndc else "object")
+
+
+def held_out(n: int, llffhold: int):
+    """(train, test) indices of n images: every llffhold-th is held out."""
+    if llffhold <= 0:
+        raise DataError(f"--llffhold={llffhold} must be >= 1 (every llffhold-th image is "
+                        "held out)")
+    test = np.arange(n)[::llffhold]
+    return np.setdiff1d(np.arange(n), test), test
+
+
+def _normalised_scene(root, images, poses, focal, llffhold, name, kind) -> Scene:
+    """An LLFF-layout capture that is not forward-facing (a walk around something, as
+    make poses writes it): normalised cameras (scene_kind.normalise), no NDC."""
+    norm = scene_kind.normalise(poses, kind)
+    train, test = held_out(len(images), llffhold)
+    images.load(train)
+    return Scene(images=images, poses=norm.poses, height=images.shape[1],
+                 width=images.shape[2], focal=focal, near=norm.near, far=norm.far,
+                 splits={"train": train, "val": test, "test": test},
+                 background=np.zeros(3, np.float32),
+                 name=name or os.path.basename(os.path.normpath(root)),
+                 render_poses=norm.render_poses, aabb=norm.aabb, kind=kind)
 
 
 def read_poses_bounds(pb_path: str) -> np.ndarray:

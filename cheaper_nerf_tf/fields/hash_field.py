@@ -43,6 +43,7 @@ import tensorflow as tf
 from cheaper_nerf_tf import native
 from cheaper_nerf_tf.fields.hash_encoding import HashEncoding, spherical_harmonics
 from cheaper_nerf_tf.fields.pooling import check_poolable, group_mean
+from cheaper_nerf_tf.rendering.contraction import contract
 
 # padded point counts, a factor sqrt(2) apart, multiples of 256: 1024 .. 2^19
 BUCKETS = tuple(int(256 * math.ceil(2 ** (10 + i / 2) / 256)) for i in range(19))
@@ -100,15 +101,18 @@ class HashField(keras.Model):
       pool_factor: Cheaper-NeRF's k (1: every sample is an MLP point).
       xla: run the query under XLA with padded shapes.
       kernel: the encoding's implementation ("auto", "native", "tf": HashEncoding).
+      contraction: "none", or how points are contracted before the box maps them
+        (rendering/contraction.py: "linf", "l2"; the box is then the contracted one).
     """
 
     def __init__(self, aabb: Sequence[float] = (-1.5, -1.5, -1.5, 1.5, 1.5, 1.5),
                  num_levels: int = 16, features_per_level: int = 2, log2_table_size: int = 15,
                  min_res: int = 16, max_res: int = 512, hidden: int = 64,
                  geo_features: int = 15, pool_factor: int = 1, xla: bool = True,
-                 kernel: str = "auto", **kwargs):
+                 kernel: str = "auto", contraction: str = "none", **kwargs):
         super().__init__(**kwargs)
         box = np.asarray(aabb, np.float32).reshape(2, 3)
+        self.contraction = str(contraction)
         self.lower = tf.constant(box[0])
         self.extent = tf.constant(box[1] - box[0])
         self.pool_factor = int(pool_factor)
@@ -130,7 +134,8 @@ class HashField(keras.Model):
                       "features_per_level": features_per_level,
                       "log2_table_size": log2_table_size, "min_res": min_res,
                       "max_res": max_res, "hidden": hidden, "geo_features": geo_features,
-                      "pool_factor": pool_factor, "xla": xla, "kernel": kernel}
+                      "pool_factor": pool_factor, "xla": xla, "kernel": kernel,
+                      "contraction": contraction}
         spec = tf.TensorSpec([None, 3], tf.float32)
         self._jit = tf.function(self._query_dense, jit_compile=True,
                                 input_signature=[spec, spec])
@@ -192,7 +197,7 @@ class HashField(keras.Model):
 
     # --- the networks --------------------------------------------------------------------
     def _unit(self, points):
-        return (points - self.lower) / self.extent
+        return (contract(points, self.contraction) - self.lower) / self.extent
 
     def _density_raw(self, points):
         return self._density_net(self.encoding(self._unit(points)))

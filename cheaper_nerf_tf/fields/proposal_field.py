@@ -19,6 +19,7 @@ import tensorflow as tf
 
 from cheaper_nerf_tf.fields.hash_encoding import HashEncoding
 from cheaper_nerf_tf.fields.hash_field import fused_dense, inside_unit_cube, trunc_exp
+from cheaper_nerf_tf.rendering.contraction import contract
 
 
 @keras.saving.register_keras_serializable(package="cheaper_nerf_tf")
@@ -30,14 +31,16 @@ class ProposalDensity(keras.Model):
       num_levels, log2_table_size, min_res, max_res: HashEncoding's (2 features a level).
       hidden: units of the one hidden layer.
       kernel: the encoding's ("auto", "native", "tf").
+      contraction: the field's (HashField's): points contracted before the box.
     """
 
     def __init__(self, aabb: Sequence[float], num_levels: int = 5, log2_table_size: int = 15,
                  min_res: int = 16, max_res: int = 128, hidden: int = 16,
-                 kernel: str = "auto", **kwargs):
+                 kernel: str = "auto", contraction: str = "none", **kwargs):
         kwargs.setdefault("dtype", "float32")
         super().__init__(**kwargs)
         box = np.asarray(aabb, np.float32).reshape(2, 3)
+        self.contraction = str(contraction)
         self.lower = tf.constant(box[0])
         self.extent = tf.constant(box[1] - box[0])
         self.encoding = HashEncoding(num_levels, 2, log2_table_size, min(min_res, max_res),
@@ -46,7 +49,8 @@ class ProposalDensity(keras.Model):
         self.out = keras.layers.Dense(1, name="density_out")
         self._arch = {"aabb": box.reshape(-1).tolist(), "num_levels": num_levels,
                       "log2_table_size": log2_table_size, "min_res": min_res,
-                      "max_res": max_res, "hidden": hidden, "kernel": kernel}
+                      "max_res": max_res, "hidden": hidden, "kernel": kernel,
+                      "contraction": contraction}
 
     def build_for(self) -> "ProposalDensity":
         """Create the weights by one call (before a checkpoint restore)."""
@@ -55,7 +59,8 @@ class ProposalDensity(keras.Model):
 
     def call(self, points):
         """points [N, 3] -> sigma [N] float32, exactly 0 outside the box."""
-        u = (tf.convert_to_tensor(points, tf.float32) - self.lower) / self.extent
+        u = (contract(tf.convert_to_tensor(points, tf.float32), self.contraction)
+             - self.lower) / self.extent
         feats = self.encoding(u)
         if self.encoding.kernel == "native":  # one C++ op beside the C++ lookup
             raw = fused_dense(feats, [self.hidden, self.out])[:, 0]

@@ -53,6 +53,8 @@ class Method:
       fine_stage: whether --n_importance > 0 (a fine field) is allowed.
       bf16_warmup: whether, under --precision=auto, the steps before the grid's first
         refresh may run in bfloat16 while the rest runs in float32 (precision.py).
+      unbounded: whether it models a 360 scene (its fields on contracted points,
+        training/setup.py's kind_defaults).
     """
 
     name = ""
@@ -63,6 +65,7 @@ class Method:
     shape_groups: frozenset = frozenset()
     fine_stage = True
     bf16_warmup = False
+    unbounded = False
 
     @classmethod
     def all_defaults(cls) -> Dict[str, Any]:
@@ -118,7 +121,8 @@ class Method:
         """What a train step asks of rendering besides the rays (pipeline.render_rays's
         keywords): the reference's density noise, and the per-ray distortion where
         losses() uses it."""
-        return {"noise_std": cfg.model.raw_noise_std, "distortion": cfg.train.distortion > 0}
+        return {"noise_std": cfg.model.raw_noise_std or 0.0,
+                "distortion": (cfg.train.distortion or 0.0) > 0}
 
     def losses(self, cfg: Config, rendered, target: tf.Tensor) -> Dict[str, tf.Tensor]:
         """The loss terms of a training batch by name, in the order they are summed
@@ -128,7 +132,7 @@ class Method:
         is the optimizer's, decoupled from the loss.)"""
         out = {f"rgb_{stage}": tf.reduce_mean(tf.square(o.rgb - target))
                for stage, o in rendered.stages().items()}
-        if cfg.train.distortion > 0:
+        if (cfg.train.distortion or 0.0) > 0:
             out["distortion"] = cfg.train.distortion * tf.reduce_mean(
                 tf.cast(rendered.final.distortion, tf.float32))
         return out

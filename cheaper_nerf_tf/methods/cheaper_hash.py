@@ -13,6 +13,7 @@ from cheaper_nerf_tf.fields.hash_field import HashField, bucket_of
 from cheaper_nerf_tf.methods import hooks, optimizers
 from cheaper_nerf_tf.methods.base import Logger, register
 from cheaper_nerf_tf.methods.cheaper_occ import CheaperOcc
+from cheaper_nerf_tf.rendering.contraction import CONTRACTED_BOX
 
 # the finest hash level resolves half a pixel of the training views, and never less than
 # this (the thumbnail scenes' tuned value: lego_100 spans ~100 pixels, lego_200 ~210)
@@ -29,6 +30,20 @@ def pixels_across(scene, box: np.ndarray) -> float:
     centres = scene.poses[scene.splits["train"], :3, 3]
     dist = float(np.linalg.norm(centres - (lo + hi) / 2, axis=-1).mean())
     return float((hi - lo).max() * scene.focal / max(dist, 1e-6))
+
+
+def contraction_of(cfg: Config) -> str:
+    """--contraction as the fields take it ('none' until a scene resolves 'auto')."""
+    c = cfg.render.contraction
+    return "none" if c == "auto" else c
+
+
+def field_box(cfg: Config, box) -> np.ndarray:
+    """[2, 3] the box a hash field's encoding spans: the scene's, or the contracted
+    space's (rendering/contraction.py) where points are contracted."""
+    if contraction_of(cfg) != "none":
+        return CONTRACTED_BOX
+    return np.asarray(box, np.float32).reshape(2, 3)
 
 
 def scene_hash_max_res(scene, box: np.ndarray) -> int:
@@ -64,12 +79,14 @@ class CheaperHash(CheaperOcc):
         return cfg.replace(hash={"hash_max_res": res})
 
     def build_field(self, cfg: Config, stage: str, policy: str, box=None) -> HashField:
+        """The field over box [2, 3], or over the contracted box where --contraction
+        maps points first (a 360 scene)."""
         m = cfg.hash
-        return HashField(np.asarray(box).reshape(-1), m.hash_levels, m.hash_features,
+        return HashField(field_box(cfg, box).reshape(-1), m.hash_levels, m.hash_features,
                          m.hash_log2_size, m.hash_min_res, m.hash_max_res, m.hash_hidden,
                          pool_factor=cfg.render.stage_pool_factor(stage), xla=m.hash_xla,
-                         kernel=cfg.render.kernels, dtype=policy,
-                         name=stage).build_for(cfg.render.n_samples)
+                         kernel=cfg.render.kernels, contraction=contraction_of(cfg),
+                         dtype=policy, name=stage).build_for(cfg.render.n_samples)
 
     def make_optimizer(self, cfg: Config, variables: Sequence = ()) -> keras.optimizers.Optimizer:
         """Instant-NGP's Adam (--lrate on NeRF's decay, betas 0.9 and 0.99, eps 1e-15)

@@ -51,7 +51,8 @@ def render_image(render_fn: RenderFn, scene, chunk: int,
     image's totals).
     """
     s = scene
-    o, d = rays.image_rays(s.height, s.width, s.focal, c2w)
+    table = s.directions() if hasattr(s, "directions") else None
+    o, d = rays.image_rays(s.height, s.width, s.focal, c2w, table)
     o, d = tf.reshape(o, [-1, 3]), tf.reshape(d, [-1, 3])
     v = tf.math.l2_normalize(d, -1)
     if s.ndc:

@@ -126,6 +126,45 @@ def anneal(step, steps: int) -> tf.Tensor:
     return ANNEAL_SLOPE * f / ((ANNEAL_SLOPE - 1.0) * f + 1.0)
 
 
+SPACINGS = ("linear", "piecewise")
+
+
+class Spacing:
+    """Where a proposal sampler's edges live along a ray, and how they map to t.
+
+    linear: the edges are t itself, even in [near, far] (bounded scenes, NDC).
+    piecewise: nerfacto's spacing for unbounded scenes, s in [0, 1] even, through
+      g(t) = t / 2 below t = 1 (the cameras' cube of a normalised capture) and
+      1 - 1 / (2 t) beyond (linear in disparity), s = (g(t) - g(near)) / (g(far) -
+      g(near)): half the even samples near the cameras, half out to far. The
+      histograms, their resampling, the interlevel and the distortion loss then all
+      work in s (mip-NeRF 360's normalised distance), the field at the t of each s.
+    """
+
+    def __init__(self, kind: str = "linear"):
+        if kind not in SPACINGS:
+            raise ValueError(f"spacing {kind!r} is not one of {SPACINGS}")
+        self.kind = kind
+
+    def span(self, near: tf.Tensor, far: tf.Tensor) -> Tuple[tf.Tensor, tf.Tensor]:
+        """The ends [R] of each ray's edges."""
+        if self.kind == "linear":
+            return near, far
+        return tf.zeros_like(near), tf.ones_like(far)
+
+    def to_t(self, s: tf.Tensor, near: tf.Tensor, far: tf.Tensor) -> tf.Tensor:
+        """The ray parameter t [R, n] of edges s [R, n] of rays with bounds [R]."""
+        if self.kind == "linear":
+            return s
+        g0, g1 = _g(near)[:, None], _g(far)[:, None]
+        y = g0 + s * (g1 - g0)
+        return tf.where(y < 0.5, 2.0 * y, 1.0 / (2.0 - 2.0 * tf.minimum(y, 1.0 - EPS)))
+
+
+def _g(t: tf.Tensor) -> tf.Tensor:
+    return tf.where(t < 1.0, 0.5 * t, 1.0 - 0.5 / tf.maximum(t, 1.0))
+
+
 def intervals(origins: tf.Tensor, directions: tf.Tensor, edges: tf.Tensor):
     """The intervals between edges [R, n + 1] of rays [R]: their midpoints [R, n], the
     points there [R, n, 3] and their lengths in world units [R, n]."""
@@ -154,15 +193,18 @@ class ProposalSampler(Sampler):
       padding: resample_edges's share of even samples.
       anneal_steps: the annealing's length (0: none); step: the run's step variable,
         which the training rounds read it from.
+      spacing: Spacing's kind ("linear", "piecewise").
     """
 
     def __init__(self, nets: Sequence, samples: Sequence[int], *, n_samples: int,
-                 padding: float, anneal_steps: int, step: Optional[tf.Variable] = None):
+                 padding: float, anneal_steps: int, step: Optional[tf.Variable] = None,
+                 spacing: str = "linear"):
         if len(nets) != len(samples):
             raise ValueError(f"{len(nets)} proposal networks for {len(samples)} rounds")
         self.nets, self.samples = list(nets), [int(n) for n in samples]
         self.n_samples = int(n_samples)
         self.padding, self.anneal_steps, self.step = float(padding), int(anneal_steps), step
+        self.spacing = Spacing(spacing)
 
     def networks(self) -> List[Tuple[str, object]]:
         return [(f"proposal_{i}", net) for i, net in enumerate(self.nets)]
@@ -173,7 +215,8 @@ class ProposalSampler(Sampler):
         pass: k intervals a point, their deltas summed), with the rounds' histograms."""
         props = self.propose(rays.origins, rays.directions, rays.near, rays.far,
                              self.n_samples, training=training, seed=jitter)
-        mids, _, deltas = intervals(rays.origins, rays.directions, props.edges)
+        t = self.spacing.to_t(props.edges, rays.near, rays.far)
+        mids, _, deltas = intervals(rays.origins, rays.directions, t)
         return Intervals(mids, deltas, pool, edges=props.edges, rounds=props.rounds)
 
     def loss_terms(self, samples: Intervals, out) -> Dict[str, tf.Tensor]:
@@ -188,15 +231,18 @@ class ProposalSampler(Sampler):
         """The field's n intervals for rays [R] in [near, far] [R]: every round's
         network at its intervals' midpoints, each histogram resampled into the next.
         training: the histograms annealed by the run's step; seed: every round jittered
-        (None: deterministic, as in evaluation or with --noperturb)."""
+        (None: deterministic, as in evaluation or with --noperturb). The edges, the
+        rounds' included, are in the spacing's s (t itself for linear)."""
         seeds = ([None] * (len(self.nets) + 1) if seed is None else tf.unstack(
             tf.random.experimental.stateless_split(seed, len(self.nets) + 1)))
         power = (anneal(self.step, self.anneal_steps) if training and self.step is not None
                  else tf.constant(1.0))
-        edges = even_edges(near, far, self.samples[0], seeds[0])
+        lo, hi = self.spacing.span(near, far)
+        edges = even_edges(lo, hi, self.samples[0], seeds[0])
         rounds = []
         for i, net in enumerate(self.nets):
-            mids, points, deltas = intervals(origins, directions, edges)
+            mids, points, deltas = intervals(origins, directions,
+                                             self.spacing.to_t(edges, near, far))
             sigma = tf.reshape(net(tf.reshape(points, [-1, 3])), tf.shape(mids))
             weights = compositing.compute_weights(sigma, deltas)[0]
             rounds.append((edges, weights))

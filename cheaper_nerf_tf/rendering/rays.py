@@ -6,7 +6,7 @@ the camera looks along -z; poses are camera-to-world [.., 4, 4] (or [.., 3, 4]).
 
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 import tensorflow as tf
@@ -30,16 +30,23 @@ def camera_directions(px: tf.Tensor, py: tf.Tensor, height: int, width: int,
 
 
 def rays_from_pixels(px: tf.Tensor, py: tf.Tensor, c2w: tf.Tensor, height: int, width: int,
-                     focal: float) -> Tuple[tf.Tensor, tf.Tensor]:
+                     focal: float, table: Optional[tf.Tensor] = None
+                     ) -> Tuple[tf.Tensor, tf.Tensor]:
     """World rays through pixel centres.
 
     Args:
       px, py: [R] pixel indices.
       c2w: [R, 4, 4] or [R, 3, 4] camera-to-world per ray (or [4, 4] shared).
+      table: [H * W, 3] camera-space directions of every pixel (a real lens: data/
+        cameras.py), row-major; None: the centred pinhole of `focal`.
     Returns:
       origins [R, 3], directions [R, 3] (not normalized: |d| scales the sample deltas).
     """
-    dirs_cam = camera_directions(px, py, height, width, focal)
+    if table is None:
+        dirs_cam = camera_directions(px, py, height, width, focal)
+    else:
+        flat = tf.cast(py, tf.int64) * width + tf.cast(px, tf.int64)
+        dirs_cam = tf.gather(table, flat)
     c2w = tf.convert_to_tensor(c2w, tf.float32)
     rot = c2w[..., :3, :3]
     dirs = tf.linalg.matvec(rot, dirs_cam)
@@ -47,11 +54,17 @@ def rays_from_pixels(px: tf.Tensor, py: tf.Tensor, c2w: tf.Tensor, height: int, 
     return origins, dirs
 
 
-def image_rays(height: int, width: int, focal: float, c2w) -> Tuple[tf.Tensor, tf.Tensor]:
-    """All rays of one image: origins, directions, each [H, W, 3]."""
-    py, px = tf.meshgrid(tf.range(height), tf.range(width), indexing="ij")
+def image_rays(height: int, width: int, focal: float, c2w,
+               table: Optional[np.ndarray] = None) -> Tuple[tf.Tensor, tf.Tensor]:
+    """All rays of one image: origins, directions, each [H, W, 3]; table: [H, W, 3]
+    camera-space directions (a real lens), None for the centred pinhole of `focal`."""
     c2w = tf.convert_to_tensor(c2w, tf.float32)
-    dirs = tf.linalg.matvec(c2w[:3, :3], camera_directions(px, py, height, width, focal))
+    if table is None:
+        py, px = tf.meshgrid(tf.range(height), tf.range(width), indexing="ij")
+        cam = camera_directions(px, py, height, width, focal)
+    else:
+        cam = tf.convert_to_tensor(table, tf.float32)
+    dirs = tf.linalg.matvec(c2w[:3, :3], cam)
     origins = tf.broadcast_to(c2w[:3, 3], tf.shape(dirs))
     return origins, dirs
 

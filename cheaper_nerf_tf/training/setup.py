@@ -2,7 +2,7 @@
 
     resolve(config, scene=None, log) -> RunSetup
 
-Resolving fills in the method's defaults, --precision=auto (this machine's chip and the
+Resolving fills in what the scene's kind decides (methods/kinds.py), the method's defaults, --precision=auto (this machine's chip and the
 points a step evaluates), --kernels=auto (whether the native kernels load), the scene
 (loaded unless given), its box, and what the method derives from the scene (the hash
 field's finest level), and says each auto choice in one line. A Run (run.py) only
@@ -21,6 +21,7 @@ from cheaper_nerf_tf import methods, native
 from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.data import Scene, load_scene
 from cheaper_nerf_tf.errors import ConfigError
+from cheaper_nerf_tf.methods import kinds
 from cheaper_nerf_tf.training import precision
 
 Logger = Callable[[str], None]
@@ -55,9 +56,10 @@ def scene_box(cfg: Config, scene: Scene) -> Optional[np.ndarray]:
 def resolve(config: Config, scene: Optional[Scene] = None, log: Logger = print) -> RunSetup:
     """The RunSetup of config (see the module docstring); a ConfigError in one line when
     the settings cannot run (the native kernels asked for and missing, a grid method on a
-    scene without a box)."""
+    scene without a box, a bounded method on a 360 scene)."""
     method = methods.get(config.render.method)
-    cfg = method.resolve(config)
+    scene = scene if scene is not None else load_scene(config.data, log)
+    cfg = method.resolve(kinds.kind_defaults(config, scene, log))
     warm, choice = None, ""
     if cfg.train.precision == "auto":
         policy, why = precision.resolve(cfg)
@@ -76,7 +78,6 @@ def resolve(config: Config, scene: Optional[Scene] = None, log: Logger = print) 
         log(f"--kernels=auto: {kernels}" + ("" if kernels == "native" else
                                             f" ({native.why_not()})"))
         cfg = cfg.replace(render={"kernels": kernels})
-    scene = scene if scene is not None else load_scene(cfg.data)
     aabb = scene_box(cfg, scene)
     r = cfg.render
     if (method.grid or r.clips_rays) and aabb is None:
