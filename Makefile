@@ -29,7 +29,7 @@ NATIVE_SRC := $(wildcard cheaper_nerf_tf/native/*.cc cheaper_nerf_tf/native/*.h)
 METHOD_FLAGFILE := $(wildcard experiments/configs/$(SCENE)/$(METHOD).flags)
 # what make poses found about a capture (its scene kind, the image folder it wrote)
 SCENE_FLAGS := $(if $(DATA_DIR),$(wildcard $(DATA_DIR)/scene.flags))
-RUN_ARGS = --flagfile=$(FLAGFILE) $(if $(METHOD_FLAGFILE),--flagfile=$(METHOD_FLAGFILE)) $(if $(SCENE_FLAGS),--flagfile=$(SCENE_FLAGS)) --method=$(METHOD) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(ARGS)
+RUN_ARGS = --flagfile=$(FLAGFILE) $(if $(METHOD_FLAGFILE),--flagfile=$(METHOD_FLAGFILE))$(if $(SCENE_FLAGS), --flagfile=$(SCENE_FLAGS)) --method=$(METHOD) $(if $(DATA_DIR),--data_dir=$(DATA_DIR)) $(ARGS)
 # make train BUDGET=15m: that much training time (resumable), the schedule over it
 TRAIN_ARGS = $(RUN_ARGS) $(if $(BUDGET),--budget=$(BUDGET))
 # without SCENE on the command line the benchmark picks lego_100 when ../shared has it

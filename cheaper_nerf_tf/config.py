@@ -30,7 +30,7 @@ PRECISIONS = ("auto", "float32", "mixed_bfloat16", "mixed_float16")
 DENSITY_ACTIVATIONS = ("relu", "softplus")
 DATASET_TYPES = ("auto", "blender", "llff", "transforms", "colmap", "procedural")
 SCENE_KINDS = ("auto", "forward", "360", "object")  # data/scene_kind.py
-CONTRACTIONS = ("auto", "none", "linf", "l2")  # rendering/contraction.py
+CONTRACTIONS = ("auto", "none", "linf", "l2")  # fields/contraction.py
 SPACINGS = ("auto", "linear", "piecewise")  # rendering/proposal.py
 STRATEGIES = ("default", "mirrored", "multi_worker")
 KERNELS = ("auto", "native", "tf")
@@ -174,11 +174,14 @@ class RenderConfig:
                             "its occupancy grid covers the box; never on a 360 scene).",
                             choices=RAY_CLIPS)
     contraction: str = setting("auto", "Hash fields: contract points before the box "
-                               "(rendering/contraction.py; auto: linf on a 360 scene, else "
+                               "(fields/contraction.py; auto: linf on a 360 scene, else "
                                "none).", choices=CONTRACTIONS)
     spacing: str = setting("auto", "Proposal sampling: linear in t, or piecewise (nerfacto's: "
                            "linear to 1, then in disparity; auto: piecewise on a 360 scene).",
                            choices=SPACINGS)
+    near_scaling: Optional[bool] = setting(None, "Proposal sampling: scale the field's "
+                                           "gradients near the cameras by min(1, distance^2) "
+                                           "(against floaters; default: the scene kind's).")
     aabb: Tuple[float, ...] = setting((), "Scene box xmin,ymin,zmin,xmax,ymax,zmax (default: "
                                       "the scene's own).")
     occ_resolution: int = setting(64, "Grid methods: grid cells per axis.", range="[1, 512]",
@@ -230,8 +233,11 @@ class RenderConfig:
         return self.pool_factor if enabled else 1
 
     def require_resolved(self) -> None:
-        """Raise ValueError while a method's setting is open (None, ray_clip 'auto')."""
-        open_ = [f.name for f in dataclasses.fields(self) if getattr(self, f.name) is None]
+        """Raise ValueError while a method's setting is open (None, ray_clip 'auto'); the
+        scene kind's (near_scaling) are filled from the scene later, and read as off
+        while open."""
+        open_ = [f.name for f in dataclasses.fields(self)
+                 if getattr(self, f.name) is None and f.name != "near_scaling"]
         if open_ or self.ray_clip == "auto":
             raise ValueError(f"RenderConfig(method={self.method!r}) leaves "
                              f"{', '.join(open_ or ['ray_clip'])} to the method: resolve it "

@@ -234,3 +234,17 @@ def test_the_fruit_capture_reads_as_a_360_scene_through_its_lens():
     intr = scene.intrinsics
     u = intr.project(scene.directions())
     assert np.abs(u[..., 0] - (np.arange(605) + 0.5)).max() < 1e-2
+
+
+def test_peer_patches_are_the_same_pixels_on_both_sides():
+    from experiments.peers import patches
+
+    a, b = patches.corners(3, 806, 605), patches.corners(3, 806, 605)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, patches.corners(4, 806, 605))
+    assert a.min() >= 0 and a[:, 0].max() <= 806 - patches.SIZE
+    image = np.random.default_rng(0).random((806, 605, 3))
+    crops = patches.crop(image, 3)
+    centres = patches.pixel_centres(3, 806, 605)
+    rows, cols = (centres[..., 0] - 0.5).astype(int), (centres[..., 1] - 0.5).astype(int)
+    np.testing.assert_array_equal(crops, image[rows, cols])

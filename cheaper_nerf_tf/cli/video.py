@@ -49,8 +49,10 @@ def main(argv):
         eta.advance()
     for name, frames in (("rgb", rgbs), ("depth", depths)):
         path = os.path.join(out_dir, f"{name}.mp4")
-        # macro_block_size=1: tiny NeRF frames (100x100) are not multiples of 16
-        imageio.mimwrite(path, frames, fps=video.fps, macro_block_size=1)
+        # macro_block_size=1: tiny NeRF frames (100x100) are not multiples of 16; H.264's
+        # 4:2:0 colour needs an even size, so an odd last row or column is left out
+        even = [f[:f.shape[0] // 2 * 2, :f.shape[1] // 2 * 2] for f in frames]
+        imageio.mimwrite(path, even, fps=video.fps, macro_block_size=1)
     cli.log(f"wrote {len(poses)} frames and rgb.mp4 / depth.mp4 into {out_dir}")
 
 

@@ -74,8 +74,8 @@ def load_colmap(root: str, *, kind: str = "auto", llffhold: int = 8, name: str =
     if not np.all(np.isfinite(poses)):
         raise DataError(f"the COLMAP model in {model} has non-finite camera poses")
     found, why = scene_kind.classify(poses)
-    chosen = found if kind == "auto" else kind
     log(scene_kind.describe(kind, found, why))
+    chosen = scene_kind.without_bounds(found if kind == "auto" else kind, log)
     train, test = held_out(len(paths), llffhold)
 
     def read(i: int) -> np.ndarray:

@@ -3,7 +3,7 @@
     forward   every camera looks within FORWARD_DEGREES of their mean direction (LLFF):
               NDC where the layout gives depth bounds (poses_bounds.npy), else as 360
     360       the cameras walk around something with the room behind it: the scene is
-              unbounded, and the fields see it through a contraction (rendering/contraction.py)
+              unbounded, and the fields see it through a contraction (fields/contraction.py)
     object    an object in a known box, the rest empty (Blender's scenes, transparent
               backgrounds): rays clipped to the box
 
@@ -59,6 +59,16 @@ def describe(given: str, found: str, why: str) -> str:
     if given == "auto":
         return f"scene kind: {found} (from the cameras: {why}; --scene_kind= overrides)"
     return f"scene kind: {given} (--scene_kind; the cameras alone say {found}: {why})"
+
+
+def without_bounds(kind: str, log) -> str:
+    """The kind a layout without depth bounds (transforms.json, COLMAP) models: a
+    forward-facing capture has no NDC there, so it trains unbounded, as a 360 one."""
+    if kind == "forward":
+        log("forward-facing, but this layout has no depth bounds for NDC: trained as an "
+            "unbounded (360) scene, in contracted space")
+        return "360"
+    return kind
 
 
 def focus_point(poses: np.ndarray) -> np.ndarray:

@@ -143,8 +143,8 @@ def load_transforms(root: str, *, kind: str = "auto", llffhold: int = 8,
     background = np.full(3, 1.0 if white_bkgd else 0.0, np.float32)
     alpha = _has_alpha(paths[0])
     found, why = scene_kind.classify(poses, has_alpha=alpha)
-    chosen = found if kind == "auto" else kind
     log(scene_kind.describe(kind, found, why))
+    chosen = scene_kind.without_bounds(found if kind == "auto" else kind, log)
 
     def read(i: int) -> np.ndarray:
         return composite(read_image(paths[i]), float(background[0]), paths[i])

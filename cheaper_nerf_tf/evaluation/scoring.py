@@ -54,7 +54,7 @@ def _write_view(out_dir: str, n: int, rgb: np.ndarray, depth: np.ndarray,
 
     iio.imwrite(os.path.join(out_dir, f"{n:03d}_rgb.png"), to_uint8(rgb))
     iio.imwrite(os.path.join(out_dir, f"{n:03d}_depth.png"),
-                to_uint8(depth_image(depth, scene.near, scene.far)))
+                to_uint8(depth_image(depth, scene.near, scene.far, scene.kind == "360")))
 
 
 def preview(render: Callable[[np.ndarray], Dict], scene: Scene, out_dir: str,

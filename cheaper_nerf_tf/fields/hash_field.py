@@ -41,9 +41,9 @@ import numpy as np
 import tensorflow as tf
 
 from cheaper_nerf_tf import native
+from cheaper_nerf_tf.fields.contraction import contract
 from cheaper_nerf_tf.fields.hash_encoding import HashEncoding, spherical_harmonics
 from cheaper_nerf_tf.fields.pooling import check_poolable, group_mean
-from cheaper_nerf_tf.rendering.contraction import contract
 
 # padded point counts, a factor sqrt(2) apart, multiples of 256: 1024 .. 2^19
 BUCKETS = tuple(int(256 * math.ceil(2 ** (10 + i / 2) / 256)) for i in range(19))
@@ -102,7 +102,7 @@ class HashField(keras.Model):
       xla: run the query under XLA with padded shapes.
       kernel: the encoding's implementation ("auto", "native", "tf": HashEncoding).
       contraction: "none", or how points are contracted before the box maps them
-        (rendering/contraction.py: "linf", "l2"; the box is then the contracted one).
+        (fields/contraction.py: "linf", "l2"; the box is then the contracted one).
     """
 
     def __init__(self, aabb: Sequence[float] = (-1.5, -1.5, -1.5, 1.5, 1.5, 1.5),

@@ -17,9 +17,9 @@ import keras
 import numpy as np
 import tensorflow as tf
 
+from cheaper_nerf_tf.fields.contraction import contract
 from cheaper_nerf_tf.fields.hash_encoding import HashEncoding
 from cheaper_nerf_tf.fields.hash_field import fused_dense, inside_unit_cube, trunc_exp
-from cheaper_nerf_tf.rendering.contraction import contract
 
 
 @keras.saving.register_keras_serializable(package="cheaper_nerf_tf")

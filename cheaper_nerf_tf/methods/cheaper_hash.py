@@ -9,11 +9,11 @@ import keras
 import numpy as np
 
 from cheaper_nerf_tf.config import Config
+from cheaper_nerf_tf.fields.contraction import CONTRACTED_BOX
 from cheaper_nerf_tf.fields.hash_field import HashField, bucket_of
 from cheaper_nerf_tf.methods import hooks, optimizers
 from cheaper_nerf_tf.methods.base import Logger, register
 from cheaper_nerf_tf.methods.cheaper_occ import CheaperOcc
-from cheaper_nerf_tf.rendering.contraction import CONTRACTED_BOX
 
 # the finest hash level resolves half a pixel of the training views, and never less than
 # this (the thumbnail scenes' tuned value: lego_100 spans ~100 pixels, lego_200 ~210)
@@ -40,7 +40,7 @@ def contraction_of(cfg: Config) -> str:
 
 def field_box(cfg: Config, box) -> np.ndarray:
     """[2, 3] the box a hash field's encoding spans: the scene's, or the contracted
-    space's (rendering/contraction.py) where points are contracted."""
+    space's (fields/contraction.py) where points are contracted."""
     if contraction_of(cfg) != "none":
         return CONTRACTED_BOX
     return np.asarray(box, np.float32).reshape(2, 3)

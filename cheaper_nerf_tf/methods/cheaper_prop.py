@@ -47,7 +47,8 @@ class CheaperProp(CheaperHash):
         spacing = "linear" if cfg.render.spacing == "auto" else cfg.render.spacing
         return ProposalSampler(nets, rounds, n_samples=cfg.render.n_samples,
                                padding=p.prop_padding, anneal_steps=p.prop_anneal_steps,
-                               step=step, spacing=spacing)
+                               step=step, spacing=spacing,
+                               near_scaling=bool(cfg.render.near_scaling))
 
     def losses(self, cfg: Config, rendered, target: tf.Tensor) -> Dict[str, tf.Tensor]:
         """The hash field's terms, then the proposal networks' interlevel loss weighted by

@@ -14,15 +14,18 @@ Logger = Callable[[str], None]
 OPEN = base.OPEN
 
 # what a scene's kind decides where the config leaves it open (None, 'auto'). A 360
-# scene lives in contracted space (rendering/contraction.py), sampled piecewise out to
+# scene lives in contracted space (fields/contraction.py), sampled piecewise out to
 # far, never clipped to a box, with nerfacto's distortion weight, two proposal rounds
 # (its far reaches need the second) and no density noise (a procedural 360 capture:
-# with NeRF's noise of 1 its density collapsed onto the near plane). A forward-facing
-# one keeps the reference's LLFF noise.
-UNBOUNDED = {"render": {"contraction": "linf", "spacing": "piecewise", "ray_clip": "none"},
+# with NeRF's noise of 1 its density collapsed onto the near plane). --near_scaling
+# stays off: measured +1.23 dB on the fruit capture (5 minutes, quarter size) but -7.4
+# dB on the procedural 360 capture (300 steps), whose ball lies within the unit
+# distance it scales. A forward-facing one keeps the reference's LLFF noise.
+UNBOUNDED = {"render": {"contraction": "linf", "spacing": "piecewise", "ray_clip": "none",
+                        "near_scaling": False},
              "train": {"distortion": 0.002}, "proposal": {"prop_samples": (128, 64)},
              "model": {"raw_noise_std": 0.0}}
-BOUNDED = {"render": {"contraction": "none", "spacing": "linear"},
+BOUNDED = {"render": {"contraction": "none", "spacing": "linear", "near_scaling": False},
            "train": {"distortion": 0.0}, "proposal": {"prop_samples": (64,)},
            "model": {"raw_noise_std": 0.0}}
 FORWARD = {**BOUNDED, "model": {"raw_noise_std": 1.0}}

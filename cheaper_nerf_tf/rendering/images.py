@@ -37,9 +37,20 @@ def to_uint8(img: np.ndarray) -> np.ndarray:
     return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
-def depth_image(depth: np.ndarray, near: float, far: float) -> np.ndarray:
-    """Depth mapped to [0, 1] between the scene's near and far bounds, for viewing."""
-    return np.clip((depth - near) / max(far - near, 1e-6), 0.0, 1.0)
+def depth_image(depth: np.ndarray, near: float, far: float,
+                unbounded: bool = False) -> np.ndarray:
+    """Depth mapped to [0, 1] between the scene's near and far bounds, for viewing:
+    linearly, or for an unbounded scene as its samples are spaced (proposal.py's
+    piecewise g: linear to 1, then in disparity), so that the room is not all black."""
+    if not unbounded:
+        return np.clip((depth - near) / max(far - near, 1e-6), 0.0, 1.0)
+
+    def g(t):
+        t = np.asarray(t, np.float64)
+        return np.where(t < 1.0, 0.5 * t, 1.0 - 0.5 / np.maximum(t, 1.0))
+
+    lo, hi = g(near), g(far)
+    return np.clip((g(depth) - lo) / max(hi - lo, 1e-6), 0.0, 1.0).astype(np.float32)
 
 
 def render_image(render_fn: RenderFn, scene, chunk: int,

@@ -194,17 +194,19 @@ class ProposalSampler(Sampler):
       anneal_steps: the annealing's length (0: none); step: the run's step variable,
         which the training rounds read it from.
       spacing: Spacing's kind ("linear", "piecewise").
+      near_scaling: the field's gradients scaled near the cameras (samples.Intervals).
     """
 
     def __init__(self, nets: Sequence, samples: Sequence[int], *, n_samples: int,
                  padding: float, anneal_steps: int, step: Optional[tf.Variable] = None,
-                 spacing: str = "linear"):
+                 spacing: str = "linear", near_scaling: bool = False):
         if len(nets) != len(samples):
             raise ValueError(f"{len(nets)} proposal networks for {len(samples)} rounds")
         self.nets, self.samples = list(nets), [int(n) for n in samples]
         self.n_samples = int(n_samples)
         self.padding, self.anneal_steps, self.step = float(padding), int(anneal_steps), step
         self.spacing = Spacing(spacing)
+        self.near_scaling = bool(near_scaling)
 
     def networks(self) -> List[Tuple[str, object]]:
         return [(f"proposal_{i}", net) for i, net in enumerate(self.nets)]
@@ -217,7 +219,8 @@ class ProposalSampler(Sampler):
                              self.n_samples, training=training, seed=jitter)
         t = self.spacing.to_t(props.edges, rays.near, rays.far)
         mids, _, deltas = intervals(rays.origins, rays.directions, t)
-        return Intervals(mids, deltas, pool, edges=props.edges, rounds=props.rounds)
+        return Intervals(mids, deltas, pool, edges=props.edges, rounds=props.rounds,
+                         near_scaling=self.near_scaling and training)
 
     def loss_terms(self, samples: Intervals, out) -> Dict[str, tf.Tensor]:
         """Each ray's interlevel loss [R]: the pooled intervals' weights against every

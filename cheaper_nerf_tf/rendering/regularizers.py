@@ -51,3 +51,22 @@ def distortion_dense(weights: tf.Tensor, z_vals: tf.Tensor, widths: tf.Tensor) -
     z = tf.reshape(z_vals, [-1])
     return distortion_packed(tf.reshape(weights, [-1]), z, z + tf.reshape(widths, [-1]),
                              ids, r)
+
+
+@tf.custom_gradient
+def scale_gradient(x: tf.Tensor, scale: tf.Tensor):
+    """x unchanged, its gradient multiplied by scale (broadcast to x; no gradient for
+    scale)."""
+    def grad(dy):
+        return dy * tf.cast(scale, dy.dtype), None
+
+    return tf.identity(x), grad
+
+
+def near_camera_scale(distance: tf.Tensor) -> tf.Tensor:
+    """min(1, distance^2): the gradient scale of a sample `distance` from its camera
+    (Philip and Deschaintre 2023, "Floaters No More"; nerfstudio's use_gradient_scaling).
+    A point near a camera is seen by few rays, each from that camera, and is the cheapest
+    place to paint one photo's colour: scaling its gradient by the square of the distance
+    evens out how many rays' worth of gradient a unit of volume gets near and far."""
+    return tf.clip_by_value(tf.square(distance), 0.0, 1.0)

@@ -127,7 +127,9 @@ class Intervals:
     pool: the field's pool factor k (S divisible by k); edges [R, S + 1]: the intervals'
     edges where the sampler has them (the proposal rounds: distortion over them), else
     None (each pooled sample's interval then starts at its mean z); rounds: the
-    proposal rounds' (edges, weights), for the interlevel loss.
+    proposal rounds' (edges, weights), for the interlevel loss; near_scaling: the
+    field's gradients at each sample scaled by regularizers.near_camera_scale of its
+    distance from the camera (an unbounded scene's floaters).
     """
 
     z: tf.Tensor
@@ -135,6 +137,7 @@ class Intervals:
     pool: int
     edges: Optional[tf.Tensor] = None
     rounds: Tuple = ()
+    near_scaling: bool = False
 
     def pooled(self) -> Tuple[tf.Tensor, tf.Tensor]:
         """z and deltas pooled by k: [R, S / k] each (sampling.pool_samples)."""
@@ -143,6 +146,12 @@ class Intervals:
     def evaluate(self, field: Field, rays: RayBatch, noise: Noise) -> Evaluated:
         points = rays.origins[:, None, :] + rays.directions[:, None, :] * self.z[..., None]
         rgb, sigma = field(points, rays.viewdirs, **noise.kwargs())
+        if self.near_scaling:
+            z = self.pooled()[0]
+            scale = regularizers.near_camera_scale(
+                z * tf.norm(rays.directions, axis=-1, keepdims=True))
+            rgb = regularizers.scale_gradient(rgb, scale[..., None])
+            sigma = regularizers.scale_gradient(sigma, scale)
         return Evaluated(rgb, sigma, tf.size(sigma), tf.constant(self.pool, tf.int32))
 
     def composite(self, ev: Evaluated, rays: RayBatch, background: tf.Tensor, *,

@@ -213,7 +213,7 @@ class Run:
                                rays_per_second=self.rays_per_second)
 
     def depth_image(self, depth: np.ndarray) -> np.ndarray:
-        return images.depth_image(depth, self.near, self.far)
+        return images.depth_image(depth, self.near, self.far, self.scene.kind == "360")
 
     def evaluate(self, split: str = "test", out_dir: Optional[str] = None,
                  max_images: int = 0, with_lpips: bool = True, write: bool = True,

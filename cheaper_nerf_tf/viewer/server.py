@@ -23,7 +23,7 @@ from typing import Callable, Dict, Optional
 import numpy as np
 
 from cheaper_nerf_tf.errors import UserError
-from cheaper_nerf_tf.rendering.images import depth_image, to_uint8
+from cheaper_nerf_tf.rendering.images import to_uint8
 from cheaper_nerf_tf.viewer import cameras
 
 MODES = ("rgb", "depth", "opacity")
@@ -308,8 +308,7 @@ class Viewer:
         seconds = time.perf_counter() - t0
         self.render_seconds += seconds
         if mode == "depth":
-            img = np.repeat(depth_image(out["depth"], self.run.near, self.run.far)[..., None],
-                            3, -1)
+            img = np.repeat(self.run.depth_image(out["depth"])[..., None], 3, -1)
         elif mode == "opacity":
             img = np.repeat(out["acc"][..., None], 3, -1)
         else:

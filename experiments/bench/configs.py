@@ -188,6 +188,7 @@ def config_of_run(run_dir: str):
 
     with open(os.path.join(run_dir, "config.json")) as f:
         saved = json.load(f)
-    cfg = config_of_record({k: saved[k] for k in ("data", "model", "hash", "render", "train")
+    cfg = config_of_record({k: saved[k] for k in ("data", "model", "hash", "proposal", "render",
+                                                  "train")
                             if k in saved})
     return cfg.replace(train={"run_dir": run_dir})
