@@ -18,7 +18,7 @@ PACKAGE = os.path.join(os.path.dirname(HERE), "cheaper_nerf_tf")
 # the fields (and their contract) know nothing of rendering; the render math nothing of
 # data on disk, methods, training or commands; a method (methods/) builds from them and
 # the training asks it
-LAYERS = {"errors": 0, "config": 0, "config_fields": 0, "progress": 0, "native": 0, "fields": 1, "rendering": 2,
+LAYERS = {"errors": 0, "config": 0, "config_fields": 0, "config_sections": 0, "progress": 0, "native": 0, "fields": 1, "rendering": 2,
           "data": 3, "evaluation": 4, "export": 5, "capture": 5, "methods": 6, "training": 7,
           "viewer": 8, "cli": 9}
 
