@@ -23,8 +23,6 @@ from experiments.bench.configs import config_of_run  # noqa: E402
 
 flags.DEFINE_string("run", "", "A trained run folder (its config.json and checkpoints).")
 flags.DEFINE_string("out", "", "Folder for appearance.json and appearance.md.")
-flags.DEFINE_bool("from_eval", False, "Read the views make eval rendered (<run>/eval_test/"
-                  "NNN_rgb.png, 8-bit) instead of rendering them again.")
 FLAGS = flags.FLAGS
 
 
@@ -45,16 +43,10 @@ def main(argv) -> None:
     run = load_run(config_of_run(FLAGS.run), log=print)
     s = run.scene
     views = []
-    for n, pos in enumerate(run.score_positions("test")):
+    for pos in run.score_positions("test"):
         i = s.splits["test"][pos]
         target = np.asarray(s.images[i], np.float32)  # [H, W, 3] in [0, 1]
-        if FLAGS.from_eval:
-            import imageio.v3 as iio
-
-            path = os.path.join(FLAGS.run, "eval_test", f"{n:03d}_rgb.png")
-            pred = np.asarray(iio.imread(path), np.float32) / 255.0
-        else:
-            pred = run.render_image(s.poses[i])["rgb"]
+        pred = run.render_image(s.poses[i])["rgb"]
         views.append({"view": int(i), "psnr": psnr(pred, target),
                       "psnr_affine": psnr(best_affine(pred, target), target)})
         print(views[-1])

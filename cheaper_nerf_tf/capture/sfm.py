@@ -35,6 +35,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from cheaper_nerf_tf.capture import features, ladder
+from cheaper_nerf_tf.data.colmap import world_to_camera
 from cheaper_nerf_tf.errors import DataError, UserError, first_line
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
@@ -135,16 +136,6 @@ def _reconstruct(folder: str, names: Sequence[str], work: str, rung: ladder.Rung
         log(f"  pycolmap made {len(recs)} separate models ({', '.join(map(str, sizes))} "
             "photos): using the largest (they share too few matches to be joined)")
     return max(recs.values(), key=lambda r: r.num_reg_images()), features_from
-
-
-def _pose(image) -> np.ndarray:
-    """[4, 4] world-to-camera of a pycolmap Image (cam_from_world is a method in newer
-    releases, an attribute in older ones)."""
-    rigid = image.cam_from_world
-    rigid = rigid() if callable(rigid) else rigid
-    m = np.eye(4)
-    m[:3, :4] = np.asarray(rigid.matrix())
-    return m
 
 
 def default_floor(n: int) -> int:
@@ -264,7 +255,7 @@ def _result(rec, names, height, width, seconds, attempts) -> SfMResult:
     c2w, bounds = [], []
     for name in registered:
         img = by_name[name]
-        w2c = _pose(img)
+        w2c = world_to_camera(img)
         c2w.append(np.linalg.inv(w2c))
         ids = [p.point3D_id for p in img.points2D
                if p.has_point3D() and p.point3D_id in points]

@@ -93,13 +93,18 @@ def load_colmap(root: str, *, kind: str = "auto", llffhold: int = 8, name: str =
                  intrinsics=intr)
 
 
-def _c2w(image) -> np.ndarray:
-    """[4, 4] OpenGL camera-to-world of a pycolmap Image (cam_from_world is a method in
-    newer releases, an attribute in older ones)."""
+def world_to_camera(image) -> np.ndarray:
+    """[4, 4] COLMAP world-to-camera (OpenCV axes) of a pycolmap Image (cam_from_world is
+    a method in newer releases, an attribute in older ones)."""
     rigid = image.cam_from_world
     rigid = rigid() if callable(rigid) else rigid
     w2c = np.eye(4)
     w2c[:3, :4] = np.asarray(rigid.matrix(), np.float64)
-    c2w = np.linalg.inv(w2c)
+    return w2c
+
+
+def _c2w(image) -> np.ndarray:
+    """[4, 4] OpenGL camera-to-world of a pycolmap Image."""
+    c2w = np.linalg.inv(world_to_camera(image))
     c2w[:3, :3] = c2w[:3, :3] @ OPENCV_TO_OPENGL
     return c2w

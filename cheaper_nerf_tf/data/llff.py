@@ -134,12 +134,7 @@ def load_llff(root: str, *, factor: int = 8, llffhold: int = 8, do_spherify: boo
             and np.all(np.isfinite(render_poses))):
         raise DataError(f"{pb_path} gives degenerate camera poses (zero or parallel axes): "
                         "the rotations must be proper 3x3 rotations")
-    n = len(images)
-    if llffhold <= 0:
-        raise DataError(f"--llffhold={llffhold} must be >= 1 (every llffhold-th image is "
-                        "held out)")
-    test = np.arange(n)[::llffhold]
-    train = np.array([i for i in range(n) if i not in set(test)])
+    train, test = held_out(len(images), llffhold)
     images.load(train)  # every run trains: read (and check) those now
     use_ndc = ndc and not do_spherify
     near, far = (0.0, 1.0) if use_ndc else (float(bounds.min() * 0.9), float(bounds.max()))

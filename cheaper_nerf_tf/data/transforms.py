@@ -24,6 +24,7 @@ import numpy as np
 from cheaper_nerf_tf.data import cameras, scene_kind
 from cheaper_nerf_tf.data.base import Scene, composite, finite_matrix, read_image, require_file
 from cheaper_nerf_tf.data.images import ImageSet, header_size
+from cheaper_nerf_tf.data.llff import held_out
 from cheaper_nerf_tf.errors import DataError, first_line
 
 FILE = "transforms.json"
@@ -182,8 +183,7 @@ def _splits(meta: dict, frames: List[dict], llffhold: int, where: str) -> Dict[s
     if len(frames) < 2:
         raise DataError(f"{where} has {len(frames)} frame: a capture needs at least 2 (one "
                         "to train on, one to test)")
-    test = np.arange(len(frames))[::max(llffhold, 1)]
-    train = np.setdiff1d(np.arange(len(frames)), test)
+    train, test = held_out(len(frames), llffhold)
     return {"train": train, "val": test, "test": test}
 
 
