@@ -6,6 +6,12 @@ median, as a first look at how much the capture's exposure moves.
 
     python -m experiments.appearance --run=runs/benchmark/fern-budget-15m/cheaper_hash \
         --out=experiments/results/fern-appearance
+    python -m experiments.appearance --run=runs/fruit-15m --from_eval \
+        --out=experiments/results/fruit-15m/appearance
+
+--from_eval reads the views make eval rendered (<run>/eval_test, 8-bit PNGs, with its
+metrics.json) instead of rendering them again: 11 photos at 806x605 take 10 minutes of a
+2-core CPU to render.
 """
 
 from __future__ import annotations
@@ -22,6 +28,8 @@ from experiments.bench import commands  # noqa: E402
 from experiments.bench.configs import config_of_run  # noqa: E402
 
 flags.DEFINE_string("run", "", "A trained run folder (its config.json and checkpoints).")
+flags.DEFINE_bool("from_eval", False, "Read the views make eval wrote into <run>/eval_test "
+                  "instead of rendering them.")
 flags.DEFINE_string("out", "", "Folder for appearance.json and appearance.md.")
 FLAGS = flags.FLAGS
 
@@ -36,6 +44,33 @@ def best_affine(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.clip(out, 0.0, 1.0)
 
 
+def rendered_views(run):
+    """(scene index, rgb [H, W, 3] in [0, 1]) of each scored test view: rendered now, or
+    read from make eval's PNGs with --from_eval (their order is metrics.json's)."""
+    s = run.scene
+    if not FLAGS.from_eval:
+        for pos in run.score_positions("test"):
+            i = s.splits["test"][pos]
+            yield i, run.render_image(s.poses[i])["rgb"]
+        return
+    import json
+
+    import imageio.v2 as imageio
+
+    folder = os.path.join(FLAGS.run, "eval_test")
+    path = os.path.join(folder, "metrics.json")
+    if not os.path.isfile(path):
+        raise SystemExit(f"--from_eval: {path} not found: run make eval on the run first")
+    with open(path) as f:
+        scored = json.load(f)
+    if scored["step"] != run.step_value:
+        raise SystemExit(f"--from_eval: {path} scored step {scored['step']}, the run's "
+                         f"checkpoint is step {run.step_value}: run make eval again")
+    for n, view in enumerate(scored["per_image"]):
+        png = imageio.imread(os.path.join(folder, f"{n:03d}_rgb.png"))
+        yield int(view["index"]), png[..., :3].astype(np.float32) / 255.0
+
+
 def main(argv) -> None:
     from cheaper_nerf_tf.evaluation.metrics import psnr
     from cheaper_nerf_tf.training.run import load_run
@@ -43,17 +78,15 @@ def main(argv) -> None:
     run = load_run(config_of_run(FLAGS.run), log=print)
     s = run.scene
     views = []
-    for pos in run.score_positions("test"):
-        i = s.splits["test"][pos]
+    for i, pred in rendered_views(run):
         target = np.asarray(s.images[i], np.float32)  # [H, W, 3] in [0, 1]
-        pred = run.render_image(s.poses[i])["rgb"]
         views.append({"view": int(i), "psnr": psnr(pred, target),
                       "psnr_affine": psnr(best_affine(pred, target), target)})
         print(views[-1])
     train = [float(np.asarray(s.images[i], np.float32).mean()) for i in s.splits["train"]]
     rel = np.asarray(train) / np.median(train)
     report = {"command": commands.command("experiments.appearance", sys.argv[1:]),
-              "run": FLAGS.run, "step": run.step_value, "views": views,
+              "run": FLAGS.run, "step": run.step_value, "from_eval": FLAGS.from_eval, "views": views,
               "psnr": float(np.mean([v["psnr"] for v in views])),
               "psnr_affine": float(np.mean([v["psnr_affine"] for v in views])),
               "train_brightness_relative": rel.round(4).tolist()}

@@ -1,10 +1,12 @@
-"""Where a cheaper_hash training step's time goes, op by op, under TensorFlow's profiler.
+"""Where a training step's time goes, op by op, under TensorFlow's profiler.
 
     python -m experiments.step_profile [--data_dir=.../lego_100] [--warm=350] [--steps=50]
-        [--out=experiments/results/step-profile]
+        [--scene_flags=experiments/configs/lego.flags] [--method=cheaper_hash]
+        [--set=points_per_ray=32 ...] [--out=experiments/results/step-profile]
 
-A cheaper_hash run on lego_100 (the benchmark's settings: lego.flags, float32) trains
---warm steps, past its grid's warm-up; then --steps more run under the profiler. Each
+A run of --method on the scene of --scene_flags (default: cheaper_hash on lego_100 with the
+benchmark's settings, float32) trains --warm steps, past its grid's warm-up; then
+--steps more run under the profiler. Each
 op's self time (its events on the executor's threads, less the events nested in them)
 is summed over those steps and divided by their count. ExecutorDoneCallback is the
 time from a step's last op until the loop has called the next step: on one core, the
@@ -29,6 +31,12 @@ from experiments.bench.tfprofile import self_times  # noqa: E402
 flags.DEFINE_string("data_dir", os.path.join(os.path.dirname(__file__), "..", "..", "shared",
                                              "data", "nerf_synthetic", "lego_100"),
                     "A Blender-layout scene.")
+flags.DEFINE_string("scene_flags", "experiments/configs/lego.flags", "The scene's flagfile.")
+flags.DEFINE_string("method", "cheaper_hash", "The method profiled.")
+flags.DEFINE_multi_string("set", [], "More settings, name=value (as --name=value).")
+flags.DEFINE_string("precision", "float32", "--precision of the run.")
+flags.DEFINE_bool("profile", True, "Profile the steps; --noprofile only times them (for two "
+                  "versions side by side, one core each).")
 flags.DEFINE_integer("warm", 350, "Steps trained before the profiled ones.")
 flags.DEFINE_integer("steps", 50, "Steps profiled.")
 flags.DEFINE_integer("top", 30, "Ops listed in the table (the JSON keeps all).")
@@ -42,20 +50,25 @@ def profile(root: str) -> dict:
     from cheaper_nerf_tf.cli.flags import config_from_flagfile
     from cheaper_nerf_tf.training.trainer import Trainer
 
-    cfg = config_from_flagfile("experiments/configs/lego.flags", [
-        "--method=cheaper_hash", f"--data_dir={FLAGS.data_dir}",
+    cfg = config_from_flagfile(FLAGS.scene_flags, [
+        f"--method={FLAGS.method}", f"--data_dir={FLAGS.data_dir}",
         f"--run_dir={os.path.join(root, 'run')}", "--image_every=0", "--ckpt_every=0",
-        "--precision=float32", f"--max_steps={FLAGS.warm + FLAGS.steps}"])
+        f"--precision={FLAGS.precision}", f"--max_steps={FLAGS.warm + FLAGS.steps}",
+        *[f"--{s}" for s in FLAGS.set]])
     trainer = Trainer(cfg, log=lambda s: None)
     trainer.train(until=FLAGS.warm)
     n0 = len(trainer.step_times)
     logdir = os.path.join(root, "profile")
-    tf.profiler.experimental.start(logdir)
+    if FLAGS.profile:
+        tf.profiler.experimental.start(logdir)
     trainer.train()
-    tf.profiler.experimental.stop()
     steps = len(trainer.step_times) - n0
-    ops = {k: v / steps for k, v in self_times(logdir).items()}
+    ops = {}
+    if FLAGS.profile:
+        tf.profiler.experimental.stop()
+        ops = {k: v / steps for k, v in self_times(logdir).items()}
     return {"steps": steps, "step_seconds": float(np.mean(trainer.step_times[n0:])),
+            "step_seconds_median": float(np.median(trainer.step_times[n0:])),
             "ops_total_seconds": sum(ops.values()),
             "ops": dict(sorted(ops.items(), key=lambda kv: -kv[1]))}
 
@@ -63,15 +76,16 @@ def profile(root: str) -> dict:
 def main(argv):
     from cheaper_nerf_tf.training import devices
 
-    model = devices.cpu_kind()
     with tempfile.TemporaryDirectory(prefix="step-profile-") as root:
         result = profile(root)
+    # an older package (PYTHONPATH at a worktree, run side by side) may lack cpu_kind
+    model = devices.cpu_kind() if hasattr(devices, "cpu_kind") else devices.cpu_info()
     cmd = commands.command("experiments.step_profile", sys.argv[1:])
-    lines = ["# A cheaper_hash step's ops by self time", "", "Command:", "", f"    {cmd}", "",
+    lines = [f"# A {FLAGS.method} step's ops by self time ({os.path.basename(FLAGS.scene_flags)})", "", "Command:", "", f"    {cmd}", "",
              f"CPU: {model}; {result['steps']} steps profiled after "
              f"{FLAGS.warm}; the loop's mean step {1e3 * result['step_seconds']:.2f} ms "
-             "(under the profiler); the ops' self times sum to "
-             f"{1e3 * result['ops_total_seconds']:.2f} ms a step.", "",
+             f"({'under the profiler' if FLAGS.profile else 'not profiled'}); the ops' self "
+             f"times sum to {1e3 * result['ops_total_seconds']:.2f} ms a step.", "",
              "| op | ms a step |", "|---|---|"]
     for name, s in list(result["ops"].items())[:FLAGS.top]:
         lines.append(f"| {name} | {1e3 * s:.3f} |")

@@ -8,7 +8,7 @@ import tensorflow as tf
 from fuzz_mlp import ISAS, broken_mlp_inputs_are_refused, mlp_reference, mlp_run
 
 from cheaper_nerf_tf import native
-from cheaper_nerf_tf.fields.hash_field import HashField
+from cheaper_nerf_tf.fields.hash_field import HashField, for_backward, fused_dense
 from cheaper_nerf_tf.fields.proposal_field import ProposalDensity
 
 pytestmark = pytest.mark.skipif(not native.available(),
@@ -50,6 +50,38 @@ def test_auto_takes_the_widest_instruction_set_the_cpu_runs():
     auto, widest = mlp_run(*case), mlp_run(*case, isa=ISAS[0])
     for a, b in zip(auto[:2], widest[:2]):
         np.testing.assert_array_equal(a, b)
+
+
+def test_mlp_isa_names_the_widest_instruction_set_the_op_runs():
+    assert native.mlp_isa() == ISAS[0]
+
+
+def test_a_training_trace_keeps_the_activations_where_this_cpu_gains_the_same_gradients():
+    layers = [tf.keras.layers.Dense(64, activation="relu"), tf.keras.layers.Dense(3)]
+    x = tf.constant(np.random.default_rng(2).normal(size=(500, 31)).astype(np.float32))
+
+    def grads(training):
+        @tf.function
+        def run():
+            with tf.GradientTape() as tape:
+                tape.watch(x)
+                if training:
+                    with for_backward():
+                        y = fused_dense(x, layers)
+                else:
+                    y = fused_dense(x, layers)
+                loss = tf.reduce_sum(tf.square(y))
+            return tape.gradient(loss, [x, *(v for layer in layers for v in layer.weights)])
+
+        graph = run.get_concrete_function().graph
+        keep = [op.get_attr("keep") for op in graph.get_operations() if op.type == "FusedMLP"]
+        return run(), keep
+
+    trained, keep_trained = grads(True)
+    rendered, keep_rendered = grads(False)
+    assert keep_trained == [native.mlp_keep()] and keep_rendered == [False]
+    for a, b in zip(trained, rendered):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-6, atol=1e-6)
 
 
 def test_bad_input_is_refused_naming_what_is_wrong():

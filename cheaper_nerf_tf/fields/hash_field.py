@@ -33,6 +33,8 @@ gradient is the encoding op's dense scatter-add.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
 from typing import Optional, Sequence
 
@@ -76,6 +78,23 @@ def inside_unit_cube(u):
     return tf.reduce_all((u >= 0.0) & (u <= 1.0), -1)
 
 
+# set while a training step is traced (for_backward): its fused MLPs keep their hidden
+# activations where that pays on this CPU; renders, traced apart, write none
+_FOR_BACKWARD = contextvars.ContextVar("for_backward", default=False)
+
+
+@contextlib.contextmanager
+def for_backward():
+    """Within it, fused_dense keeps the hidden activations for the backward pass where
+    native.mlp_keep says this CPU gains by it (the training step's forward; the
+    gradients are the same either way)."""
+    token = _FOR_BACKWARD.set(True)
+    try:
+        yield
+    finally:
+        _FOR_BACKWARD.reset(token)
+
+
 def fused_dense(x, layers: Sequence[keras.layers.Dense], bf16: bool = False):
     """Dense layers (ReLU'd but the last, which is linear) on float32 x [N, D] as one
     native.mlp call on their own variables -> [N, last units] float32; the first call
@@ -85,8 +104,9 @@ def fused_dense(x, layers: Sequence[keras.layers.Dense], bf16: bool = False):
         if not layer.built:
             layer.build((None, width))
         width = layer.units
+    keep = _FOR_BACKWARD.get() and not bf16 and native.mlp_keep()
     return native.mlp(x, [layer.kernel for layer in layers], [layer.bias for layer in layers],
-                      bf16=bf16)
+                      keep=keep, bf16=bf16)
 
 
 @keras.saving.register_keras_serializable(package="cheaper_nerf_tf")

@@ -347,12 +347,38 @@ def mlp(x, weights: Sequence, biases: Sequence, keep: bool = False, isa: str = "
     return y
 
 
+X86_ISA_FLAGS = (("avx512", {"avx512f", "avx512vl", "avx512dq", "avx512bw"}),
+                 ("avx2", {"avx2", "fma"}))
+# keep=True where it was measured to pay, by the instruction set mlp's "auto" runs (fused
+# density and colour networks of fern's step, 49152 points, forward and backward, one
+# thread, interleaved): on AVX2 (AMD EPYC Zen 1, 26-30 GFLOP/s) 115.7 against 129.8 ms,
+# the recompute dearer than writing and reading the activations; on AVX-512 (Zen 5) the
+# other way (12.3-12.4 against 11.5-11.8 ms, docs/lab-notebook.md). Unmeasured: False.
+MLP_KEEP_PAYS = {"avx2": True, "avx512": False}
+
+
+@functools.lru_cache(maxsize=None)
+def mlp_isa() -> str:
+    """The instruction set mlp(isa="auto") runs on this CPU (mlp_isa.h's rule)."""
+    if platform.machine() in ("x86_64", "AMD64"):
+        flags = _cpu_flags()
+        for isa, needs in X86_ISA_FLAGS:
+            if needs <= flags:
+                return isa
+    return "portable"
+
+
+def mlp_keep() -> bool:
+    """Whether a training step's mlp calls should keep their hidden activations for the
+    backward pass on this CPU (MLP_KEEP_PAYS, by mlp_isa)."""
+    return MLP_KEEP_PAYS.get(mlp_isa(), False)
+
+
 @functools.lru_cache(maxsize=None)
 def mlp_bf16() -> bool:
     """Whether this CPU runs mlp(bf16=True) (AVX512-BF16); read once (HashField asks at
     every call)."""
-    return available() and {"avx512f", "avx512bw", "avx512vl", "avx512dq",
-                            "avx512_bf16"} <= _cpu_flags()
+    return available() and dict(X86_ISA_FLAGS)["avx512"] | {"avx512_bf16"} <= _cpu_flags()
 
 
 @tf.RegisterGradient("FusedMLP")

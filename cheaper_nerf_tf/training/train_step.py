@@ -23,6 +23,7 @@ import tensorflow as tf
 
 from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.evaluation import metrics
+from cheaper_nerf_tf.fields import hash_field
 from cheaper_nerf_tf.methods.hooks import StepStats
 from cheaper_nerf_tf.rendering import pipeline
 from cheaper_nerf_tf.rendering.outputs import ChunkOutput, RayOutputs
@@ -81,7 +82,7 @@ def make_train_step(cfg: Config, method, coarse, fine, optimizer, step: tf.Varia
         replica = tf.cast(replica_ctx.replica_id_in_sync_group, tf.int64)
         seed = tf.stack([tf.constant(cfg.train.seed, tf.int64),
                          step * replicas + replica + 1])
-        with tf.GradientTape() as tape:
+        with tf.GradientTape() as tape, hash_field.for_backward():
             rendered = ctx.render(coarse, fine, batch, cfg, seed=seed,
                                   **method.train_render_options(cfg))
             out = rendered.stages()

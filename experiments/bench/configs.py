@@ -147,6 +147,10 @@ def make_config(s: Settings, run_root: str, method: str):
 
     flagfile = os.path.join(ROOT, "experiments", "configs", f"{s.scene}.flags")
     overrides = run_overrides(s, run_root, method)
+    # the scene's file for the method, as make train reads it (its flags before the run's)
+    own = os.path.join(ROOT, "experiments", "configs", s.scene, f"{s.base_method(method)}.flags")
+    if os.path.isfile(own):
+        overrides = [f"--flagfile={own}"] + overrides
     cfg = config_from_flagfile(flagfile, overrides)
     if s.base_method(method) == "vanilla_equal_cost":  # Cheaper-NeRF's pool factor, unpooled
         cheaper = config_from_flagfile(flagfile, overrides + ["--method=cheaper"])
