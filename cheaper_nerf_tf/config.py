@@ -80,6 +80,11 @@ class RenderConfig:
     near_scaling: Optional[bool] = setting(None, "Proposal sampling: scale the field's "
                                            "gradients near the cameras by min(1, distance^2) "
                                            "(against floaters; default: the scene kind's).")
+    near_scaling_reach: float = setting(0.25, "Proposal sampling: the distance from a camera "
+                                        "within which --near_scaling scales, by (distance / "
+                                        "reach)^2 (scene units: a 360 scene's cameras lie in "
+                                        "[-1, 1]^3; Floaters No More's is 1).",
+                                        range="(0, 1e6]")
     aabb: Tuple[float, ...] = setting((), "Scene box xmin,ymin,zmin,xmax,ymax,zmax (default: "
                                       "the scene's own).")
     occ_resolution: int = setting(64, "Grid methods: grid cells per axis.", range="[1, 512]",
@@ -188,6 +193,10 @@ class TrainConfig:
         "the piecewise spacing's s, so scene kinds want different weights; 0: off; "
         "default: the scene kind's: 0.002 on a 360 scene, nerfacto's, else 0).",
         range="[0, 1e6]")
+    appearance: Optional[bool] = setting(
+        None, "A colour transform per training photo (exposure, white balance: "
+        "rendering/appearance.py), centred so that held-out views render with the mean one "
+        "(default: the scene kind's: on for a 360 capture).", shapes="always")
     precrop_iters: int = setting(0, "Steps trained on centre crops.", range="[0, inf)")
     precrop_frac: float = setting(0.5, "Centre-crop fraction.", range="(0, 1]")
     log_every: int = setting(50, "Steps between progress lines and summaries.",

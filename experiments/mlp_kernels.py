@@ -5,9 +5,11 @@
 The density and colour MLPs of HashField (fields/hash_field.py) on random features and
 view directions, forward alone and forward with every gradient (the input's and every
 weight's and bias's, all used, so that no part is pruned from the compiled function),
-four ways: the Keras layers (TensorFlow's oneDNN ops) and the fused op (native.mlp),
+five ways: the Keras layers (TensorFlow's oneDNN ops) and the fused op (native.mlp),
 each under float32 and mixed_bfloat16 (the op's bfloat16 products where the CPU has
-AVX512-BF16; elsewhere that row is the Keras layers again). One intra-op thread; the
+AVX512-BF16; elsewhere that row is the Keras layers again), and the fused op in float32
+keeping its hidden activations for the backward pass instead of computing them again
+(native.mlp_keep). One intra-op thread; the
 variants take turns call by call (--repeats rounds), so a noisy machine slows them
 alike; min and median per variant. Writes mlp_kernels.json and mlp_kernels.md into
 --out, with the CPU model.
@@ -31,14 +33,20 @@ flags.DEFINE_integer("points", 12860, "MLP points a call (a lego_100 cheaper_has
 flags.DEFINE_integer("repeats", 40, "Rounds of calls (each variant once a round).")
 flags.DEFINE_string("out", "", "Output folder (default: print only).")
 FLAGS = flags.FLAGS
-VARIANTS = (("layers, float32", "float32", True), ("fused, float32", "float32", False),
-            ("layers, mixed_bfloat16", "mixed_bfloat16", True),
-            ("fused, mixed_bfloat16", "mixed_bfloat16", False))
+# (name, policy, the Keras layers alone, the fused op keeps its activations for the backward)
+VARIANTS = (("layers, float32", "float32", True, False),
+            ("fused, float32", "float32", False, False),
+            ("fused, float32, activations kept", "float32", False, True),
+            ("layers, mixed_bfloat16", "mixed_bfloat16", True, False),
+            ("fused, mixed_bfloat16", "mixed_bfloat16", False, False))
 
 
-def variant(field, feats, views, policy: str, layers_only: bool):
-    """(what mlp_kernel says, forward fn, forward-and-backward fn) under policy."""
+def variant(field, feats, views, policy: str, layers_only: bool, keep: bool):
+    """(what mlp_kernel says, forward fn, forward-and-backward fn) under policy; keep: the
+    fused op's forward keeps the hidden activations for the backward (for_backward)."""
     import tensorflow as tf
+
+    from cheaper_nerf_tf.fields.hash_field import for_backward
 
     field.set_mlp_policy(policy)
     field.layers_only = layers_only
@@ -52,7 +60,7 @@ def variant(field, feats, views, policy: str, layers_only: bool):
 
     @tf.function
     def both():
-        with tf.GradientTape() as tape:
+        with tf.GradientTape() as tape, for_backward(keep):
             tape.watch(feats)
             rgb, raw = field._mlp(feats, views)
             total = tf.reduce_sum(rgb) + tf.reduce_sum(raw)
@@ -77,8 +85,7 @@ def main(argv):
     n = FLAGS.points
     feats = tf.constant(rng.uniform(-0.1, 0.1, (n, 32)).astype(np.float32))
     views = tf.math.l2_normalize(tf.constant(rng.normal(size=(n, 3)).astype(np.float32)), -1)
-    runs = {name: variant(field, feats, views, policy, layers_only)
-            for name, policy, layers_only in VARIANTS}
+    runs = {name: variant(field, feats, views, *how) for name, *how in VARIANTS}
     times = {name: ([], []) for name in runs}
     gc.disable()  # a collection inside one call would land on one variant
     for _ in range(FLAGS.repeats):

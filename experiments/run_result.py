@@ -72,7 +72,7 @@ def main(argv) -> None:
     lines += ["", "Written by:", "", f"    {cmd}", "",
               f"Machine: {s['device']}. Scene: {s['scene']}. Precision: {s['precision']}. "
               f"{s['n_samples']} samples a ray, {s['batch_size']} rays a step.", "",
-              f"| held-out views | pixels | PSNR | SSIM | LPIPS (VGG) | LPIPS (Alex) | published, "
+              "| held-out views | pixels | PSNR | SSIM | LPIPS (VGG) | LPIPS (Alex) | published, "
               "same pixels |", "|---|---|---|---|---|---|---|",
               f"| {s['views']} | {w}x{h} | {s['psnr']:.2f} | {s['ssim']:.3f} | "
               f"{s.get('lpips_vgg', float('nan')):.3f} | {s.get('lpips_alex', float('nan')):.3f} "

@@ -98,7 +98,8 @@ def test_a_360_scene_fills_what_its_kind_decides_and_refuses_bounded_methods(cap
     assert (cfg.render.contraction, cfg.render.spacing, cfg.render.ray_clip) == (
         "linf", "piecewise", "none")
     assert cfg.train.distortion == 0.002 and cfg.proposal.prop_samples == (128, 64)
-    assert not cfg.render.near_scaling and cfg.model.raw_noise_std == 0.0
+    assert cfg.render.near_scaling and cfg.render.near_scaling_reach == 0.25
+    assert cfg.train.appearance and cfg.model.raw_noise_std == 0.0
     typed = kinds.kind_defaults(Config(render=RenderConfig(method="cheaper_prop"),
                                        train=TrainConfig(distortion=0.0)), scene)
     assert typed.train.distortion == 0.0  # what is typed stays
@@ -145,6 +146,9 @@ def test_near_camera_scaling_leaves_values_and_scales_gradients_by_distance_squa
 
     d = tf.constant([0.0, 0.1, 0.5, 1.0, 3.0])
     np.testing.assert_allclose(near_camera_scale(d).numpy(), [0.0, 0.01, 0.25, 1.0, 1.0])
+    # --near_scaling_reach: the same curve within that distance of the camera
+    np.testing.assert_allclose(near_camera_scale(d, 0.5).numpy(), [0.0, 0.04, 1.0, 1.0, 1.0],
+                               rtol=1e-6)
     x = tf.constant([1.0, 2.0, 3.0, 4.0, 5.0])
     with tf.GradientTape() as tape:
         tape.watch(x)

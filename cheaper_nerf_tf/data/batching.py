@@ -126,7 +126,8 @@ def scene_batcher(scene, train_cfg, batch_size: int) -> RayBatcher:
                       ndc_near=1.0 if scene.ndc else None, directions=scene.directions())
 
 
-TRAIN_KEYS = ("origins", "directions", "viewdirs", "rgb")
+# pixels (image, row, column): the per-photo colour codes (--appearance) read the image
+TRAIN_KEYS = ("origins", "directions", "viewdirs", "rgb", "pixels")
 
 
 def train_dataset(batcher_for: Callable[[int], RayBatcher], strategy: tf.distribute.Strategy,

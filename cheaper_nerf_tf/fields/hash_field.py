@@ -78,21 +78,21 @@ def inside_unit_cube(u):
     return tf.reduce_all((u >= 0.0) & (u <= 1.0), -1)
 
 
-# set while a training step is traced (for_backward): its fused MLPs keep their hidden
-# activations where that pays on this CPU; renders, traced apart, write none
-_FOR_BACKWARD = contextvars.ContextVar("for_backward", default=False)
+# set while a training step is traced (for_backward): whether its fused MLPs keep their
+# hidden activations (where that pays on this CPU); renders, traced apart, keep none
+_KEEP = contextvars.ContextVar("keep_for_backward", default=False)
 
 
 @contextlib.contextmanager
-def for_backward():
+def for_backward(keep: Optional[bool] = None):
     """Within it, fused_dense keeps the hidden activations for the backward pass where
-    native.mlp_keep says this CPU gains by it (the training step's forward; the
-    gradients are the same either way)."""
-    token = _FOR_BACKWARD.set(True)
+    native.mlp_keep says this CPU gains by it, or as keep says (a benchmark's choice):
+    the training step's forward. The gradients are the same either way."""
+    token = _KEEP.set(native.mlp_keep() if keep is None else bool(keep))
     try:
         yield
     finally:
-        _FOR_BACKWARD.reset(token)
+        _KEEP.reset(token)
 
 
 def fused_dense(x, layers: Sequence[keras.layers.Dense], bf16: bool = False):
@@ -104,7 +104,7 @@ def fused_dense(x, layers: Sequence[keras.layers.Dense], bf16: bool = False):
         if not layer.built:
             layer.build((None, width))
         width = layer.units
-    keep = _FOR_BACKWARD.get() and not bf16 and native.mlp_keep()
+    keep = _KEEP.get() and not bf16
     return native.mlp(x, [layer.kernel for layer in layers], [layer.bias for layer in layers],
                       keep=keep, bf16=bf16)
 

@@ -48,7 +48,8 @@ class CheaperProp(CheaperHash):
         return ProposalSampler(nets, rounds, n_samples=cfg.render.n_samples,
                                padding=p.prop_padding, anneal_steps=p.prop_anneal_steps,
                                step=step, spacing=spacing,
-                               near_scaling=bool(cfg.render.near_scaling))
+                               near_scaling=bool(cfg.render.near_scaling),
+                               near_reach=cfg.render.near_scaling_reach)
 
     def losses(self, cfg: Config, rendered, target: tf.Tensor) -> Dict[str, tf.Tensor]:
         """The hash field's terms, then the proposal networks' interlevel loss weighted by

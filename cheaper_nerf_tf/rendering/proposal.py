@@ -194,19 +194,21 @@ class ProposalSampler(Sampler):
       anneal_steps: the annealing's length (0: none); step: the run's step variable,
         which the training rounds read it from.
       spacing: Spacing's kind ("linear", "piecewise").
-      near_scaling: the field's gradients scaled near the cameras (samples.Intervals).
+      near_scaling: the field's gradients scaled near the cameras (samples.Intervals),
+        within near_reach of them.
     """
 
     def __init__(self, nets: Sequence, samples: Sequence[int], *, n_samples: int,
                  padding: float, anneal_steps: int, step: Optional[tf.Variable] = None,
-                 spacing: str = "linear", near_scaling: bool = False):
+                 spacing: str = "linear", near_scaling: bool = False,
+                 near_reach: float = 1.0):
         if len(nets) != len(samples):
             raise ValueError(f"{len(nets)} proposal networks for {len(samples)} rounds")
         self.nets, self.samples = list(nets), [int(n) for n in samples]
         self.n_samples = int(n_samples)
         self.padding, self.anneal_steps, self.step = float(padding), int(anneal_steps), step
         self.spacing = Spacing(spacing)
-        self.near_scaling = bool(near_scaling)
+        self.near_scaling, self.near_reach = bool(near_scaling), float(near_reach)
 
     def networks(self) -> List[Tuple[str, object]]:
         return [(f"proposal_{i}", net) for i, net in enumerate(self.nets)]
@@ -220,7 +222,8 @@ class ProposalSampler(Sampler):
         t = self.spacing.to_t(props.edges, rays.near, rays.far)
         mids, _, deltas = intervals(rays.origins, rays.directions, t)
         return Intervals(mids, deltas, pool, edges=props.edges, rounds=props.rounds,
-                         near_scaling=self.near_scaling and training)
+                         near_scaling=self.near_scaling and training,
+                         near_reach=self.near_reach)
 
     def loss_terms(self, samples: Intervals, out) -> Dict[str, tf.Tensor]:
         """Each ray's interlevel loss [R]: the pooled intervals' weights against every

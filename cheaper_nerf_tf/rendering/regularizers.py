@@ -63,10 +63,10 @@ def scale_gradient(x: tf.Tensor, scale: tf.Tensor):
     return tf.identity(x), grad
 
 
-def near_camera_scale(distance: tf.Tensor) -> tf.Tensor:
-    """min(1, distance^2): the gradient scale of a sample `distance` from its camera
+def near_camera_scale(distance: tf.Tensor, reach: float = 1.0) -> tf.Tensor:
+    """min(1, (distance / reach)^2): the gradient scale of a sample `distance` from its camera
     (Philip and Deschaintre 2023, "Floaters No More"; nerfstudio's use_gradient_scaling).
     A point near a camera is seen by few rays, each from that camera, and is the cheapest
     place to paint one photo's colour: scaling its gradient by the square of the distance
     evens out how many rays' worth of gradient a unit of volume gets near and far."""
-    return tf.clip_by_value(tf.square(distance), 0.0, 1.0)
+    return tf.clip_by_value(tf.square(distance / reach), 0.0, 1.0)

@@ -129,7 +129,7 @@ class Intervals:
     None (each pooled sample's interval then starts at its mean z); rounds: the
     proposal rounds' (edges, weights), for the interlevel loss; near_scaling: the
     field's gradients at each sample scaled by regularizers.near_camera_scale of its
-    distance from the camera (an unbounded scene's floaters).
+    distance from the camera (an unbounded scene's floaters), within near_reach of it.
     """
 
     z: tf.Tensor
@@ -138,6 +138,7 @@ class Intervals:
     edges: Optional[tf.Tensor] = None
     rounds: Tuple = ()
     near_scaling: bool = False
+    near_reach: float = 1.0
 
     def pooled(self) -> Tuple[tf.Tensor, tf.Tensor]:
         """z and deltas pooled by k: [R, S / k] each (sampling.pool_samples)."""
@@ -149,7 +150,7 @@ class Intervals:
         if self.near_scaling:
             z = self.pooled()[0]
             scale = regularizers.near_camera_scale(
-                z * tf.norm(rays.directions, axis=-1, keepdims=True))
+                z * tf.norm(rays.directions, axis=-1, keepdims=True), self.near_reach)
             rgb = regularizers.scale_gradient(rgb, scale[..., None])
             sigma = regularizers.scale_gradient(sigma, scale)
         return Evaluated(rgb, sigma, tf.size(sigma), tf.constant(self.pool, tf.int32))

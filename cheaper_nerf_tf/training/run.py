@@ -26,6 +26,7 @@ from cheaper_nerf_tf.data import Scene
 from cheaper_nerf_tf.errors import CheckpointError, UserError
 from cheaper_nerf_tf.evaluation import scoring
 from cheaper_nerf_tf.rendering import images
+from cheaper_nerf_tf.rendering.appearance import PhotoColour
 from cheaper_nerf_tf.training import checkpoints, devices, precision, rundir, train_step
 from cheaper_nerf_tf.training.setup import RunSetup, resolve
 
@@ -46,7 +47,8 @@ class FieldWeights(tf.Module):
 
     def __init__(self, run: "Run"):
         super().__init__(name=checkpoints.WEIGHTS)
-        nets = [("coarse", run.coarse), ("fine", run.fine)] + run.sampler.networks()
+        nets = [("coarse", run.coarse), ("fine", run.fine)] + run.sampler.networks() + [
+            ("appearance", run.appearance)]
         self.variables_by_path = {f"{stage}:{v.path}": v for stage, net in nets
                                   if net is not None for v in net.weights}
 
@@ -78,6 +80,8 @@ class Run:
             self.step = tf.Variable(0, dtype=tf.int64, trainable=False, name="step")
             self.sampler = self.method.build_sampler(self.cfg, self.scene, self.aabb,
                                                      self.step)
+            self.appearance = (PhotoColour(len(self.scene.splits["train"]))
+                               if self.cfg.train.appearance else None)
         self.checkpoints = self._checkpoint_store()
         self.policy = precision.PolicySwitch(self.fields, s.warm_policy,
                                              self.cfg.train.precision)
@@ -140,7 +144,7 @@ class Run:
     @property
     def context(self) -> train_step.RenderContext:
         return train_step.RenderContext(self.near, self.far, self.background, self.aabb,
-                                        self.sampler)
+                                        self.sampler, self.appearance)
 
     def restore(self) -> int:
         """Restore the newest readable checkpoint if there is one; returns the step."""

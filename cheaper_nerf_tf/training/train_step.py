@@ -26,6 +26,7 @@ from cheaper_nerf_tf.evaluation import metrics
 from cheaper_nerf_tf.fields import hash_field
 from cheaper_nerf_tf.methods.hooks import StepStats
 from cheaper_nerf_tf.rendering import pipeline
+from cheaper_nerf_tf.rendering.appearance import PhotoColour, apply_to_outputs
 from cheaper_nerf_tf.rendering.outputs import ChunkOutput, RayOutputs
 from cheaper_nerf_tf.rendering.samplers import Sampler
 
@@ -36,7 +37,8 @@ class RenderContext:
 
     near, far: the scene's ray bounds; background: [3] float32; aabb: [2, 3] the scene box
     (None when the scene has none); sampler: the run's (rendering/samplers.py; None: the
-    config's stratified or coarse-to-fine one).
+    config's stratified or coarse-to-fine one); appearance: the training photos' colour
+    transforms (rendering/appearance.py; --appearance), applied in training alone.
     """
 
     near: float
@@ -44,11 +46,14 @@ class RenderContext:
     background: tf.Tensor
     aabb: Optional[np.ndarray] = None
     sampler: Optional[Sampler] = None
+    appearance: Optional[PhotoColour] = None
 
     @property
     def trainable_variables(self) -> list:
-        """What the sampler trains (the proposal networks), beside the fields."""
-        return [] if self.sampler is None else self.sampler.trainable_variables
+        """What the sampler trains (the proposal networks) and the photos' colour
+        transforms, beside the fields."""
+        out = [] if self.sampler is None else list(self.sampler.trainable_variables)
+        return out + ([] if self.appearance is None else self.appearance.trainable_variables)
 
     def render(self, coarse, fine, rays, cfg: Config, **kwargs) -> RayOutputs:
         """pipeline.render_rays of a ray batch with this context."""
@@ -85,6 +90,8 @@ def make_train_step(cfg: Config, method, coarse, fine, optimizer, step: tf.Varia
         with tf.GradientTape() as tape, hash_field.for_backward():
             rendered = ctx.render(coarse, fine, batch, cfg, seed=seed,
                                   **method.train_render_options(cfg))
+            if ctx.appearance is not None:  # in each training photo's own colours
+                rendered = apply_to_outputs(ctx.appearance, rendered, batch["pixels"][:, 0])
             out = rendered.stages()
             target = batch["rgb"]
             terms = method.losses(cfg, rendered, target)
