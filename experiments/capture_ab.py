@@ -42,7 +42,7 @@ def _flat(d: dict, prefix: str = "") -> dict:
 def differences(configs: list) -> list:
     """Each config's settings that differ from the first's (run folders aside)."""
     first = _flat(configs[0])
-    skip = ("train.run_dir", "precision_choice", "scene_summary", "device")
+    skip = ("train.run_dir", "train.fresh", "precision_choice", "scene_summary", "device")
     return [{k: v for k, v in _flat(c).items() if k not in skip and first.get(k) != v}
             for c in configs]
 

@@ -55,7 +55,34 @@ def test_a_run_with_appearance_trains_its_codes_and_resumes_them(tiny_embedded, 
     again = Trainer(cfg, log=lambda s: None)
     again.restore()
     np.testing.assert_array_equal(again.appearance.matrix.numpy(), codes)
-    # a run without codes refuses the folder of one with them (a shape setting)
-    plain = tiny_config(tiny_embedded, tmp_path / "run", max_steps=3, image_every=0)
+    # left open, the setting follows the run's record: it resumes with its codes
+    open_ = Trainer(tiny_config(tiny_embedded, tmp_path / "run", max_steps=3, image_every=0),
+                    log=lambda s: None)
+    assert open_.appearance is not None
+    # typed off, the folder of a run with codes is refused (a shape setting)
+    plain = tiny_config(tiny_embedded, tmp_path / "run", max_steps=3, image_every=0,
+                        appearance=False)
     with pytest.raises(UserError, match="appearance"):
         Trainer(plain, log=lambda s: None).restore()
+
+
+def test_an_older_run_keeps_what_it_trained_with_when_the_kind_default_changes(tmp_path):
+    import json
+
+    from cheaper_nerf_tf.config import Config, TrainConfig
+    from cheaper_nerf_tf.training.rundir import recorded_open_settings
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    open_cfg = Config(train=TrainConfig(run_dir=str(run)))
+    (run / "config.json").write_text(json.dumps({"train": {"batch_size": 1024}}))
+    assert recorded_open_settings(str(run), open_cfg) == {}  # no checkpoint: a new run
+    (run / "checkpoints" / "checkpoint").write_text("")
+    # recorded before --appearance existed: it trained without codes
+    assert recorded_open_settings(str(run), open_cfg) == {"train": {"appearance": False}}
+    (run / "config.json").write_text(json.dumps({"train": {"appearance": True}}))
+    assert recorded_open_settings(str(run), open_cfg) == {"train": {"appearance": True}}
+    typed = Config(train=TrainConfig(run_dir=str(run), appearance=False))
+    assert recorded_open_settings(str(run), typed) == {}  # typed: check_settings decides
+    fresh = Config(train=TrainConfig(run_dir=str(run), fresh=True))
+    assert recorded_open_settings(str(run), fresh) == {}

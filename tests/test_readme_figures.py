@@ -15,12 +15,18 @@ with open(os.path.join(ROOT, "README.md")) as _f:
 RESULTS_SECTION = README[README.index("## Results\n"):README.index("## Quick start\n")]
 # the run of each headline folder that its row quotes (lego-budget-15m-hash's cheaper_hash
 # then sampled 64 points a ray; its hash_march is the marcher, today's cheaper_hash)
+# (None: a make train run's folder, experiments/run_result.py's result.json)
 HEADLINE_RUN = {"lego-budget-15m-hash": "hash_march", "lego200-budget-15m": "cheaper_hash",
-                "fern-budget-15m": "cheaper_hash"}
+                "fern-budget-15m": "cheaper_hash", "fern-15m-avx2": None}
 
 
 def report(folder: str) -> dict:
     with open(os.path.join(RESULTS, folder, "benchmark.json")) as f:
+        return json.load(f)
+
+
+def result(folder: str) -> dict:
+    with open(os.path.join(RESULTS, folder, "result.json")) as f:
         return json.load(f)
 
 
@@ -41,7 +47,8 @@ def table(header: str):
     lines = RESULTS_SECTION[start:].split("\n\n")[0].splitlines()[2:]
     out = []
     for line in lines:
-        folder = re.search(r"\(experiments/results/([\w.-]+)/benchmark\.md\)", line)
+        folder = re.search(r"\(experiments/results/([\w.-]+)/(?:benchmark|result)\.md\)",
+                           line)
         assert folder, f"a row without its results folder: {line}"
         out.append((folder.group(1), [c.strip() for c in line.strip("|").split("|")]))
     return out
@@ -51,6 +58,14 @@ def test_the_headline_table_is_its_results_json():
     rows = table("| scene, pixels (views) |")
     assert [f for f, _ in rows] == list(HEADLINE_RUN)
     for folder, cells in rows:
+        if HEADLINE_RUN[folder] is None:  # a make train run: no vanilla beside it
+            r = result(folder)
+            assert int(re.search(r"\((\d+)\)\]", cells[0]).group(1)) == r["views"]
+            assert cells[2].startswith(f"{r['train_seconds'] / 60:.0f} min")
+            for printed, key in zip(cells[3:6], ("psnr", "ssim", "lpips_vgg")):
+                assert same(printed, r[key]), f"{folder}: README {printed}, the JSON {r[key]}"
+            assert cells[6] == "-"
+            continue
         r, vanilla = run(folder, HEADLINE_RUN[folder]), run(folder, "vanilla")
         views = int(re.search(r"\((\d+)\)\]", cells[0]).group(1))
         assert views == r["final_views"]["num_images"]
@@ -79,7 +94,7 @@ def test_the_papers_trade_table_is_its_converge_json():
 # (regex on the README's Results with one group per figure, [the figure's value])
 QUOTED = [
     (r"short of NeRF by ([\d.]+) dB in 15 minutes",
-     [lambda: 26.17 - run("fern-budget-15m", "cheaper_hash")["final_views"]["psnr"]]),
+     [lambda: 26.17 - result("fern-15m-avx2")["psnr"]]),
 ]
 
 

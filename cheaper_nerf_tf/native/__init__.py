@@ -349,11 +349,10 @@ def mlp(x, weights: Sequence, biases: Sequence, keep: bool = False, isa: str = "
 
 X86_ISA_FLAGS = (("avx512", {"avx512f", "avx512vl", "avx512dq", "avx512bw"}),
                  ("avx2", {"avx2", "fma"}))
-# keep=True where it was measured to pay, by the instruction set mlp's "auto" runs (fused
-# density and colour networks of fern's step, 49152 points, forward and backward, one
-# thread, interleaved): on AVX2 (AMD EPYC Zen 1, 26-30 GFLOP/s) 115.7 against 129.8 ms,
-# the recompute dearer than writing and reading the activations; on AVX-512 (Zen 5) the
-# other way (12.3-12.4 against 11.5-11.8 ms, docs/lab-notebook.md). Unmeasured: False.
+# keep=True where it was measured to pay, by the instruction set mlp's "auto" runs: on
+# AVX2 the recompute of the hidden layers costs more than writing and reading them (fern's
+# two networks, experiments/results/mlp-kernels-avx2-fern), on AVX-512 less
+# (docs/lab-notebook.md); the CPUs and figures: docs/cpus.md. Unmeasured: False.
 MLP_KEEP_PAYS = {"avx2": True, "avx512": False}
 
 

@@ -38,6 +38,34 @@ def write_config(run_dir: str, resolved: Dict) -> None:
                           "--run_dir, or free disk space") from None
 
 
+# shape settings whose open value (None) the scene kind fills, added after runs were
+# recorded without them: the value those runs trained with
+ADDED_SETTINGS = {("train", "appearance"): False}
+
+
+def recorded_open_settings(run_dir: str, config) -> Dict[str, Dict]:
+    """{section: {name: value}} for the ADDED_SETTINGS that config leaves open, from the
+    run folder's config.json where the folder has a checkpoint to resume (and config is
+    not --fresh): what the run recorded, or, absent from an older record, what it trained
+    with. So a run resumes, evaluates and renders as it trained when a kind's default
+    changes later; a value typed on the command line is left to check_settings."""
+    path = os.path.join(run_dir, CONFIG_FILE)
+    if config.train.fresh or not os.path.isfile(path) or not os.path.isfile(
+            os.path.join(run_dir, "checkpoints", "checkpoint")):
+        return {}
+    try:
+        with open(path) as f:
+            saved = json.load(f)
+    except (OSError, ValueError):
+        return {}  # check_settings says so where it matters
+    out: Dict[str, Dict] = {}
+    for (section, name), before in ADDED_SETTINGS.items():
+        if getattr(getattr(config, section), name) is None:
+            value = (saved.get(section) or {}).get(name, before)
+            out.setdefault(section, {})[name] = value
+    return out
+
+
 def check_settings(run_dir: str, current: Dict, log: Callable[[str], None]) -> None:
     """Raise ConfigError when <run_dir>/config.json records settings that give other
     variables than the config dict `current` (call it only where a checkpoint exists)."""

@@ -22,7 +22,7 @@ from cheaper_nerf_tf.config import Config
 from cheaper_nerf_tf.data import Scene, load_scene
 from cheaper_nerf_tf.errors import ConfigError
 from cheaper_nerf_tf.methods import kinds
-from cheaper_nerf_tf.training import precision
+from cheaper_nerf_tf.training import precision, rundir
 
 Logger = Callable[[str], None]
 
@@ -59,6 +59,9 @@ def resolve(config: Config, scene: Optional[Scene] = None, log: Logger = print) 
     scene without a box, a bounded method on a 360 scene)."""
     method = methods.get(config.render.method)
     scene = scene if scene is not None else load_scene(config.data, log)
+    run_dir = config.train.run_dir or rundir.default_run_dir(config.data.scene,
+                                                            config.render.method)
+    config = config.replace(**rundir.recorded_open_settings(run_dir, config))
     cfg = method.resolve(kinds.kind_defaults(config, scene, log))
     warm, choice = None, ""
     if cfg.train.precision == "auto":

@@ -195,4 +195,5 @@ def config_of_run(run_dir: str):
     cfg = config_of_record({k: saved[k] for k in ("data", "model", "hash", "proposal", "render",
                                                   "train")
                             if k in saved})
-    return cfg.replace(train={"run_dir": run_dir})
+    # a recorded --fresh was that start's, not the folder's: reading it resumes
+    return cfg.replace(train={"run_dir": run_dir, "fresh": False})
