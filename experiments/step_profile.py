@@ -4,8 +4,9 @@
         [--scene_flags=experiments/configs/lego.flags] [--method=cheaper_hash]
         [--set=points_per_ray=32 ...] [--out=experiments/results/step-profile]
 
-A run of --method on the scene of --scene_flags (default: cheaper_hash on lego_100 with the
-benchmark's settings, float32) trains --warm steps, past its grid's warm-up; then
+A run of --method on the scene of --scene_flags and its file for the method where it has
+one, as make train reads them (default: cheaper_hash on lego_100 with the benchmark's
+settings, float32), trains --warm steps, past its grid's warm-up; then
 --steps more run under the profiler. Each
 op's self time (its events on the executor's threads, less the events nested in them)
 is summed over those steps and divided by their count. ExecutorDoneCallback is the
@@ -26,6 +27,7 @@ import numpy as np  # noqa: E402
 from absl import app, flags  # noqa: E402
 
 from experiments.bench import commands  # noqa: E402
+from experiments.bench.configs import method_flagfile  # noqa: E402
 from experiments.bench.tfprofile import self_times  # noqa: E402
 
 flags.DEFINE_string("data_dir", os.path.join(os.path.dirname(__file__), "..", "..", "shared",
@@ -51,6 +53,7 @@ def profile(root: str) -> dict:
     from cheaper_nerf_tf.training.trainer import Trainer
 
     cfg = config_from_flagfile(FLAGS.scene_flags, [
+        *method_flagfile(FLAGS.scene_flags, FLAGS.method),
         f"--method={FLAGS.method}", f"--data_dir={FLAGS.data_dir}",
         f"--run_dir={os.path.join(root, 'run')}", "--image_every=0", "--ckpt_every=0",
         f"--precision={FLAGS.precision}", f"--max_steps={FLAGS.warm + FLAGS.steps}",
@@ -81,7 +84,8 @@ def main(argv):
     # an older package (PYTHONPATH at a worktree, run side by side) may lack cpu_kind
     model = devices.cpu_kind() if hasattr(devices, "cpu_kind") else devices.cpu_info()
     cmd = commands.command("experiments.step_profile", sys.argv[1:])
-    lines = [f"# A {FLAGS.method} step's ops by self time ({os.path.basename(FLAGS.scene_flags)})", "", "Command:", "", f"    {cmd}", "",
+    title = f"# A {FLAGS.method} step's ops by self time ({os.path.basename(FLAGS.scene_flags)})"
+    lines = [title, "", "Command:", "", f"    {cmd}", "",
              f"CPU: {model}; {result['steps']} steps profiled after "
              f"{FLAGS.warm}; the loop's mean step {1e3 * result['step_seconds']:.2f} ms "
              f"({'under the profiler' if FLAGS.profile else 'not profiled'}); the ops' self "

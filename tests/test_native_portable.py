@@ -2,6 +2,7 @@
 outside a load-time-chosen path. Compiled for aarch64 with Debian's cross compiler
 (g++-aarch64-linux-gnu, which .ci/run installs) against this TensorFlow's headers, syntax
 only (there is no aarch64 TensorFlow library here to link against)."""
+import platform
 import shutil
 import subprocess
 
@@ -27,5 +28,5 @@ def test_the_ops_compile_for_aarch64(source):
 
 
 def test_the_build_targets_x86_64_v3_only_on_x86(monkeypatch):
-    monkeypatch.setattr(native.platform, "machine", lambda: "aarch64")
+    monkeypatch.setattr(platform, "machine", lambda: "aarch64")  # what the build reads
     assert not any(a.startswith("-march") for a in native.compile_command("out.so"))

@@ -42,165 +42,26 @@ tests/test_native_fuzz.py, tests/fuzz_edges.py among its cases).
 
 from __future__ import annotations
 
-import functools
-import hashlib
-import os
-import platform
-import shlex
-import shutil
-import subprocess
-import tempfile
 from typing import Optional, Sequence
 
 import tensorflow as tf
 
 from cheaper_nerf_tf.config import KERNELS
-
-HERE = os.path.dirname(os.path.abspath(__file__))
-SOURCES = [os.path.join(HERE, name) for name in ("hash_encoding.cc", "marching.cc",
-                                                 "compositing.cc", "mlp.cc",
-                                                 "field_head.cc")]
-HEADERS = [os.path.join(HERE, name) for name in ("tf_op.h", "mlp_isa.h", "mlp_kernels.h",
-                                                 "mlp_bf16.h", "hash_kernels.h",
-                                                 "march_pool.h", "march_walk.h")]
-PREFIX = "_cpu_ops-"
-SANITIZE_PREFIX = "_cpu_ops_asan-"
-# the null checks are left out: under them GCC 12 rejects constant expressions in the
-# absl headers TensorFlow ships (a null dereference still stops ASan with a SEGV report)
-SANITIZE_FLAGS = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all",
-                  "-fno-sanitize=null,nonnull-attribute,returns-nonnull-attribute",
-                  "-fno-omit-frame-pointer", "-g"]
-_why_not: Optional[str] = None
-
-
-def sanitized() -> bool:
-    """Whether this process builds and loads the sanitizer build (CHEAPER_NERF_SANITIZE=1)."""
-    return os.environ.get("CHEAPER_NERF_SANITIZE", "0") == "1"
-
-
-def compiler() -> list:
-    """The C++ compiler as an argument list: $CXX where set, else g++."""
-    return shlex.split(os.environ.get("CXX", "").strip() or "g++")
-
-
-def _cpu_flags() -> set:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return set(next((line.split(":", 1)[1].split() for line in f
-                             if line.startswith("flags")), []))
-    except OSError:
-        return set()
-
-
-def compile_command(out: str) -> list:
-    """The compiler's argument list that builds the library into out."""
-    arch = []
-    if platform.machine() in ("x86_64", "AMD64") and {"avx2", "fma", "bmi2"} <= _cpu_flags():
-        arch = ["-march=x86-64-v3"]
-    return ([*compiler(), "-std=c++17", "-shared", "-fPIC", "-O3", "-ffp-contract=off", "-w",
-             *arch, *(SANITIZE_FLAGS if sanitized() else []), *SOURCES, "-o", out]
-            + tf.sysconfig.get_compile_flags() + tf.sysconfig.get_link_flags())
-
-
-def build_dir() -> str:
-    """The folder of the libraries and remembered failures."""
-    return os.environ.get("CHEAPER_NERF_NATIVE_DIR") or HERE
-
-
-def library_path() -> str:
-    """Where the library for these sources, flags and TensorFlow lives."""
-    digest = hashlib.sha1()
-    for source in SOURCES + HEADERS:
-        with open(source, "rb") as f:
-            digest.update(f.read())
-    digest.update(" ".join(compile_command("")).encode())
-    digest.update(tf.__version__.encode())
-    return os.path.join(build_dir(), f"{_prefix()}{digest.hexdigest()[:12]}.so")
-
-
-def _prefix() -> str:
-    return SANITIZE_PREFIX if sanitized() else PREFIX
-
-
-def failure_of(path: str) -> str:
-    """Where a failed build of the library at path is remembered."""
-    return path[:-len(".so")] + ".failed"
-
-
-def build(log=None, retry: bool = False) -> str:
-    """Compile the library unless it is there already; its path. Raises RuntimeError with
-    the compiler's last lines when the build fails, or failed before for these sources,
-    flags and TensorFlow (unless retry), and remembers the failure."""
-    path = library_path()
-    failed = failure_of(path)
-    if os.path.exists(path):
-        return path
-    if os.path.exists(failed) and not retry:
-        with open(failed) as f:
-            why = f.read().strip()
-        raise RuntimeError(f"{why} (remembered from an earlier try; make install retries)")
-    try:
-        return _compile(path, log)
-    except RuntimeError as e:
-        try:
-            with open(failed, "w") as f:
-                f.write(str(e))
-        except OSError:  # a read-only install: every process tries again
-            pass
-        raise
-
-
-def _compile(path: str, log) -> str:
-    cxx = compiler()[0]
-    if shutil.which(cxx) is None:
-        raise RuntimeError(f"no C++ compiler ({cxx}) on PATH")
-    if log:
-        log(f"building the C++ ops into {os.path.relpath(path)} (about 10 s)")
-    folder = os.path.dirname(path)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
-    os.close(fd)
-    try:
-        done = subprocess.run(compile_command(tmp), capture_output=True, text=True)
-        if done.returncode != 0:
-            tail = " | ".join(done.stderr.strip().splitlines()[-3:]) or f"exit {done.returncode}"
-            raise RuntimeError(f"{cxx} failed: {tail}")
-        os.replace(tmp, path)  # atomic: a concurrent build or load never sees half a file
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    prefix = _prefix()
-    for old in os.listdir(folder):  # libraries and failures of earlier sources
-        if (old.startswith(prefix) and old.endswith((".so", ".failed"))
-                and os.path.join(folder, old) != path):
-            os.remove(os.path.join(folder, old))
-    return path
-
-
-@functools.lru_cache(maxsize=None)
-def _ops():
-    global _why_not
-    if os.environ.get("CHEAPER_NERF_NATIVE", "1") == "0":
-        _why_not = "CHEAPER_NERF_NATIVE=0"
-        return None
-    if tf.config.list_physical_devices("GPU"):
-        _why_not = "a GPU is visible (the ops are CPU-only; TF's own run there)"
-        return None
-    try:
-        return tf.load_op_library(build())
-    except (RuntimeError, OSError, tf.errors.NotFoundError) as e:
-        _why_not = f"the C++ ops could not be built or loaded: {e}"
-        return None
-
-
-def available() -> bool:
-    """Whether the C++ ops can be used here (see the module docstring)."""
-    return _ops() is not None
-
-
-def why_not() -> Optional[str]:
-    """Why available() is False (None when it is True)."""
-    _ops()
-    return _why_not
+from cheaper_nerf_tf.native.library import (  # noqa: F401  (re-exported)
+    HEADERS,
+    SOURCES,
+    _cpu_flags,
+    _ops,
+    available,
+    build,
+    build_dir,
+    compile_command,
+    compiler,
+    failure_of,
+    library_path,
+    sanitized,
+    why_not,
+)
 
 
 def resolve(choice: str) -> str:
@@ -322,92 +183,14 @@ def _composite_packed_grad(op, *d_outputs):
     return list(grads) + [None, None]
 
 
-# --- the fused MLP --------------------------------------------------------------------------
-
-MLP_ISAS = ("auto", "avx512", "avx2", "portable")
-
-
-def mlp(x, weights: Sequence, biases: Sequence, keep: bool = False, isa: str = "auto",
-        bf16: bool = False):
-    """relu(... relu(x W_0 + b_0) ...) W_L-1 + b_L-1 for float32 x [N, D_0], weights
-    [D_i, D_i+1] and biases [D_i+1] -> [N, D_L], one op (mlp.cc); differentiable in x
-    and every weight and bias (the registered gradient). keep: the forward pass keeps
-    the hidden activations for the backward pass (training) instead of the backward
-    computing them again; isa: mlp.cc's instruction set ("auto": the CPU's widest)."""
-    if isa not in MLP_ISAS:
-        raise ValueError(f"isa={isa!r} is not one of {', '.join(MLP_ISAS)}")
-    x = tf.convert_to_tensor(x)
-    weights = [tf.convert_to_tensor(w) for w in weights]
-    biases = [tf.convert_to_tensor(b) for b in biases]
-    for t in [x, *weights, *biases]:
-        if t.dtype != tf.float32:
-            raise TypeError(f"mlp: every input must be float32, got {t.dtype.name} (the "
-                            "Keras layers run other precisions)")
-    y, _ = _ops().fused_mlp(x, weights, biases, keep=bool(keep), isa=isa, bf16=bool(bf16))
-    return y
-
-
-X86_ISA_FLAGS = (("avx512", {"avx512f", "avx512vl", "avx512dq", "avx512bw"}),
-                 ("avx2", {"avx2", "fma"}))
-# keep=True where it was measured to pay, by the instruction set mlp's "auto" runs: on
-# AVX2 the recompute of the hidden layers costs more than writing and reading them (fern's
-# two networks, experiments/results/mlp-kernels-avx2-fern), on AVX-512 less
-# (docs/lab-notebook.md); the CPUs and figures: docs/cpus.md. Unmeasured: False.
-MLP_KEEP_PAYS = {"avx2": True, "avx512": False}
-
-
-@functools.lru_cache(maxsize=None)
-def mlp_isa() -> str:
-    """The instruction set mlp(isa="auto") runs on this CPU (mlp_isa.h's rule)."""
-    if platform.machine() in ("x86_64", "AMD64"):
-        flags = _cpu_flags()
-        for isa, needs in X86_ISA_FLAGS:
-            if needs <= flags:
-                return isa
-    return "portable"
-
-
-def mlp_keep() -> bool:
-    """Whether a training step's mlp calls should keep their hidden activations for the
-    backward pass on this CPU (MLP_KEEP_PAYS, by mlp_isa)."""
-    return MLP_KEEP_PAYS.get(mlp_isa(), False)
-
-
-@functools.lru_cache(maxsize=None)
-def mlp_bf16() -> bool:
-    """Whether this CPU runs mlp(bf16=True) (AVX512-BF16); read once (HashField asks at
-    every call)."""
-    return available() and dict(X86_ISA_FLAGS)["avx512"] | {"avx512_bf16"} <= _cpu_flags()
-
-
-@tf.RegisterGradient("FusedMLP")
-def _fused_mlp_grad(op, dy, _d_hidden):
-    layers = op.get_attr("L")
-    x, weights, biases = op.inputs[0], op.inputs[1:1 + layers], op.inputs[1 + layers:]
-    dy = tf.zeros_like(op.outputs[0]) if dy is None else dy
-    grads = _ops().fused_mlp_grad(x, list(weights), list(biases), dy, op.outputs[1],
-                                  isa=op.get_attr("isa"), bf16=op.get_attr("bf16"))
-    return [grads[0], *grads[1], *grads[2]]
-
-
-# --- the hash field's head ------------------------------------------------------------------
-
-def field_head(out, viewdirs):
-    """The density network's output out [N, 1 + G] and view directions [N, 3] (float32)
-    -> the density logit raw [N] = out[:, 0] and the colour network's input color_in
-    [N, G + 16] = [out[:, 1:], spherical_harmonics(viewdirs)], the same bits as those TF
-    ops (field_head.cc); differentiable in out (the view directions are data)."""
-    out = tf.convert_to_tensor(out)
-    viewdirs = tf.convert_to_tensor(viewdirs)
-    for name, t in (("out", out), ("viewdirs", viewdirs)):
-        if t.dtype != tf.float32:
-            raise TypeError(f"field_head: {name} must be float32, got {t.dtype.name}")
-    raw, color_in = _ops().field_head(out, viewdirs)
-    return raw, color_in
-
-
-@tf.RegisterGradient("FieldHead")
-def _field_head_grad(op, d_raw, d_color_in):
-    d_raw = tf.zeros_like(op.outputs[0]) if d_raw is None else d_raw
-    d_color_in = tf.zeros_like(op.outputs[1]) if d_color_in is None else d_color_in
-    return [_ops().field_head_grad(op.inputs[0], d_raw, d_color_in), None]
+# the fused MLP and the hash field's head: mlp_ops.py (their wrappers and gradients)
+from cheaper_nerf_tf.native.mlp_ops import (  # noqa: E402,F401  (re-exported)
+    MLP_ISAS,
+    MLP_KEEP_PAYS,
+    X86_ISA_FLAGS,
+    field_head,
+    mlp,
+    mlp_bf16,
+    mlp_isa,
+    mlp_keep,
+)

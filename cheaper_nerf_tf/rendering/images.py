@@ -16,6 +16,7 @@ import tensorflow as tf
 
 from cheaper_nerf_tf.rendering import rays
 from cheaper_nerf_tf.rendering.outputs import ChunkOutput
+from cheaper_nerf_tf.rendering.proposal import piecewise_s
 
 RenderFn = Callable[..., ChunkOutput]
 
@@ -44,13 +45,8 @@ def depth_image(depth: np.ndarray, near: float, far: float,
     piecewise g: linear to 1, then in disparity), so that the room is not all black."""
     if not unbounded:
         return np.clip((depth - near) / max(far - near, 1e-6), 0.0, 1.0)
-
-    def g(t):
-        t = np.asarray(t, np.float64)
-        return np.where(t < 1.0, 0.5 * t, 1.0 - 0.5 / np.maximum(t, 1.0))
-
-    lo, hi = g(near), g(far)
-    return np.clip((g(depth) - lo) / max(hi - lo, 1e-6), 0.0, 1.0).astype(np.float32)
+    s = piecewise_s(np.asarray(depth, np.float64), near, far).numpy()
+    return np.clip(s, 0.0, 1.0).astype(np.float32)
 
 
 def render_image(render_fn: RenderFn, scene, chunk: int,

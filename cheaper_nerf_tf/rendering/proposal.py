@@ -165,6 +165,14 @@ def _g(t: tf.Tensor) -> tf.Tensor:
     return tf.where(t < 1.0, 0.5 * t, 1.0 - 0.5 / tf.maximum(t, 1.0))
 
 
+def piecewise_s(t, near, far) -> tf.Tensor:
+    """The piecewise spacing's s in [0, 1] of ray parameters t between near and far
+    (Spacing's g, normalised; the inverse of Spacing("piecewise").to_t), float64."""
+    t, near, far = (tf.constant(v, tf.float64) for v in (t, near, far))
+    g0, g1 = _g(near), _g(far)
+    return (_g(t) - g0) / tf.maximum(g1 - g0, 1e-6)
+
+
 def intervals(origins: tf.Tensor, directions: tf.Tensor, edges: tf.Tensor):
     """The intervals between edges [R, n + 1] of rays [R]: their midpoints [R, n], the
     points there [R, n, 3] and their lengths in world units [R, n]."""

@@ -142,15 +142,21 @@ def run_overrides(s: Settings, run_root: str, method: str) -> List[str]:
     return base + list(s.variant_flags(method))
 
 
+def method_flagfile(scene_flags: str, method: str) -> List[str]:
+    """["--flagfile=<the scene's file for the method>"] where there is one
+    (experiments/configs/<scene>/<method>.flags, read after the scene's as make train
+    reads it), else []."""
+    stem = os.path.splitext(scene_flags)[0]
+    own = os.path.join(stem, f"{method}.flags")
+    return [f"--flagfile={own}"] if os.path.isfile(own) else []
+
+
 def make_config(s: Settings, run_root: str, method: str):
     from cheaper_nerf_tf.cli.flags import config_from_flagfile
 
     flagfile = os.path.join(ROOT, "experiments", "configs", f"{s.scene}.flags")
-    overrides = run_overrides(s, run_root, method)
-    # the scene's file for the method, as make train reads it (its flags before the run's)
-    own = os.path.join(ROOT, "experiments", "configs", s.scene, f"{s.base_method(method)}.flags")
-    if os.path.isfile(own):
-        overrides = [f"--flagfile={own}"] + overrides
+    overrides = method_flagfile(flagfile, s.base_method(method)) + run_overrides(
+        s, run_root, method)
     cfg = config_from_flagfile(flagfile, overrides)
     if s.base_method(method) == "vanilla_equal_cost":  # Cheaper-NeRF's pool factor, unpooled
         cheaper = config_from_flagfile(flagfile, overrides + ["--method=cheaper"])
