@@ -38,6 +38,10 @@ class DataConfig:
                             range="[1, 100000]")
     spherify: bool = setting(False, "LLFF: a 360-degree capture.")
     ndc: bool = setting(True, "LLFF: normalized device coordinates (forward-facing scenes).")
+    near: Optional[float] = setting(None, "Where every ray starts, in the scene's units (a "
+                                    "360 capture's: the cameras within the unit cube); "
+                                    "default: the layout's (0.05 for a 360 capture; NDC "
+                                    "starts at 0 and takes none).", range="(0, inf)")
     procedural_size: int = setting(64, "The embedded scene's image side in pixels.",
                                    range="[4, 2048]")
 
@@ -92,6 +96,10 @@ class HashConfig:
                                 range="[0, 65536]", shapes="hash")
     hash_hidden: int = setting(64, "Hash field: units of the tiny MLPs' hidden layers.",
                                range="[8, 1024]", shapes="hash")
+    hash_release_steps: int = setting(0, "Hash field: release the levels coarse to fine over "
+                                      "this many steps, a quarter of them from the start "
+                                      "(Neuralangelo's; 0: all from the start).",
+                                      range="[0, 1e9]", shapes="hash")
     hash_xla: bool = setting(True, "Hash field: compile its query with XLA (padded to a few "
                              "fixed sizes).")
 

@@ -18,6 +18,7 @@ from cheaper_nerf_tf.data import (
 from cheaper_nerf_tf.data.transforms import load_transforms
 from cheaper_nerf_tf.errors import DataError
 from cheaper_nerf_tf.rendering import rays
+from conftest import FERN
 
 FRUIT = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "captures",
                      "fruit")
@@ -125,6 +126,21 @@ def test_forced_kinds_and_downscaling_keep_the_lens(capture):
     assert half.intrinsics.width == 20 and half.intrinsics.cx == pytest.approx(
         scene.intrinsics.cx / 2)
     assert half.directions().shape == (15, 20, 3)
+
+
+def test_near_moves_where_every_ray_starts_and_bad_ones_are_one_line(capture):
+    import dataclasses
+
+    cfg = DataConfig(scene="custom", data_dir=capture)
+    default = load_scene(cfg, log=lambda s: None)
+    moved = load_scene(dataclasses.replace(cfg, near=0.2), log=lambda s: None)
+    assert default.near == pytest.approx(0.05) and moved.near == pytest.approx(0.2)
+    assert moved.far == default.far
+    with pytest.raises(DataError, match="not before the scene's far bound"):
+        load_scene(dataclasses.replace(cfg, near=2e3), log=lambda s: None)
+    if os.path.isdir(FERN):  # a forward-facing capture in NDC takes none
+        with pytest.raises(DataError, match="sampled in NDC"):
+            load_scene(DataConfig(scene="fern", data_dir=FERN, near=0.2), log=lambda s: None)
 
 
 def _edit(capture, tmp_path, change):

@@ -276,3 +276,75 @@ def test_the_finest_level_follows_the_pixels_the_box_spans():
     ndc_box = np.array([[-1.5, -1.5, -1.0], [1.5, 1.5, 1.0]])
     assert pixels_across(fern, ndc_box) == pytest.approx(756)
     assert scene_hash_max_res(fern, ndc_box) == 2048
+
+
+# --- the levels' coarse-to-fine release (--hash_release_steps) ----------------------------
+
+def test_levels_are_released_coarse_to_fine_over_the_steps():
+    from cheaper_nerf_tf.fields.hash_field import level_weights
+
+    # 16 levels: 4 from the start, one more every 12 of 144 steps, fading in
+    np.testing.assert_array_equal(level_weights(0, 144, 16, 1), [1] * 4 + [0] * 12)
+    np.testing.assert_allclose(level_weights(6, 144, 16, 1), [1] * 4 + [0.5] + [0] * 11)
+    np.testing.assert_array_equal(level_weights(144, 144, 16, 2), np.ones(32))
+    np.testing.assert_array_equal(level_weights(10 ** 6, 144, 16, 2), np.ones(32))
+    np.testing.assert_array_equal(level_weights(0, 0, 3, 2), np.ones(6))  # off
+    # each level's F features share its weight, level-major as the encoding's output
+    np.testing.assert_array_equal(level_weights(0, 10, 4, 2), [1, 1, 0, 0, 0, 0, 0, 0])
+
+
+def test_a_withheld_level_neither_shows_nor_learns_until_released():
+    """At step 0 the fine levels' table rows get no gradient and changing them changes
+    nothing; once released (release(steps)) the field is the unreleased one's."""
+    held, free = hash_field(release_steps=8, xla=False), hash_field(xla=False)
+    for a, b in zip(free.trainable_variables, held.trainable_variables):
+        b.assign(tf.random.stateless_normal(a.shape, [0, 2]) * 0.3)
+        a.assign(b)
+    assert [v.path for v in held.weights if not v.trainable] == ["level_weights"]
+    enc = held.encoding
+    fine_rows = slice(int(enc.offsets[1]), None)  # 4 levels: level 0 alone starts
+    pts, views = rays_of(400, spread=1.4)
+    with tf.GradientTape() as tape:
+        rgb, sigma = held.query(pts, views)
+        loss = tf.reduce_sum(rgb) + tf.reduce_sum(sigma)
+    g = tf.convert_to_tensor(tape.gradient(loss, enc.table)).numpy()
+    assert np.abs(g[:int(enc.offsets[1])]).max() > 0 and np.all(g[fine_rows] == 0)
+    table = enc.table.numpy()
+    enc.table.assign(np.concatenate([table[:int(enc.offsets[1])],
+                                     table[fine_rows] + 1.0]))
+    np.testing.assert_allclose(held.query(pts, views)[0].numpy(), rgb.numpy(), atol=1e-6)
+    enc.table.assign(table)
+    held.release(8)
+    for a, b in zip(held.query(pts, views), free.query(pts, views)):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not native.available(), reason="the C++ ops are unavailable")
+def test_a_run_releases_its_levels_by_its_step_and_keeps_them_in_its_checkpoint(
+        tiny_embedded, tmp_path):
+    from cheaper_nerf_tf.config import Config, DataConfig, HashConfig, RenderConfig, TrainConfig
+    from cheaper_nerf_tf.fields.hash_field import level_weights
+    from cheaper_nerf_tf.training.run import load_run
+    from cheaper_nerf_tf.training.trainer import Trainer
+
+    def cfg(steps):
+        return Config(data=DataConfig(scene="embedded", data_dir=tiny_embedded,
+                                      procedural_size=16),
+                      hash=HashConfig(hash_levels=4, hash_log2_size=10, hash_max_res=64,
+                                      hash_hidden=16, hash_release_steps=4),
+                      render=RenderConfig(method="cheaper_prop", n_samples=8, chunk=128),
+                      train=TrainConfig(run_dir=str(tmp_path / "run"), batch_size=32,
+                                        max_steps=steps, log_every=1, image_every=0,
+                                        ckpt_every=1))
+
+    trainer = Trainer(cfg(2), log=lambda s: None)
+    trainer.train()
+    want = level_weights(2, 4, 4, 2)
+    assert 0 < want.sum() < 8
+    np.testing.assert_array_equal(trainer.coarse.level_weights.numpy(), want)
+    np.testing.assert_array_equal(load_run(cfg(2), log=lambda s: None).coarse
+                                  .level_weights.numpy(), want)
+    Trainer(cfg(6), log=lambda s: None).train()
+    np.testing.assert_array_equal(load_run(cfg(6), log=lambda s: None).coarse
+                                  .level_weights.numpy(), np.ones(8))

@@ -64,8 +64,23 @@ def default_data_dir(cfg: DataConfig) -> str:
 
 
 def load_scene(cfg: DataConfig, log=print) -> Scene:
-    """Load (or, for the embedded scene, generate and load) the configured scene; log:
-    where a loader says the scene kind it found (data/scene_kind.py)."""
+    """Load (or, for the embedded scene, generate and load) the configured scene, its rays
+    from --near where given; log: where a loader says the scene kind it found
+    (data/scene_kind.py)."""
+    scene = _load(cfg, log)
+    if cfg.near is None:
+        return scene
+    if scene.ndc:
+        raise DataError(f"--near={cfg.near:g}: {scene.name} is sampled in NDC, whose rays "
+                        "run from 0 to 1: leave --near out (or train with --nondc)")
+    if not cfg.near < scene.far:
+        raise DataError(f"--near={cfg.near:g} is not before the scene's far bound "
+                        f"{scene.far:g}: give a smaller --near")
+    scene.near = float(cfg.near)
+    return scene
+
+
+def _load(cfg: DataConfig, log) -> Scene:
     kind = resolve_dataset_type(cfg)
     root = cfg.data_dir or default_data_dir(cfg)
     if kind in ("blender", "procedural") and cfg.scene_kind not in ("auto", "object"):

@@ -29,6 +29,12 @@ MLPs ran faster as TensorFlow's own ops (oneDNN) than under XLA (16384 points: 1
 time forward and backward; docs/hash-field.md) and now run as one fused C++
 op each way (native.mlp; mlp_kernel), so that query is unpadded and the table's
 gradient is the encoding op's dense scatter-add.
+
+With release_steps > 0 the levels are released coarse to fine (Neuralangelo's schedule;
+issue 56's lever): a quarter of them from the start, the rest one after another over
+release_steps, each fading in; a released level's features pass unchanged, a withheld
+one's are multiplied by 0, so its table entries get no gradient until then. The weights
+are a variable of the field (checkpointed), set by a training hook (LevelRelease).
 """
 
 from __future__ import annotations
@@ -71,6 +77,16 @@ def trunc_exp(x):
         return dy * tf.exp(tf.minimum(x, TRUNC_EXP_MAX))
 
     return y, grad
+
+
+def level_weights(step: float, steps: int, levels: int, features: int) -> np.ndarray:
+    """[levels * features] float32 the coarse-to-fine release at `step`: level l's weight
+    is clip(start + (levels - start) * step / steps - l, 0, 1), start = max(1, levels //
+    4) levels released from step 0; all ones from `steps` on, and for steps = 0."""
+    start = max(1, levels // 4)
+    released = levels if steps <= 0 else start + (levels - start) * min(step / steps, 1.0)
+    per_level = np.clip(released - np.arange(levels, dtype=np.float64), 0.0, 1.0)
+    return np.repeat(per_level, features).astype(np.float32)
 
 
 def inside_unit_cube(u):
@@ -123,13 +139,16 @@ class HashField(keras.Model):
       kernel: the encoding's implementation ("auto", "native", "tf": HashEncoding).
       contraction: "none", or how points are contracted before the box maps them
         (fields/contraction.py: "linf", "l2"; the box is then the contracted one).
+      release_steps: the levels' coarse-to-fine release (level_weights; 0: all from the
+        start, and no weights variable).
     """
 
     def __init__(self, aabb: Sequence[float] = (-1.5, -1.5, -1.5, 1.5, 1.5, 1.5),
                  num_levels: int = 16, features_per_level: int = 2, log2_table_size: int = 15,
                  min_res: int = 16, max_res: int = 512, hidden: int = 64,
                  geo_features: int = 15, pool_factor: int = 1, xla: bool = True,
-                 kernel: str = "auto", contraction: str = "none", **kwargs):
+                 kernel: str = "auto", contraction: str = "none", release_steps: int = 0,
+                 **kwargs):
         super().__init__(**kwargs)
         box = np.asarray(aabb, np.float32).reshape(2, 3)
         self.contraction = str(contraction)
@@ -141,6 +160,10 @@ class HashField(keras.Model):
         policy = self.dtype_policy
         self.encoding = HashEncoding(num_levels, features_per_level, log2_table_size, min_res,
                                      max_res, kernel=kernel, dtype=policy, name="encoding")
+        self.release_steps = int(release_steps)
+        self.level_weights = (keras.Variable(
+            level_weights(0, self.release_steps, num_levels, features_per_level),
+            trainable=False, name="level_weights") if self.release_steps > 0 else None)
         self.density_net = [keras.layers.Dense(hidden, activation="relu", dtype=policy,
                                                name="density_0"),
                             keras.layers.Dense(1 + geo_features, dtype=policy,
@@ -155,7 +178,7 @@ class HashField(keras.Model):
                       "log2_table_size": log2_table_size, "min_res": min_res,
                       "max_res": max_res, "hidden": hidden, "geo_features": geo_features,
                       "pool_factor": pool_factor, "xla": xla, "kernel": kernel,
-                      "contraction": contraction}
+                      "contraction": contraction, "release_steps": release_steps}
         spec = tf.TensorSpec([None, 3], tf.float32)
         self._jit = tf.function(self._query_dense, jit_compile=True,
                                 input_signature=[spec, spec])
@@ -215,12 +238,26 @@ class HashField(keras.Model):
         for layer in [self, self.encoding, *self.density_net, *self.color_net]:
             layer.dtype_policy = policy
 
+    def release(self, step: int) -> None:
+        """Set the level weights for training at `step` (level_weights)."""
+        if self.level_weights is not None:
+            a = self._arch
+            self.level_weights.assign(level_weights(step, self.release_steps, a["num_levels"],
+                                                    a["features_per_level"]))
+
     # --- the networks --------------------------------------------------------------------
     def _unit(self, points):
         return (contract(points, self.contraction) - self.lower) / self.extent
 
+    def _features(self, points):
+        """The encoding's features [N, L F] at points [N, 3], withheld levels zeroed."""
+        feats = self.encoding(self._unit(points))
+        if self.level_weights is None:
+            return feats
+        return feats * tf.cast(self.level_weights, feats.dtype)
+
     def _density_raw(self, points):
-        return self._density_net(self.encoding(self._unit(points)))
+        return self._density_net(self._features(points))
 
     def _density_net(self, feats):
         """The density logit [N] (float32) and geometry features from the encoding's
@@ -240,7 +277,7 @@ class HashField(keras.Model):
 
     def _query_dense(self, points, viewdirs):
         """rgb [N, 3] and the density logit [N] at points [N, 3] (float32 out)."""
-        return self._mlp(self.encoding(self._unit(points)), viewdirs)
+        return self._mlp(self._features(points), viewdirs)
 
     @property
     def mlp_kernel(self) -> str:

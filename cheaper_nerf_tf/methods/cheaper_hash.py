@@ -86,7 +86,8 @@ class CheaperHash(CheaperOcc):
                          m.hash_log2_size, m.hash_min_res, m.hash_max_res, m.hash_hidden,
                          pool_factor=cfg.render.stage_pool_factor(stage), xla=m.hash_xla,
                          kernel=cfg.render.kernels, contraction=contraction_of(cfg),
-                         dtype=policy, name=stage).build_for(cfg.render.n_samples)
+                         release_steps=m.hash_release_steps, dtype=policy,
+                         name=stage).build_for(cfg.render.n_samples)
 
     def make_optimizer(self, cfg: Config, variables: Sequence = ()) -> keras.optimizers.Optimizer:
         """Instant-NGP's Adam (--lrate on NeRF's decay, betas 0.9 and 0.99, eps 1e-15)
@@ -109,10 +110,13 @@ class CheaperHash(CheaperOcc):
         return super().hooks(trainer) + self.field_hooks(trainer)
 
     def field_hooks(self, trainer) -> List[hooks.Hook]:
-        """The hash field's own: its XLA shapes logged, where its query runs under XLA."""
+        """The hash field's own: its levels' release (--hash_release_steps), its XLA shapes
+        logged where its query runs under XLA."""
+        out = [hooks.LevelRelease(f) for f in (trainer.coarse, trainer.fine)
+               if getattr(f, "level_weights", None) is not None]
         if getattr(trainer.coarse, "uses_xla", False):
-            return [hooks.XlaShapes(bucket_of, trainer.log, trainer.xla_shapes)]
-        return []
+            out.append(hooks.XlaShapes(bucket_of, trainer.log, trainer.xla_shapes))
+        return out
 
 
 register(CheaperHash())

@@ -141,6 +141,20 @@ class WarmupPrecision(Hook):
             self.retrace()
 
 
+class LevelRelease(Hook):
+    """--hash_release_steps: a hash field's levels released for the next step
+    (HashField.release), until every level is."""
+
+    in_step = True
+
+    def __init__(self, field):
+        self.field = field
+
+    def after_step(self, info: StepInfo) -> None:
+        if info.step <= self.field.release_steps:
+            self.field.release(info.step)
+
+
 class XlaShapes(Hook):
     """cheaper_hash: the padded sizes the XLA field has met (each one compiled once, with
     its backward), logged when a new one appears, so that a run compiling anew every step
