@@ -187,6 +187,10 @@ class TrainConfig:
                                  "learning rate then decays by the elapsed fraction f of the "
                                  "budget, lr = lrate * 0.1 ** (f / 2.5): at the end 0.4x, as "
                                  "the step decay ends over --max_steps.", range="[0, 1e9]")
+    lrate_budget_end: Optional[float] = setting(
+        None, "Under a time budget: the learning rate's factor at its end, reached "
+        "exponentially over the elapsed fraction (default: 0.1 ** (1 / 2.5) = 0.4, as the "
+        "step decay ends over --max_steps).", range="(0, 1]")
     distortion: Optional[float] = setting(
         None, "Weight of mip-NeRF 360's distortion loss on the final pass's weights, added "
         "to the photometric loss (rendering/regularizers.py; in the rays' own parameter, or "
@@ -288,6 +292,10 @@ class Config:
                               f"steps, but --max_seconds={self.train.max_seconds:g} decays the "
                               "learning rate by the elapsed fraction of the budget: leave "
                               "--lrate_decay_steps at 0")
+        if self.train.lrate_budget_end is not None and self.train.max_seconds <= 0:
+            raise ConfigError(f"--lrate_budget_end={self.train.lrate_budget_end:g} shapes the "
+                              "decay over a time budget: give --budget (BUDGET=15m) or "
+                              "--max_seconds, or leave it out")
         if self.proposal.prop_samples is not None and (any(
                 not 1 <= n <= 8192 for n in self.proposal.prop_samples)
                 or not self.proposal.prop_samples):

@@ -23,6 +23,22 @@ def test_the_budget_decay_follows_the_elapsed_fraction(fraction):
     np.testing.assert_allclose(float(schedule(12345)), want, rtol=1e-6)
 
 
+def test_the_budget_decay_ends_where_it_is_told_and_only_under_a_budget(tmp_path):
+    from cheaper_nerf_tf import methods
+    from cheaper_nerf_tf.errors import ConfigError
+    from cheaper_nerf_tf.methods.optimizers import BudgetDecay, lr_schedule
+
+    schedule = BudgetDecay(1e-2, end=0.05)
+    schedule.fraction.assign(0.5)
+    np.testing.assert_allclose(float(schedule(0)), 1e-2 * 0.05 ** 0.5, rtol=1e-6)
+    cfg = tiny_config(str(tmp_path), str(tmp_path / "run"), max_seconds=10.0,
+                      lrate_budget_end=0.1)
+    assert lr_schedule(1e-2, cfg).end == pytest.approx(0.1)
+    with pytest.raises(ConfigError, match="--lrate_budget_end=0.1 shapes the decay"):
+        methods.resolve(tiny_config(str(tmp_path), str(tmp_path / "run"),
+                                    lrate_budget_end=0.1))
+
+
 def test_a_budget_is_refused_beside_a_step_decay(tmp_path):
     from cheaper_nerf_tf import methods
     from cheaper_nerf_tf.errors import ConfigError

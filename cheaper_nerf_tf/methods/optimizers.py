@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Optional
+
 import keras
 import tensorflow as tf
 
@@ -12,30 +14,32 @@ def lr_schedule(lrate: float, cfg: Config) -> keras.optimizers.schedules.Learnin
     """The reference's decay: lr = lrate * 0.1 ** (step / --lrate_decay_steps); with a
     time budget (--max_seconds), BudgetDecay."""
     if cfg.train.max_seconds > 0:
-        return BudgetDecay(lrate)
+        return BudgetDecay(lrate, cfg.train.lrate_budget_end)
     return keras.optimizers.schedules.ExponentialDecay(lrate, cfg.train.decay_steps, 0.1)
 
 
 class BudgetDecay(keras.optimizers.schedules.LearningRateSchedule):
-    """lr = lrate * 0.1 ** (f / 2.5) for the elapsed fraction f in [0, 1] of a run's time
-    budget: NeRF's decay over --max_steps (0.4x at the end) with time for steps, so that a
-    budget run's schedule does not depend on the machine's pace. The training loop sets
-    f (`fraction`, a variable read inside the compiled step) before each step; it is not
-    part of a checkpoint (the elapsed time is: training/trainer.py)."""
+    """lr = lrate * end ** f for the elapsed fraction f in [0, 1] of a run's time budget;
+    end by default 0.1 ** (1 / 2.5), NeRF's decay over --max_steps (0.4x at the end),
+    with time for steps, so that a budget run's schedule does not depend on the machine's
+    pace. The training loop sets f (`fraction`, a variable read inside the compiled step)
+    before each step; it is not part of a checkpoint (the elapsed time is:
+    training/trainer.py)."""
 
-    RATIO = 1 / 2.5  # decades of decay over the budget, as over max_steps by default
+    END = 0.1 ** (1 / 2.5)  # as over max_steps by default
 
-    def __init__(self, initial_learning_rate: float):
+    def __init__(self, initial_learning_rate: float, end: Optional[float] = None):
         self.initial_learning_rate = float(initial_learning_rate)
+        self.end = self.END if end is None else float(end)
         self.fraction = tf.Variable(0.0, trainable=False, dtype=tf.float32,
                                     name="budget_fraction")
 
     def __call__(self, step):
         f = tf.clip_by_value(self.fraction, 0.0, 1.0)
-        return self.initial_learning_rate * tf.pow(0.1, f * self.RATIO)
+        return self.initial_learning_rate * tf.pow(self.end, f)
 
     def get_config(self):
-        return {"initial_learning_rate": self.initial_learning_rate}
+        return {"initial_learning_rate": self.initial_learning_rate, "end": self.end}
 
 
 def budget_schedule(optimizer: keras.optimizers.Optimizer):
