@@ -40,8 +40,9 @@ class DataConfig:
     ndc: bool = setting(True, "LLFF: normalized device coordinates (forward-facing scenes).")
     near: Optional[float] = setting(None, "Where every ray starts, in the scene's units (a "
                                     "360 capture's: the cameras within the unit cube); "
-                                    "default: the layout's (0.05 for a 360 capture; NDC "
-                                    "starts at 0 and takes none).", range="(0, inf)")
+                                    "default: the layout's (0.2 for a 360 capture, "
+                                    "mip-NeRF 360's; NDC starts at 0 and takes none).",
+                                    range="(0, inf)")
     procedural_size: int = setting(64, "The embedded scene's image side in pixels.",
                                    range="[4, 2048]")
 

@@ -133,8 +133,8 @@ def test_near_moves_where_every_ray_starts_and_bad_ones_are_one_line(capture):
 
     cfg = DataConfig(scene="custom", data_dir=capture)
     default = load_scene(cfg, log=lambda s: None)
-    moved = load_scene(dataclasses.replace(cfg, near=0.2), log=lambda s: None)
-    assert default.near == pytest.approx(0.05) and moved.near == pytest.approx(0.2)
+    moved = load_scene(dataclasses.replace(cfg, near=0.1), log=lambda s: None)
+    assert default.near == pytest.approx(0.2) and moved.near == pytest.approx(0.1)
     assert moved.far == default.far
     with pytest.raises(DataError, match="not before the scene's far bound"):
         load_scene(dataclasses.replace(cfg, near=2e3), log=lambda s: None)
@@ -234,7 +234,7 @@ def test_normalising_puts_the_focus_on_the_origin_and_up_on_z():
     assert np.all(norm.poses[:, 2, 1] > 0.9)  # each camera's up about +z
     # the transform maps the world's cameras onto the normalised ones
     np.testing.assert_allclose((norm.transform @ ring[:, :, 3:])[:, :3, 0], pos, atol=1e-5)
-    assert (norm.near, norm.far) == (scene_kind.NEAR, scene_kind.FAR)
+    assert (norm.near, norm.far) == (scene_kind.NEAR_360, scene_kind.FAR)
     # the orbit goes round the origin at the cameras' height, looking at it
     eye = norm.render_poses[:, :3, 3]
     assert np.allclose(eye[:, 2], pos[:, 2].mean(), atol=1e-5)

@@ -12,7 +12,11 @@ nerfstudio and mip-NeRF 360 do: the point nearest every camera's optical axis (t
 walked around) at the origin, the cameras' mean up as +z, and the cameras inside the
 cube [-1, 1]^3 (scaled by their largest coordinate), which an L-infinity contraction
 leaves as it is; beyond it space is squeezed, so far content still has a place in the
-field. Rays then run from NEAR to FAR (nerfacto's 0.05 and 1000 in these units).
+field. Rays then run from NEAR_360 to FAR (mip-NeRF 360's near of 0.2 and nerfacto's
+far of 1000 in these units; nerfacto's own near, 0.05, left a white fog within a fifth
+of the cameras that held-out views look through: on the fruit capture, 5 minutes of one
+core each, 23.76 dB at 0.05 against 25.50 at 0.2 on the held-out patches); an object's
+from NEAR (nerfacto's 0.05) or its box's nearest face.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from cheaper_nerf_tf.errors import DataError
 
 KINDS = ("auto", "forward", "360", "object")
 FORWARD_DEGREES = 45.0
-NEAR, FAR = 0.05, 1000.0
+NEAR, NEAR_360, FAR = 0.05, 0.2, 1000.0
 UNIT_BOX = np.array([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]], np.float32)
 
 
@@ -131,7 +135,7 @@ def normalise(poses: np.ndarray, kind: str) -> Normalised:
         dist = np.linalg.norm(out[:, :3, 3], axis=-1)
         near, far = max(NEAR, float(dist.min()) - 3 ** 0.5), float(dist.max()) + 3 ** 0.5
     else:
-        near, far = NEAR, FAR
+        near, far = NEAR_360, FAR
     return Normalised(out.astype(np.float32), near, far, UNIT_BOX.copy(),
                       orbit(out).astype(np.float32), transform)
 
