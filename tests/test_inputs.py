@@ -284,7 +284,9 @@ def test_the_resume_check_covers_exactly_the_settings_that_shape_variables():
                                          base.replace(**{section: vars(unshaped)}).to_dict())
         checked = group_base.get(rule, base)
         value = getattr(getattr(checked, section), f.name)
-        if isinstance(value, bool):
+        if value is None:  # left open past the kind and the method (--near: the loader's)
+            other = 0.5
+        elif isinstance(value, bool):
             other = not value
         elif f.metadata["shapes"] == "presence":  # only whether it is > 0 counts
             other = 0 if value else 1

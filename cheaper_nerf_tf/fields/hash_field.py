@@ -30,8 +30,8 @@ time forward and backward; docs/hash-field.md) and now run as one fused C++
 op each way (native.mlp; mlp_kernel), so that query is unpadded and the table's
 gradient is the encoding op's dense scatter-add.
 
-With release_steps > 0 the levels are released coarse to fine (Neuralangelo's schedule;
-issue 56's lever): a quarter of them from the start, the rest one after another over
+With release_steps > 0 the levels are released coarse to fine (Neuralangelo's schedule):
+a quarter of them from the start, the rest one after another over
 release_steps, each fading in; a released level's features pass unchanged, a withheld
 one's are multiplied by 0, so its table entries get no gradient until then. The weights
 are a variable of the field (checkpointed), set by a training hook (LevelRelease).
