@@ -186,7 +186,8 @@ class TrainConfig:
                                  "--budget=15m, which sets this and lifts --max_steps). The "
                                  "learning rate then decays by the elapsed fraction f of the "
                                  "budget, lr = lrate * 0.1 ** (f / 2.5): at the end 0.4x, as "
-                                 "the step decay ends over --max_steps.", range="[0, 1e9]")
+                                 "the step decay ends over --max_steps "
+                                 "(--lrate_budget_end moves that end).", range="[0, 1e9]")
     lrate_budget_end: Optional[float] = setting(
         None, "Under a time budget: the learning rate's factor at its end, reached "
         "exponentially over the elapsed fraction (default: 0.1 ** (1 / 2.5) = 0.4, as the "

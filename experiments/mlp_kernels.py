@@ -10,8 +10,8 @@ each under float32 and mixed_bfloat16 (the op's bfloat16 products where the CPU 
 AVX512-BF16; elsewhere that row is the Keras layers again), and the fused op in float32
 keeping its hidden activations for the backward pass instead of computing them again
 (native.mlp_keep). One intra-op thread; the variants take turns call by call (--repeats
-rounds), so a noisy machine slows them alike; min and median per variant. Writes mlp_kernels.json and mlp_kernels.md into
---out, with the CPU model.
+rounds), so a noisy machine slows them alike; min and median per variant. Writes
+mlp_kernels.json and mlp_kernels.md into --out, with the CPU model.
 """
 
 from __future__ import annotations

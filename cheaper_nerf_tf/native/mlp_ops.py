@@ -78,7 +78,7 @@ def _fused_mlp_grad(op, dy, _d_hidden):
     x, weights, biases = op.inputs[0], op.inputs[1:1 + layers], op.inputs[1 + layers:]
     dy = tf.zeros_like(op.outputs[0]) if dy is None else dy
     grads = native._ops().fused_mlp_grad(x, list(weights), list(biases), dy, op.outputs[1],
-                                  isa=op.get_attr("isa"), bf16=op.get_attr("bf16"))
+                                         isa=op.get_attr("isa"), bf16=op.get_attr("bf16"))
     return [grads[0], *grads[1], *grads[2]]
 
 
