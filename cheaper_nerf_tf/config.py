@@ -198,6 +198,11 @@ class TrainConfig:
         "the piecewise spacing's s, so scene kinds want different weights; 0: off; "
         "default: the scene kind's: 0.002 on a 360 scene, nerfacto's, else 0).",
         range="[0, 1e6]")
+    empty_near: Optional[float] = setting(
+        None, "Weight of a penalty on the optical depth of the stretch [0, --near) each "
+        "training ray skips (rendering/regularizers.py; 4 probes a ray): nothing lies that "
+        "close to a camera, and fog left there is what a camera between the training ones "
+        "looks through (0: off; default: the scene kind's).", range="[0, 1e6]")
     appearance: Optional[bool] = setting(
         None, "A colour transform per training photo (exposure, white balance: "
         "rendering/appearance.py), centred so that held-out views render with the mean one "

@@ -78,11 +78,14 @@ def test_an_older_run_keeps_what_it_trained_with_when_the_kind_default_changes(t
     (run / "config.json").write_text(json.dumps({"train": {"batch_size": 1024}}))
     assert recorded_open_settings(str(run), open_cfg) == {}  # no checkpoint: a new run
     (run / "checkpoints" / "checkpoint").write_text("")
-    # recorded before --appearance existed: it trained without codes
-    assert recorded_open_settings(str(run), open_cfg) == {"train": {"appearance": False}}
-    (run / "config.json").write_text(json.dumps({"train": {"appearance": True}}))
-    assert recorded_open_settings(str(run), open_cfg) == {"train": {"appearance": True}}
-    typed = Config(train=TrainConfig(run_dir=str(run), appearance=False))
+    # recorded before --appearance and --empty_near existed: trained without either
+    assert recorded_open_settings(str(run), open_cfg) == {
+        "train": {"appearance": False, "empty_near": 0.0}}
+    (run / "config.json").write_text(json.dumps({"train": {"appearance": True,
+                                                           "empty_near": 0.01}}))
+    assert recorded_open_settings(str(run), open_cfg) == {
+        "train": {"appearance": True, "empty_near": 0.01}}
+    typed = Config(train=TrainConfig(run_dir=str(run), appearance=False, empty_near=0.0))
     assert recorded_open_settings(str(run), typed) == {}  # typed: check_settings decides
     fresh = Config(train=TrainConfig(run_dir=str(run), fresh=True))
     assert recorded_open_settings(str(run), fresh) == {}

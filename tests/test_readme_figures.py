@@ -17,7 +17,7 @@ RESULTS_SECTION = README[README.index("## Results\n"):README.index("## Quick sta
 # then sampled 64 points a ray; its hash_march is the marcher, today's cheaper_hash)
 # (None: a make train run's folder, experiments/run_result.py's result.json)
 HEADLINE_RUN = {"lego-budget-15m-hash": "hash_march", "lego200-budget-15m": "cheaper_hash",
-                "fern-budget-15m": "cheaper_hash", "fern-15m-avx2": None}
+                "fern-budget-15m": "cheaper_hash", "fern-15m-v2-avx2": None}
 
 
 def report(folder: str) -> dict:
@@ -94,7 +94,7 @@ def test_the_papers_trade_table_is_its_converge_json():
 # (regex on the README's Results with one group per figure, [the figure's value])
 QUOTED = [
     (r"short of NeRF by ([\d.]+) dB in 15 minutes",
-     [lambda: 26.17 - result("fern-15m-avx2")["psnr"]]),
+     [lambda: 26.17 - result("fern-15m-v2-avx2")["psnr"]]),
 ]
 
 

@@ -95,3 +95,54 @@ def test_the_distortion_weight_adds_the_loss_to_the_first_step(tiny_embedded, tm
         losses.append(stats["loss"])
     assert np.isfinite(losses).all()
     assert losses[1] > losses[0]  # the same first step, plus a positive distortion term
+
+
+def slab_density(points):
+    """sigma 3 in the slab 0.5 <= x < 1.5, 0 elsewhere: [N, 3] -> [N]."""
+    x = points[:, 0]
+    return tf.where((x >= 0.5) & (x < 1.5), 3.0, 0.0)
+
+
+def test_the_skipped_stretch_optical_depth_is_the_integral_of_density_before_near():
+    from cheaper_nerf_tf.rendering.regularizers import skipped_optical_depth
+
+    o = tf.zeros([3, 3])
+    d = tf.constant([[1.0, 0, 0], [2.0, 0, 0], [0, 1.0, 0]])
+    near = tf.constant([1.0, 2.0, 5.0])
+    got = skipped_optical_depth(slab_density, o, d, near, 4096, tf.constant([1, 2])).numpy()
+    # ray 0 covers x in [0, 1): 0.5 inside; ray 1 x in [0, 4): the slab's 1.0; ray 2 never
+    np.testing.assert_allclose(got, [1.5, 3.0, 0.0], atol=0.02)
+
+
+def test_the_skipped_depth_is_stratified_deterministic_and_reaches_the_field():
+    from cheaper_nerf_tf.rendering.regularizers import skipped_optical_depth
+
+    scale = tf.Variable(2.0)
+    o, d, near = tf.zeros([2, 3]), tf.constant([[1.0, 0, 0], [1.0, 0, 0]]), tf.ones([2])
+    with tf.GradientTape() as tape:
+        got = skipped_optical_depth(lambda p: scale * slab_density(p), o, d, near, 4,
+                                    tf.constant([3, 4]))
+        total = tf.reduce_sum(got)
+    again = skipped_optical_depth(lambda p: scale * slab_density(p), o, d, near, 4,
+                                  tf.constant([3, 4]))
+    np.testing.assert_array_equal(got.numpy(), again.numpy())
+    # 4 strata of [0, 1): exactly two lie in the slab, whatever the jitter
+    np.testing.assert_allclose(got.numpy(), [3.0, 3.0], rtol=1e-6)
+    np.testing.assert_allclose(tape.gradient(total, scale).numpy(), 3.0,
+                               rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_the_empty_near_weight_adds_its_term_to_the_first_step(tiny_embedded, tmp_path):
+    from cheaper_nerf_tf.training.trainer import Trainer
+    from conftest import tiny_config
+
+    losses = []
+    for weight in (0.0, 0.5):
+        cfg = tiny_config(tiny_embedded, str(tmp_path / f"w{weight}"), method="cheaper",
+                          max_steps=1, image_every=0, empty_near=weight)
+        stats = Trainer(cfg, log=lambda s: None).train()
+        losses.append(stats["loss"])
+    assert np.isfinite(losses).all()
+    # the same first step, plus the density the initial MLP holds before the near plane
+    assert losses[1] > losses[0]

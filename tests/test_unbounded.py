@@ -100,6 +100,7 @@ def test_a_360_scene_fills_what_its_kind_decides_and_refuses_bounded_methods(cap
     assert cfg.train.distortion == 0.002 and cfg.proposal.prop_samples == (128, 64)
     assert cfg.render.near_scaling and cfg.render.near_scaling_reach == 0.25
     assert cfg.train.appearance and cfg.model.raw_noise_std == 0.0
+    assert cfg.train.empty_near == kinds.UNBOUNDED["train"]["empty_near"] > 0
     typed = kinds.kind_defaults(Config(render=RenderConfig(method="cheaper_prop"),
                                        train=TrainConfig(distortion=0.0)), scene)
     assert typed.train.distortion == 0.0  # what is typed stays
@@ -157,3 +158,37 @@ def test_near_camera_scaling_leaves_values_and_scales_gradients_by_distance_squa
     np.testing.assert_array_equal(y.numpy(), (x * x).numpy())
     np.testing.assert_allclose(tape.gradient(total, x).numpy(),
                                2 * x.numpy() * [0.0, 0.01, 0.25, 1.0, 1.0], rtol=1e-6)
+
+
+@pytest.mark.heavy
+def test_the_empty_near_penalty_clears_the_stretch_before_the_near_bound(tmp_path):
+    """Trained a few dozen steps with and without --empty_near, the field keeps less
+    density in the stretch [0, near) of the training cameras' rays with it."""
+    import tensorflow as tf
+
+    from cheaper_nerf_tf.cli import flags as cli_flags
+    from cheaper_nerf_tf.rendering.regularizers import skipped_optical_depth
+    from cheaper_nerf_tf.training import setup
+    from cheaper_nerf_tf.training.trainer import Trainer
+
+    capture = procedural_360.write_capture(str(tmp_path / "capture"), n_views=16, width=48,
+                                           height=36)
+    depths = {}
+    for weight in (0.0, 0.1):
+        cfg = cli_flags.config_from_flagfile("experiments/configs/custom.flags", [
+            "--flagfile=experiments/configs/custom/cheaper_prop.flags",
+            f"--data_dir={capture}", f"--run_dir={tmp_path / f'run{weight}'}",
+            "--max_steps=40", "--batch_size=128", "--n_samples=8", "--prop_samples=16,8",
+            "--hash_log2_size=10", "--hash_max_res=32", "--image_every=0", "--ckpt_every=0",
+            "--log_every=40", f"--empty_near={weight}"])
+        rs = setup.resolve(cfg, log=lambda s: None)
+        trainer = Trainer(rs, log=lambda s: None)
+        trainer.train()
+        poses = rs.scene.poses[rs.scene.splits["train"]]
+        o = tf.constant(poses[:, :3, 3], tf.float32)
+        d = tf.constant(-poses[:, :3, 2], tf.float32)  # each camera's axis
+        near = tf.fill([len(poses)], float(rs.scene.near))
+        depths[weight] = float(tf.reduce_mean(skipped_optical_depth(
+            trainer.coarse.density, o, d, near, 64, tf.constant([0, 1]))))
+    assert np.isfinite(list(depths.values())).all()
+    assert depths[0.1] < 0.5 * depths[0.0], depths

@@ -119,22 +119,27 @@ class Method:
 
     def train_render_options(self, cfg: Config) -> Dict[str, Any]:
         """What a train step asks of rendering besides the rays (pipeline.render_rays's
-        keywords): the reference's density noise, and the per-ray distortion where
-        losses() uses it."""
+        keywords): the reference's density noise, and the per-ray distortion and
+        skipped stretch's optical depth where losses() uses them."""
         return {"noise_std": cfg.model.raw_noise_std or 0.0,
-                "distortion": (cfg.train.distortion or 0.0) > 0}
+                "distortion": (cfg.train.distortion or 0.0) > 0,
+                "empty_near": (cfg.train.empty_near or 0.0) > 0}
 
     def losses(self, cfg: Config, rendered, target: tf.Tensor) -> Dict[str, tf.Tensor]:
         """The loss terms of a training batch by name, in the order they are summed
         (nerfstudio's get_loss_dict): rgb_<stage>, each pass's mean squared error
         against target [R, 3]; distortion, mip-NeRF 360's on the final pass, weighted by
-        --distortion where it is on. rendered: the batch's RayOutputs. (--weight_decay
+        --distortion where it is on; empty_near, the density left before the near bound
+        (--empty_near). rendered: the batch's RayOutputs. (--weight_decay
         is the optimizer's, decoupled from the loss.)"""
         out = {f"rgb_{stage}": tf.reduce_mean(tf.square(o.rgb - target))
                for stage, o in rendered.stages().items()}
         if (cfg.train.distortion or 0.0) > 0:
             out["distortion"] = cfg.train.distortion * tf.reduce_mean(
                 tf.cast(rendered.final.distortion, tf.float32))
+        if (cfg.train.empty_near or 0.0) > 0:
+            out["empty_near"] = cfg.train.empty_near * tf.reduce_mean(
+                rendered.terms["skipped_depth"])
         return out
 
     def make_optimizer(self, cfg: Config, variables: Sequence = ()) -> keras.optimizers.Optimizer:

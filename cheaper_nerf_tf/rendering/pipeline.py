@@ -19,10 +19,13 @@ import tensorflow as tf
 
 from cheaper_nerf_tf.config import RenderConfig
 from cheaper_nerf_tf.fields.base import Field
-from cheaper_nerf_tf.rendering import samplers
+from cheaper_nerf_tf.rendering import regularizers, samplers
 from cheaper_nerf_tf.rendering.outputs import RayOutputs, StageOutput
 from cheaper_nerf_tf.rendering.rays import clip_to_box
 from cheaper_nerf_tf.rendering.samples import Noise, RayBatch
+
+# probes a ray in the skipped stretch [0, near) where --empty_near is on
+EMPTY_NEAR_PROBES = 4
 
 
 def query_points(field: Field, points: tf.Tensor, viewdirs: tf.Tensor, **noise):
@@ -48,7 +51,8 @@ def render_pass(field: Field, rays: RayBatch, samples, background: tf.Tensor, *,
 def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor],
                 near: tf.Tensor, far: tf.Tensor, background: tf.Tensor, cfg: RenderConfig, *,
                 sampler: Optional[samplers.Sampler] = None, seed: Optional[tf.Tensor] = None,
-                noise_std: float = 0.0, aabb=None, distortion: bool = False) -> RayOutputs:
+                noise_std: float = 0.0, aabb=None, distortion: bool = False,
+                empty_near: bool = False) -> RayOutputs:
     """The passes of a ray batch: coarse, and fine where the sampler has two passes and
     a fine field is given.
 
@@ -62,6 +66,8 @@ def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor]
         noise, the sampler's loss terms); None renders deterministically (evaluation).
       aabb: [2, 3] the scene box; rays are clipped to it when cfg.clips_rays.
       distortion: the final pass also gives each ray's distortion loss.
+      empty_near: in training, also each ray's optical depth over [0, near) in the final
+        pass's field (regularizers.skipped_optical_depth), as the term "skipped_depth".
     Returns:
       RayOutputs: coarse, fine (None without a fine pass) and, in training, the
       sampler's per-ray loss terms.
@@ -94,4 +100,9 @@ def render_rays(coarse: Field, fine: Optional[Field], rays: Dict[str, tf.Tensor]
                                 threshold=cfg.mask_threshold, kernel=cfg.kernels,
                                 noise=noise, distortion=distortion and i == len(fields) - 1))
     terms = sampler.loss_terms(samples, outs[-1]) if training else {}
+    if training and empty_near:
+        # its own stream, folded from the seed so that the four above stay as they were
+        probe_seed = tf.random.experimental.stateless_fold_in(seed, 4)
+        terms = {**terms, "skipped_depth": regularizers.skipped_optical_depth(
+            fields[-1].density, o, d, near, EMPTY_NEAR_PROBES, probe_seed)}
     return RayOutputs(*outs, terms=terms)

@@ -12,9 +12,15 @@ form), and on packed samples the exclusive sums are a global cumsum minus each r
 offset (compositing.exclusive_per_ray), in float64 as the transmittance is. The parameter is
 the ray's own t (NDC scenes: [0, 1]; Blender scenes: world units along a unit ray, so
 a loss weight tuned on one kind does not carry to the other).
+
+skipped_optical_depth measures the density a field keeps in the stretch each ray skips
+before the near bound, and near_camera_scale scales the gradients a field gets near a
+camera: both against floaters in front of the cameras.
 """
 
 from __future__ import annotations
+
+from typing import Callable
 
 import tensorflow as tf
 
@@ -51,6 +57,32 @@ def distortion_dense(weights: tf.Tensor, z_vals: tf.Tensor, widths: tf.Tensor) -
     z = tf.reshape(z_vals, [-1])
     return distortion_packed(tf.reshape(weights, [-1]), z, z + tf.reshape(widths, [-1]),
                              ids, r)
+
+
+def skipped_optical_depth(density: Callable[[tf.Tensor], tf.Tensor], origins: tf.Tensor,
+                          directions: tf.Tensor, near: tf.Tensor, probes: int,
+                          seed: tf.Tensor) -> tf.Tensor:
+    """Each ray's optical depth over [0, near), the stretch rendering skips, from
+    `probes` stratified points: sum_k sigma(o + t_k d) |d| near / probes.
+
+    Nothing lies within near of a camera (that is why rays start there), yet the field
+    is never told so by the camera's own rays; a camera beside it, whose rays do cross
+    that stretch, sees whatever fog was left there.
+
+    Args:
+      density: flat points [N, 3] -> sigma [N] (a field's density).
+      origins, directions: [R, 3]; near: [R]; probes: points a ray; seed: [2] stateless.
+    Returns:
+      [R] float32.
+    """
+    r = tf.shape(origins)[0]
+    u = tf.random.stateless_uniform([r, probes], seed)
+    t = near[:, None] * (tf.range(probes, dtype=tf.float32)[None] + u) / probes
+    points = origins[:, None, :] + directions[:, None, :] * t[..., None]
+    sigma = tf.reshape(tf.cast(density(tf.reshape(points, [-1, 3])), tf.float32),
+                       [r, probes])
+    width = near * tf.norm(directions, axis=-1) / probes
+    return tf.reduce_sum(sigma, -1) * width
 
 
 @tf.custom_gradient

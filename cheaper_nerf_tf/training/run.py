@@ -165,6 +165,12 @@ class Run:
     def make_chunk_renderer(self) -> Callable:
         return train_step.make_chunk_renderer(self.cfg, self.coarse, self.fine, self.context)
 
+    def set_bounds(self, near: float, far: float) -> None:
+        """Render rays from near to far from now on (a probe of where along them the
+        opacity lies: experiments/orbit_fog.py); the next render traces again."""
+        self.near, self.far = float(near), float(far)
+        self._chunk_renderer = None
+
     def render_image(self, c2w: np.ndarray, camera=None) -> Dict[str, np.ndarray]:
         """One whole image from pose c2w [4, 4]: see images.render_image. camera: a
         Scene-like size and focal (default the scene's; e.g. scene.downscaled(f))."""

@@ -38,9 +38,10 @@ def write_config(run_dir: str, resolved: Dict) -> None:
                           "--run_dir, or free disk space") from None
 
 
-# shape settings whose open value (None) the scene kind fills, added after runs were
-# recorded without them: the value those runs trained with
-ADDED_SETTINGS = {("train", "appearance"): False}
+# settings whose open value (None) the scene kind fills, added after runs were recorded
+# without them: the value those runs trained with (a shape setting, or a loss term that
+# would change an older run's training on resume)
+ADDED_SETTINGS = {("train", "appearance"): False, ("train", "empty_near"): 0.0}
 
 
 def recorded_open_settings(run_dir: str, config) -> Dict[str, Dict]:
