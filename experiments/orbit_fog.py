@@ -71,7 +71,8 @@ def measure(run_dir: str) -> dict:
     from cheaper_nerf_tf.training.run import load_run
 
     run = load_run(config_of_run(run_dir), log=lambda s: None)
-    run.restore()
+    if not run.restore():
+        raise SystemExit(f"error: {run_dir} has no checkpoint to measure: train it first")
     scene, near = run.scene, run.near
     camera = scene.downscaled(FLAGS.factor)
     sets = camera_sets(scene)
@@ -104,7 +105,7 @@ def markdown(report: dict) -> str:
     sets = ("orbit", "train", "held-out")
     lines = ["# Fog in front of the cameras: opacity gathered before the rays reach D", "",
              "Command:", "", "    " + report["command"], "",
-             f"Machine: {report['machine']}. Rendered at 1/{report['factor']} size; "
+             f"Machine (the first run's): {report['machine']}. Rendered at 1/{report['factor']} size; "
              "opacity is each pixel's, over rays from the run's near to D (t along the "
              "camera's axis); opaque: past 0.5.", "",
              "| run | step | D | " + " | ".join(f"{s} opacity | {s} opaque" for s in sets)
