@@ -17,7 +17,8 @@ RESULTS_SECTION = README[README.index("## Results\n"):README.index("## Quick sta
 # then sampled 64 points a ray; its hash_march is the marcher, today's cheaper_hash)
 # (None: a make train run's folder, experiments/run_result.py's result.json)
 HEADLINE_RUN = {"lego-budget-15m-hash": "hash_march", "lego200-budget-15m": "cheaper_hash",
-                "fern-budget-15m": "cheaper_hash", "fern-15m-v2-avx2": None}
+                "fern-budget-15m": "cheaper_hash", "fern-15m-v2-avx2": None,
+                "fruit-15m-v4-eval": None}
 
 
 def report(folder: str) -> dict:
