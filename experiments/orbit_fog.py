@@ -68,6 +68,7 @@ def opacity_stats(run, poses: np.ndarray, camera) -> dict:
 
 
 def measure(run_dir: str) -> dict:
+    from cheaper_nerf_tf.rendering.images import to_uint8
     from cheaper_nerf_tf.training.run import load_run
 
     run = load_run(config_of_run(run_dir), log=lambda s: None)
@@ -87,10 +88,10 @@ def measure(run_dir: str) -> dict:
         rows.append(row)
     if FLAGS.sheet:
         run.set_bounds(near, scene.far)
-        frames = [np.clip(run.render_image(p, camera)["rgb"], 0.0, 1.0) for p in sets["orbit"]]
+        frames = [run.render_image(p, camera)["rgb"] for p in sets["orbit"]]
         name = os.path.basename(run_dir.rstrip("/"))
         imageio.imwrite(os.path.join(FLAGS.out, f"orbit-{name}.png"),
-                        (255 * np.concatenate(frames, axis=1) + 0.5).astype(np.uint8))
+                        to_uint8(np.concatenate(frames, axis=1)))
     return {"run": run_dir, "step": run.step_value, "near": near,
             "camera_distance": dist, "rows": rows}
 
